@@ -1,0 +1,30 @@
+# Set-up is part of every target: .venv is created and the project installed (with its
+# test extra) when missing or when pyproject.toml is newer than the last install.
+VENV   := .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.installed
+PYTHON ?= python3
+
+.PHONY: test demo evaluate bench lint clean
+
+$(STAMP): pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --disable-pip-version-check -e '.[test]'
+	touch $(STAMP)
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check .
+
+test: $(STAMP)
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/pytest -q
+
+demo: $(STAMP)
+	$(VENV)/bin/offboard evaluate --profile mission_profiles/aggressive_circle.toml \
+		--seeds 3 --controllers pid,tc_eso,proposed --json out/evaluate.json --plots out/plots
+
+bench: $(STAMP)
+	$(VENV)/bin/offboard bench --json out/bench.json
+
+clean:
+	rm -rf $(VENV) out build *.egg-info

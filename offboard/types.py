@@ -1,0 +1,52 @@
+"""Plain data passed between the estimator intake, references, controllers and plant.
+
+Frames (DESIGN.md): world NED, body FRD, quaternions Hamilton ``(w, x, y, z)`` rotating
+body to world (MAVLink's convention). SI units; the unit is in each field name.
+
+Vectors are tuples of floats, not numpy arrays: the per-tick control path works on
+3-element vectors, where a numpy call costs 1-50 us and plain float arithmetic costs
+tens of nanoseconds (measured with ``offboard bench``). This module is a leaf: it
+imports nothing from the project, so ``offboard.control`` and ``offboard.trajectory``
+can both depend on it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+Vec3 = tuple[float, float, float]
+Quat = tuple[float, float, float, float]
+
+ZERO3: Vec3 = (0.0, 0.0, 0.0)
+IDENTITY_Q: Quat = (1.0, 0.0, 0.0, 0.0)
+
+
+@dataclass(frozen=True, slots=True)
+class VehicleState:
+    """What the controllers see: measured (noisy, delayed) vehicle state.
+
+    ``acceleration_m_s2`` is the kinematic acceleration in NED (gravity removed:
+    ``R f_specific + g e3``), as PX4's estimator publishes it.
+    """
+
+    t_s: float
+    position_m: Vec3
+    velocity_m_s: Vec3
+    acceleration_m_s2: Vec3
+    attitude_q: Quat
+    body_rates_rad_s: Vec3
+
+
+@dataclass(frozen=True, slots=True)
+class Reference:
+    """A trajectory sample: flat outputs and their derivatives (NED), and heading."""
+
+    t_s: float
+    position_m: Vec3
+    velocity_m_s: Vec3 = ZERO3
+    acceleration_m_s2: Vec3 = ZERO3
+    jerk_m_s3: Vec3 = ZERO3
+    snap_m_s4: Vec3 = ZERO3
+    yaw_rad: float = 0.0
+    yaw_rate_rad_s: float = 0.0
+    yaw_accel_rad_s2: float = 0.0
