@@ -50,3 +50,20 @@ class Reference:
     yaw_rad: float = 0.0
     yaw_rate_rad_s: float = 0.0
     yaw_accel_rad_s2: float = 0.0
+
+
+@dataclass(frozen=True, slots=True)
+class Setpoint:
+    """What a position controller commands, and the internals worth logging.
+
+    ``body_rates_rad_s`` and ``thrust_normalized`` (0..1) are what goes to the autopilot
+    (SET_ATTITUDE_TARGET, type_mask 128: body rates + thrust, attitude ignored).
+    """
+
+    t_s: float
+    body_rates_rad_s: Vec3
+    thrust_normalized: float
+    thrust_n: float
+    attitude_q: Quat
+    accel_cmd_m_s2: Vec3
+    disturbance_force_n: Vec3 | None

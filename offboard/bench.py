@@ -1,0 +1,144 @@
+"""``offboard bench``: per-tick costs of the control path and the simulator (JSON out).
+
+Speed is measured here, never asserted in tests. Figures are medians and 99th
+percentiles of ``repeat`` timed calls (``time.perf_counter_ns``), after a warm-up, on
+realistic inputs (states sampled from a closed-loop run of the aggressive circle):
+
+- ``controller_step_us``: one full translational-loop update of ``proposed``: ANESO (24),
+  law (25)-(26), attitude (27)-(29), flatness feed-forward, tilt-prioritized law (32)-(35),
+  thrust model. Target <= 25 us median on the project's 2-core machine.
+- ``inner_step_us``: one rotational-loop update (31), (36) plus allocation (7).
+- ``plant_step_us``: one 1 kHz RK4 plant step with wind and sensor recording.
+- ``sim_real_time_factor``: simulated seconds per wall second of the evaluate loop
+  (``proposed`` on the aggressive circle). Target >= 10.
+"""
+
+from __future__ import annotations
+
+import gc
+import platform
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from offboard.controller_config import load_controller_config
+from offboard.profile import load_profile
+from sitl_plant.lockstep import (
+    LoopRates,
+    measured_state,
+    rotor_geometry,
+    run_closed_loop,
+    vehicle_thrust_model,
+)
+from sitl_plant.physics import QuadrotorPlant, Sensors, WindField, load_vehicle
+
+PROFILE = Path(__file__).resolve().parent.parent / "mission_profiles" / "aggressive_circle.toml"
+
+
+def _stats(samples_ns: list[int]) -> dict[str, float]:
+    us = np.asarray(samples_ns) / 1000.0
+    return {"median": float(np.median(us)), "p99": float(np.percentile(us, 99)),
+            "n": int(us.size)}
+
+
+def _time_calls(fn, args_list: list[tuple], repeat: int) -> dict[str, float]:
+    for args in args_list[:50]:
+        fn(*args)
+    out = []
+    clock = time.perf_counter_ns
+    n = len(args_list)
+    gc.disable()
+    try:
+        for i in range(repeat):
+            args = args_list[i % n]
+            t0 = clock()
+            fn(*args)
+            out.append(clock() - t0)
+    finally:
+        gc.enable()
+    return _stats(out)
+
+
+def run_bench(repeat: int = 2000, sim_seconds: float = 5.0,
+              profile_path: str | Path = PROFILE) -> dict[str, Any]:
+    from offboard.control.allocation import Allocator
+    from offboard.control.cascade import make_position_controller, make_rate_loop
+
+    profile = load_profile(profile_path)
+    cfg = load_controller_config(profile.controller, str(profile.path))
+    vehicle = load_vehicle(profile.vehicle)
+    tm = vehicle_thrust_model(vehicle)
+    traj = profile.trajectory
+
+    # Realistic inputs: measurements along the flown circle.
+    plant = QuadrotorPlant(vehicle, WindField(profile.wind, 0), position_m=traj.start_position_m)
+    sensors = Sensors(profile.sensors, 0, plant.dt_s)
+    sensors.record(plant)
+    ctrl = make_position_controller("proposed", cfg, vehicle.mass_kg, tm)
+    dt_out = 1.0 / profile.rates.outer_hz
+    inputs = []
+    for k in range(min(repeat, 2000)):
+        t = 6.0 + k * dt_out  # cruise
+        ref = traj.sample(t)
+        inputs.append((measured_state(sensors.measure()), ref, dt_out))
+    controller_step = _time_calls(ctrl.update, inputs, repeat)
+
+    rate_loop = make_rate_loop("proposed", cfg, vehicle.inertia_kg_m2,
+                               vehicle.motor_time_constant_s)
+    alloc = Allocator(rotor_geometry(vehicle))
+    rng = np.random.default_rng(0)
+
+    def inner(gyro, cmd, dt, f):
+        tau = rate_loop.update(gyro, cmd, dt)
+        a = alloc.allocate(f, tau)
+        rate_loop.applied(a.torque_n_m, a.saturated)
+
+    inner_inputs = [
+        (tuple(rng.normal(0, 0.5, 3).tolist()), tuple(rng.normal(0, 0.5, 3).tolist()), 0.001,
+         float(rng.uniform(10, 25)))
+        for _ in range(500)
+    ]
+    inner_step = _time_calls(inner, inner_inputs, repeat)
+
+    wind = WindField(profile.wind, 0)
+    p2 = QuadrotorPlant(vehicle, wind, position_m=(0.0, 0.0, -20.0))
+    s2 = Sensors(profile.sensors, 0, p2.dt_s)
+    r = vehicle.hover_rotor_speed_rad_s
+
+    def plant_step(cmd):
+        wind.step(0.001)
+        p2.step(cmd)
+        s2.record(p2)
+
+    plant_inputs = [(tuple((r * (1 + 0.05 * x)) for x in rng.normal(0, 1, 4).tolist()),)
+                    for _ in range(500)]
+    plant_step_stats = _time_calls(plant_step, plant_inputs, repeat)
+
+    # Real-time factor of the evaluate loop on a truncated circle.
+    rates = LoopRates(profile.rates.plant_hz, profile.rates.inner_hz, profile.rates.outer_hz)
+
+    sim_s = min(sim_seconds, traj.duration_s)
+    t0 = time.perf_counter()
+    run_closed_loop("proposed", cfg, vehicle, traj, profile.wind, profile.sensors, 0, rates,
+                    profile.score.initial_offset_m, duration_s=sim_s)
+    wall = time.perf_counter() - t0
+    return {
+        "machine": {"python": platform.python_version(), "processor": platform.machine(),
+                    "system": platform.system()},
+        "controller_step_us": controller_step,
+        "inner_step_us": inner_step,
+        "plant_step_us": plant_step_stats,
+        "sim_real_time_factor": sim_s / wall,
+        "targets": {"controller_step_us_median": 25.0, "sim_real_time_factor": 10.0},
+    }
+
+
+def format_bench(r: dict[str, Any]) -> str:
+    rows = []
+    for key in ("controller_step_us", "inner_step_us", "plant_step_us"):
+        s = r[key]
+        rows.append(f"{key:22s} median {s['median']:7.2f} us   p99 {s['p99']:7.2f} us")
+    rows.append(f"{'sim_real_time_factor':22s} {r['sim_real_time_factor']:.1f} x")
+    return "\n".join(rows)

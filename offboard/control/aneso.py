@@ -1,0 +1,154 @@
+"""Adaptive nonlinear extended state observer (ANESO), eqs (10), (24) and (31).
+
+For each axis of the second-order plant (9), ``x1' = u + b x2`` with ``x2`` the lumped
+uncertainty, the observer is (10):
+
+    z1' = u + b z2 + k1 sat_s(dz_d(y - z1))
+    z2' =         k2 sat_s(dz_d(y - z1))
+    s'  = -Lambda_S s + Theta_S |y - z1|
+    d'  = -Lambda_D d + Theta_D |y - z1|
+
+with ``dz_d(e) = e - sat_d(e)`` (the dead-zone removes errors below ``d``: noise
+suppression) and ``sat_s`` (corrections above ``s`` are clipped: peak attenuation from
+outliers). Both levels follow a low-passed ``|y - z1|``, so they adapt to the noise
+present. ``b`` is the input gain of the extended state: ``1/m`` in the translational
+loop (24), where ``z4`` is the lumped force ``d_f`` in newtons, and ``1`` in the
+rotational loop (31), where ``z6`` is the lumped angular acceleration ``d_l``.
+
+The conventional linear ESO (the paper's "TC + ESO" comparator) is the same observer
+with ``adaptive=False``: ``sat_s(dz_d(e))`` replaced by ``e``; gains are shared.
+
+Gains from one bandwidth: ``k1 = 2 w0``, ``k2 = w0^2 / b`` put both poles of the linear
+error dynamics at ``-w0`` (the A of the paper's proof, ``[-k1, 1; -k2, 0]`` after scaling
+by ``b``, is Hurwitz).
+
+Discretisation: forward Euler on sub-steps ``h <= 1 / k1`` (so ``w0 h <= 0.5``), the
+measurement and input held over the step. For the linear part forward Euler maps the
+double pole at ``-w0`` to a double pole at ``1 - w0 h`` inside the unit circle, so the
+discrete observer is stable and non-oscillatory for ``w0 h < 1``; the adaptive levels are
+linear first-order filters, discretised exactly (zero-order hold on ``|e|``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from offboard.types import ZERO3, Vec3
+
+
+@dataclass(frozen=True, slots=True)
+class ObserverGains:
+    """Gains of one three-axis observer; the same values on every axis.
+
+    Attributes:
+        bandwidth_rad_s: ``w0``, the linear observer's double pole (rad/s).
+        adaptive: True for ANESO (10), False for the linear ESO.
+        lambda_s_per_s: ``Lambda_S``, decay rate of the saturation level (1/s).
+        theta_s_per_s: ``Theta_S``, growth of the saturation level per unit ``|y - z1|``
+            (1/s); ``Theta_S / Lambda_S`` is the level's steady gain on ``|e|``.
+        lambda_d_per_s: ``Lambda_D`` (1/s), likewise for the dead-zone.
+        theta_d_per_s: ``Theta_D`` (1/s).
+        s0: initial saturation level (units of the measured state).
+        d0: initial dead-zone level (units of the measured state).
+    """
+
+    bandwidth_rad_s: float
+    adaptive: bool = True
+    lambda_s_per_s: float = 10.0
+    theta_s_per_s: float = 30.0
+    lambda_d_per_s: float = 5.0
+    theta_d_per_s: float = 5.0
+    s0: float = 1.0
+    d0: float = 0.0
+
+    def linear(self) -> ObserverGains:
+        """The conventional ESO with these gains (same ``k1``, ``k2``)."""
+        return ObserverGains(self.bandwidth_rad_s, adaptive=False)
+
+
+class Aneso3:
+    """Three independent ANESO (or linear ESO) channels, eq (24) / (31) per axis."""
+
+    __slots__ = (
+        "gains", "b", "k1", "k2", "z1", "z2", "s", "d", "_h_cache",
+    )
+
+    def __init__(self, gains: ObserverGains, input_gain: float) -> None:
+        if gains.bandwidth_rad_s <= 0.0:
+            raise ValueError("observer bandwidth_rad_s must be positive")
+        self.gains = gains
+        self.b = input_gain
+        self.k1 = 2.0 * gains.bandwidth_rad_s
+        self.k2 = gains.bandwidth_rad_s**2 / input_gain
+        self._h_cache: tuple[float, int, float, float, float, float, float] | None = None
+        self.reset(ZERO3)
+
+    def reset(self, z1: Vec3, z2: Vec3 = ZERO3) -> None:
+        """Start from a state estimate ``z1`` and uncertainty estimate ``z2``."""
+        self.z1 = list(z1)
+        self.z2 = list(z2)
+        self.s = [self.gains.s0] * 3
+        self.d = [self.gains.d0] * 3
+
+    @property
+    def estimate(self) -> Vec3:
+        """``z2``: the lumped-uncertainty estimate (``d_f`` in N or ``d_l`` in rad/s^2)."""
+        z2 = self.z2
+        return (z2[0], z2[1], z2[2])
+
+    def _step_constants(self, dt_s: float) -> tuple[float, int, float, float, float, float, float]:
+        cache = self._h_cache
+        if cache is not None and cache[0] == dt_s:
+            return cache
+        n = max(1, math.ceil(dt_s * self.k1 - 1e-9))
+        h = dt_s / n
+        g = self.gains
+        a_s = math.exp(-g.lambda_s_per_s * h)
+        a_d = math.exp(-g.lambda_d_per_s * h)
+        b_s = g.theta_s_per_s / g.lambda_s_per_s * (1.0 - a_s) if g.lambda_s_per_s > 0 else (
+            g.theta_s_per_s * h)
+        b_d = g.theta_d_per_s / g.lambda_d_per_s * (1.0 - a_d) if g.lambda_d_per_s > 0 else (
+            g.theta_d_per_s * h)
+        cache = (dt_s, n, h, a_s, b_s, a_d, b_d)
+        self._h_cache = cache
+        return cache
+
+    def update(self, y: Vec3, u: Vec3, dt_s: float) -> Vec3:
+        """Advance by ``dt_s`` with measurement ``y`` and known dynamics ``u`` held.
+
+        Args:
+            y: measured state (m/s for velocity, rad/s for body rates).
+            u: the known part of the state derivative, ``f + b u`` of (9)
+                (m/s^2 or rad/s^2).
+            dt_s: time since the previous update (s), > 0.
+
+        Returns:
+            The uncertainty estimate ``z2`` after the update.
+        """
+        _, n, h, a_s, b_s, a_d, b_d = self._step_constants(dt_s)
+        k1, k2, b = self.k1, self.k2, self.b
+        z1, z2, s, d = self.z1, self.z2, self.s, self.d
+        adaptive = self.gains.adaptive
+        for i in range(3):
+            yi, ui = y[i], u[i]
+            z1i, z2i, si, di = z1[i], z2[i], s[i], d[i]
+            for _ in range(n):
+                e = yi - z1i
+                if adaptive:
+                    ae = e if e >= 0.0 else -e
+                    phi = ae - di
+                    if phi <= 0.0:
+                        phi = 0.0
+                    elif phi > si:
+                        phi = si
+                    if e < 0.0:
+                        phi = -phi
+                    si = a_s * si + b_s * ae
+                    di = a_d * di + b_d * ae
+                else:
+                    phi = e
+                z1i += h * (ui + b * z2i + k1 * phi)
+                z2i += h * k2 * phi
+            z1[i], z2[i], s[i], d[i] = z1i, z2i, si, di
+        return (z2[0], z2[1], z2[2])

@@ -1,0 +1,136 @@
+"""Desired attitude (27)-(29), flatness feed-forward, and the tilt-prioritized law (32)-(35).
+
+The law (35), ``alpha_d = k_qt q_et + k_qy sgn(q_ew) q_ey + k_w (w_r - w)``, is the
+rate loop ``alpha_d = k_w (w_cmd - w)`` around the body-rate setpoint
+
+    w_cmd = w_r + k_w^-1 (k_qt q_et + k_qy sgn(q_ew) q_ey),
+
+which is what the companion sends over MAVLink (SET_ATTITUDE_TARGET body rates): the
+autopilot's rate loop supplies ``k_w (w_cmd - w)``. Same law, split at the link.
+
+Two readings of the paper, stated where they are made:
+- (32) is written ``q_e = q_d ⊗ q^-1``. With ``q`` rotating body to world (eq (2)),
+  the error whose components are body-frame rotations is ``q_e = q^-1 ⊗ q_d``, the
+  convention of the paper's reference [25] (Brescianini and D'Andrea, tilt-prioritized
+  attitude control), whose decomposition (33) is; that is what is implemented.
+- (34) prints ``[0 0 q_ew]``; the yaw error of [25] is ``[0 0 q_ez] / sqrt(q_ew^2 + q_ez^2)``
+  (with ``q_ew`` the law would always push yaw one way). ``q_ez`` is implemented.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from offboard.control.rotation import q_conj, q_from_axes, q_mul, q_rotate
+from offboard.types import Quat, Vec3
+
+
+@dataclass(frozen=True, slots=True)
+class AttitudeGains:
+    """Gains of (35). Attributes:
+    k_qt_rad_s2: reduced-attitude (roll/pitch) gain ``k_qt`` (rad/s^2 per unit of q_et).
+    k_qy_rad_s2: yaw gain ``k_qy`` (rad/s^2 per unit of q_ey).
+    k_w_per_s: rate gains ``k_w`` (1/s), roll, pitch, yaw (the rate loop's bandwidth).
+    max_rate_rad_s: limits of the body-rate setpoint, roll, pitch, yaw (rad/s).
+    """
+
+    k_qt_rad_s2: float
+    k_qy_rad_s2: float
+    k_w_per_s: Vec3
+    max_rate_rad_s: Vec3
+
+
+def desired_attitude(thrust_dir: Vec3, yaw_rad: float) -> tuple[Quat, Vec3, Vec3]:
+    """Eqs (27)-(29): attitude whose body z axis is ``thrust_dir`` with heading ``yaw_rad``.
+
+    ``thrust_dir`` is the unit ``z_Bd`` of (26) (pointing down through the vehicle, NED).
+    Returns ``(q_d, x_Bd, y_Bd)``. Near ``z_Bd ⟂ y_Cd`` (pitch of 90 deg) the heading is
+    undefined; the previous valid x axis is not tracked here, so callers keep tilt
+    below 90 deg (the tilt limit does).
+    """
+    zx, zy, zz = thrust_dir
+    cy, sy = math.cos(yaw_rad), math.sin(yaw_rad)
+    # y_Cd = (-sin, cos, 0); x_Bd = -(z_Bd x y_Cd) / |.|   (27)
+    cx_ = -(zy * 0.0 - zz * cy)
+    cy_ = -(zz * -sy - zx * 0.0)
+    cz_ = -(zx * cy - zy * -sy)
+    n = math.sqrt(cx_ * cx_ + cy_ * cy_ + cz_ * cz_)
+    if n < 1e-6:
+        raise ValueError("desired thrust direction is horizontal: heading undefined")
+    xb = (cx_ / n, cy_ / n, cz_ / n)
+    # y_Bd = -x_Bd x z_Bd = z_Bd x x_Bd   (28)
+    yb = (zy * xb[2] - zz * xb[1], zz * xb[0] - zx * xb[2], zx * xb[1] - zy * xb[0])
+    return q_from_axes(xb, yb, thrust_dir), xb, yb  # (29)
+
+
+def flatness_rates(
+    thrust_n: float, mass_kg: float, jerk: Vec3, yaw_rate_rad_s: float,
+    xb: Vec3, yb: Vec3, zb: Vec3, yaw_rad: float,
+) -> Vec3:
+    """Reference body rates ``w_r`` (rad/s, desired body frame) from the reference jerk.
+
+    Differentiating ``f z_B = m (g e3 - a) + d_f`` (d_f held) gives
+    ``f' z_B + f z_B' = -m j`` with ``z_B' = w_y x_B - w_x y_B``, so
+    ``w_x = m (j . y_B) / f`` and ``w_y = -m (j . x_B) / f``. Differentiating
+    ``x_B . y_C = 0`` with ``y_C' = -psi' x_C`` gives
+    ``w_z = (psi' x_B . x_C + w_y z_B . y_C) / (y_B . y_C)``.
+    """
+    if thrust_n <= 1e-6:
+        return (0.0, 0.0, yaw_rate_rad_s)
+    k = mass_kg / thrust_n
+    wx = k * (jerk[0] * yb[0] + jerk[1] * yb[1] + jerk[2] * yb[2])
+    wy = -k * (jerk[0] * xb[0] + jerk[1] * xb[1] + jerk[2] * xb[2])
+    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+    yb_yc = -yb[0] * s + yb[1] * c
+    if abs(yb_yc) < 1e-6:
+        return (wx, wy, yaw_rate_rad_s)
+    xb_xc = xb[0] * c + xb[1] * s
+    zb_yc = -zb[0] * s + zb[1] * c
+    wz = (yaw_rate_rad_s * xb_xc + wy * zb_yc) / yb_yc
+    return (wx, wy, wz)
+
+
+def _reduced_errors(q_e: Quat) -> tuple[float, float, float]:
+    """(33)-(34) from a body-frame error quaternion: ``(q_et_x, q_et_y, sgn(q_ew) q_ey)``."""
+    w, x, y, z = q_e
+    r = math.sqrt(w * w + z * z)
+    if r < 1e-9:
+        # Upside-down relative to the target: any tilt axis is a shortest path; take x.
+        return 1.0, 0.0, 0.0
+    inv = 1.0 / r
+    q_ey = z * inv if w >= 0.0 else -z * inv  # sgn(q_ew) q_ey of (34)-(35)
+    return (w * x - y * z) * inv, (w * y + x * z) * inv, q_ey
+
+
+def tilt_prioritized_error(q: Quat, q_d: Quat) -> tuple[Vec3, float]:
+    """Eqs (32)-(34): the reduced-attitude error ``q_et`` and ``sgn(q_ew) q_ey``.
+
+    Returns ``((q_et_x, q_et_y, 0), sgn(q_ew) * q_ez / sqrt(q_ew^2 + q_ez^2))``. Both are
+    invariant to the sign of either quaternion, and ``q_et`` does not depend on the yaw
+    of ``q_d`` about its own z axis.
+    """
+    ex, ey, eyaw = _reduced_errors(q_mul(q_conj(q), q_d))  # (32), body-frame error
+    return (ex, ey, 0.0), eyaw
+
+
+def rate_setpoint(q: Quat, q_d: Quat, w_r: Vec3, gains: AttitudeGains) -> Vec3:
+    """Body-rate setpoint ``w_cmd`` (rad/s, current body frame) of the factored law (35).
+
+    ``w_r`` is given in the desired body frame and rotated into the current one by the
+    error ``q_e`` (equal at zero error). Each axis is limited to ``max_rate_rad_s``.
+    """
+    q_e = q_mul(q_conj(q), q_d)  # (32)
+    ex, ey, eyaw = _reduced_errors(q_e)
+    wrx, wry, wrz = q_rotate(q_e, w_r)
+    kw = gains.k_w_per_s
+    lim = gains.max_rate_rad_s
+    kt = gains.k_qt_rad_s2
+    wx = wrx + kt * ex / kw[0]
+    wy = wry + kt * ey / kw[1]
+    wz = wrz + gains.k_qy_rad_s2 * eyaw / kw[2]
+    return (
+        max(-lim[0], min(lim[0], wx)),
+        max(-lim[1], min(lim[1], wy)),
+        max(-lim[2], min(lim[2], wz)),
+    )

@@ -1,0 +1,317 @@
+"""Mission profiles: one TOML file describing a test flight, loaded into a ``Profile``.
+
+A profile says what to fly (the trajectory), on which vehicle, at which loop rates, in
+which wind, with which sensor errors, and how to score it. The shipped profiles live in
+``mission_profiles/``. Units are in the key names; angles are in degrees only where the
+key ends in ``_deg``. Vectors are NED ``[north, east, down]`` (altitude 20 m is
+``down = -20``). Every table except ``[trajectory]`` is optional.
+
+``[profile]``
+    ``name``         str, default: the file name without ``.toml``
+    ``description``  str, default ""
+
+``[trajectory]``     ``type`` = "hover" | "circle" | "step" (required), then per type
+    hover:  ``position_m``      [m] NED, each component -10000 .. 10000 (required)
+            ``duration_s``      [s] 0.1 .. 3600 (required)
+            ``yaw_deg``         [deg] -360 .. 360, default 0 (0 = facing north)
+    circle: ``center_m``        [m] NED, -10000 .. 10000; its down component is the
+                                flight altitude (required)
+            ``radius_m``        [m] 0.5 .. 500 (required)
+            ``speed_m_s``       [m/s] cruise speed, 0.1 .. 40 (required)
+            ``ramp_s``          [s] each speed ramp (order-7 smoothstep), 0.1 .. 120
+                                (required)
+            ``cruise_s``        [s] time at cruise speed, 0 .. 3600 (required)
+            ``start_angle_deg`` [deg] azimuth of the start point from the centre, from
+                                north towards east, -360 .. 360, default 0
+            ``direction``       "ccw" | "cw" seen from above, default "ccw"
+            ``yaw_deg``         [deg] fixed heading, -360 .. 360, default 0
+            ``settle_s``        [s] at rest before and after, 0 .. 60, default 1
+    step:   ``start_m``         [m] NED, -10000 .. 10000 (required)
+            ``offset_m``        [m] NED jump at the step, each component -100 .. 100
+                                (required)
+            ``step_time_s``     [s] 0 .. 3600 and <= duration_s (required)
+            ``duration_s``      [s] 0.1 .. 3600 (required)
+            ``yaw_deg``         [deg] -360 .. 360, default 0
+
+``[vehicle]``
+    ``preset``       str, vehicle preset name, default "x390" (the paper's platform)
+
+``[rates]``          integer loop rates [Hz]
+    ``plant_hz``     plant integration rate, 100 .. 5000, default 1000
+    ``inner_hz``     rotational (rate) loop, 10 .. 5000, default 1000; must divide plant_hz
+    ``outer_hz``     translational loop / setpoint stream, 10 .. 1000, default 250; must
+                     divide plant_hz and be <= inner_hz
+
+``[wind]``
+    ``mean_m_s``              [m/s] NED mean wind (air velocity), each -30 .. 30,
+                              default [0, 0, 0]
+    ``gust_std_m_s``          [m/s] Gauss-Markov turbulence std per axis, 0 .. 20,
+                              default 0
+    ``gust_time_constant_s``  [s] turbulence correlation time, 0.01 .. 600, default 2
+    ``[[wind.gust]]``         scripted 1-cos gusts, any number of them:
+        ``start_s``           [s] 0 .. 3600 (required)
+        ``duration_s``        [s] 0.01 .. 600 (required)
+        ``peak_m_s``          [m/s] NED peak gust velocity, each -30 .. 30 (required)
+
+``[sensors]``        measurement errors (1-sigma), defaults from ``SensorConfig``
+    ``position_noise_m``      [m] 0 .. 10
+    ``velocity_noise_m_s``    [m/s] 0 .. 10
+    ``attitude_noise_rad``    [rad] 0 .. 1
+    ``gyro_noise_rad_s``      [rad/s] 0 .. 10
+    ``accel_noise_m_s2``      [m/s^2] 0 .. 50
+    ``outlier_probability``   [-] per sample per sensor, 0 .. 1
+    ``outlier_scale``         [sigma] outlier size in noise std, 1 .. 1000
+    ``delay_s``               [s] measurement latency, 0 .. 1
+
+``[controller]``     free-form; passed through to the controller's own loader, which
+                     validates it (default empty)
+
+``[score]``
+    ``response_tolerance_m``  [m] error band for the response time (see
+                              ``offboard.metrics``), 0.001 .. 10, default 0.1
+    ``response_hold_s``       [s] how long the error must stay in the band, 0 .. 60,
+                              default 1
+    ``response_from_s``       [s] when the timed response begins (a step's time),
+                              0 .. 3600, default 0
+    ``initial_offset_m``      [m] NED start offset from the reference's first point,
+                              each -20 .. 20, default [0, 0, 0]
+
+Errors raise ``offboard.config.ConfigError`` naming the file, the dotted key and what was
+allowed, e.g. ``step.toml: rates.inner_hz = 300 must divide rates.plant_hz = 1000``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from types import MappingProxyType
+from typing import Any
+
+from offboard.config import VEC3, ConfigError, Field, dotted, load_toml, read_table
+from offboard.trajectory import BUILDERS, DIRECTIONS, Trajectory, build_trajectory
+from sitl_plant.physics.sensors import SensorConfig
+from sitl_plant.physics.wind import GustEvent, WindConfig
+
+POSITION_LIMIT_M = 10_000.0
+"""Bound on each NED position component [m]: a local frame, not a continent."""
+WIND_LIMIT_M_S = 30.0
+"""Bound on each wind component [m/s]: beyond any multirotor's operating envelope."""
+
+
+@dataclass(frozen=True)
+class Rates:
+    """Loop rates [Hz]; inner and outer loops run every ``plant_hz // rate`` plant steps."""
+
+    plant_hz: int = 1000
+    inner_hz: int = 1000
+    outer_hz: int = 250
+
+
+@dataclass(frozen=True)
+class Score:
+    """Scoring parameters handed to the evaluator."""
+
+    response_tolerance_m: float = 0.1
+    """Position error band [m] the response must enter and stay in (``offboard.metrics``)."""
+    response_hold_s: float = 1.0
+    """How long [s] the error must stay in the band for the response to count as settled."""
+    response_from_s: float = 0.0
+    """When [s] the response being timed begins (a step's time; 0 for an offset start)."""
+    initial_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """Where the vehicle starts relative to the reference's first point [m, NED]: the
+    offset start whose convergence the response time measures."""
+
+
+@dataclass(frozen=True)
+class Profile:
+    """A loaded mission profile (see the module docstring for the file layout)."""
+
+    name: str
+    path: Path
+    description: str
+    trajectory: Trajectory
+    trajectory_spec: Mapping[str, Any]
+    """The validated ``[trajectory]`` table, defaults filled, in the file's units."""
+    vehicle: str
+    """Vehicle preset name, e.g. "x390"."""
+    duration_s: float
+    """Trajectory duration [s]."""
+    rates: Rates
+    wind: WindConfig
+    sensors: SensorConfig
+    controller: Mapping[str, Any]
+    """The raw ``[controller]`` table, validated by the controller's loader."""
+    score: Score
+
+
+def _position(key: str, doc: str) -> Field:
+    return Field(key, VEC3, min=-POSITION_LIMIT_M, max=POSITION_LIMIT_M, unit="m", doc=doc)
+
+
+def _yaw() -> Field:
+    return Field("yaw_deg", float, 0.0, -360.0, 360.0, "deg", doc="heading, 0 = north")
+
+
+def _duration() -> Field:
+    return Field("duration_s", float, min=0.1, max=3600.0, unit="s", doc="total length")
+
+
+TRAJECTORY_TYPE = Field("type", str, choices=tuple(BUILDERS), doc="trajectory kind")
+TRAJECTORY_FIELDS: Mapping[str, tuple[Field, ...]] = {
+    "hover": (_position("position_m", "hover position"), _duration(), _yaw()),
+    "circle": (
+        _position("center_m", "circle centre; down component = altitude"),
+        Field("radius_m", float, min=0.5, max=500.0, unit="m", doc="circle radius"),
+        Field("speed_m_s", float, min=0.1, max=40.0, unit="m/s", doc="cruise speed"),
+        Field("ramp_s", float, min=0.1, max=120.0, unit="s", doc="each speed ramp"),
+        Field("cruise_s", float, min=0.0, max=3600.0, unit="s", doc="time at cruise"),
+        Field("start_angle_deg", float, 0.0, -360.0, 360.0, "deg", doc="start azimuth"),
+        Field("direction", str, "ccw", choices=DIRECTIONS, doc="seen from above"),
+        _yaw(),
+        Field("settle_s", float, 1.0, 0.0, 60.0, "s", doc="rest before and after"),
+    ),
+    "step": (
+        _position("start_m", "position before the step"),
+        Field("offset_m", VEC3, min=-100.0, max=100.0, unit="m", doc="jump at the step"),
+        Field("step_time_s", float, min=0.0, max=3600.0, unit="s", doc="time of the step"),
+        _duration(),
+        _yaw(),
+    ),
+}
+"""Keys of the ``[trajectory]`` table for each ``type`` (besides ``type`` itself)."""
+
+PROFILE_FIELDS = (
+    Field("name", str, "", doc="profile name; default: the file stem"),
+    Field("description", str, "", doc="one line for listings and plots"),
+)
+VEHICLE_FIELDS = (Field("preset", str, "x390", doc="vehicle preset name"),)
+RATE_FIELDS = (
+    Field("plant_hz", int, 1000, 100, 5000, "Hz", doc="plant integration rate"),
+    Field("inner_hz", int, 1000, 10, 5000, "Hz", doc="rate loop; divides plant_hz"),
+    Field("outer_hz", int, 250, 10, 1000, "Hz", doc="position loop; divides plant_hz"),
+)
+WIND_FIELDS = (
+    Field(
+        "mean_m_s",
+        VEC3,
+        (0.0, 0.0, 0.0),
+        -WIND_LIMIT_M_S,
+        WIND_LIMIT_M_S,
+        "m/s",
+        doc="NED mean wind",
+    ),
+    Field("gust_std_m_s", float, 0.0, 0.0, 20.0, "m/s", doc="turbulence std per axis"),
+    Field("gust_time_constant_s", float, 2.0, 0.01, 600.0, "s", doc="turbulence time"),
+    Field("gust", list, (), doc="[[wind.gust]] scripted 1-cos gusts"),
+)
+GUST_FIELDS = (
+    Field("start_s", float, min=0.0, max=3600.0, unit="s", doc="gust start"),
+    Field("duration_s", float, min=0.01, max=600.0, unit="s", doc="gust length"),
+    Field(
+        "peak_m_s", VEC3, min=-WIND_LIMIT_M_S, max=WIND_LIMIT_M_S, unit="m/s", doc="NED peak gust"
+    ),
+)
+_SENSOR_DEFAULTS = {f.name: f.default for f in dataclasses.fields(SensorConfig)}
+_SENSOR_RANGES = {  # key: (min, max, unit, doc); defaults are SensorConfig's own
+    "position_noise_m": (0.0, 10.0, "m", "position noise std per axis"),
+    "velocity_noise_m_s": (0.0, 10.0, "m/s", "velocity noise std per axis"),
+    "attitude_noise_rad": (0.0, 1.0, "rad", "attitude noise std per axis"),
+    "gyro_noise_rad_s": (0.0, 10.0, "rad/s", "gyro noise std per axis"),
+    "accel_noise_m_s2": (0.0, 50.0, "m/s^2", "accelerometer noise std per axis"),
+    "outlier_probability": (0.0, 1.0, "", "outlier chance per sample per sensor"),
+    "outlier_scale": (1.0, 1000.0, "sigma", "outlier size in noise std"),
+    "delay_s": (0.0, 1.0, "s", "measurement latency"),
+}
+SENSOR_FIELDS = tuple(
+    Field(key, float, _SENSOR_DEFAULTS[key], low, high, unit, doc=doc)
+    for key, (low, high, unit, doc) in _SENSOR_RANGES.items()
+)
+SCORE_FIELDS = (
+    Field("response_tolerance_m", float, 0.1, 0.001, 10.0, "m", doc="response band"),
+    Field("response_hold_s", float, 1.0, 0.0, 60.0, "s", doc="time the band must hold"),
+    Field("response_from_s", float, 0.0, 0.0, 3600.0, "s", doc="start of the timed response"),
+    Field("initial_offset_m", VEC3, (0.0, 0.0, 0.0), -20.0, 20.0, "m",
+          doc="start displaced from the reference's first point, NED"),
+)
+SECTIONS = (
+    Field("profile", dict, {}),
+    Field("trajectory", dict),
+    Field("vehicle", dict, {}),
+    Field("rates", dict, {}),
+    Field("wind", dict, {}),
+    Field("sensors", dict, {}),
+    Field("controller", dict, {}),
+    Field("score", dict, {}),
+)
+"""The top-level tables of a profile."""
+
+
+def load_profile(path: str | Path) -> Profile:
+    """Read, validate and build the mission profile at ``path``.
+
+    Raises ConfigError naming the file and the dotted key on any problem.
+    """
+    path = Path(path)
+    file = str(path)
+    doc = read_table(load_toml(path), SECTIONS, "", file)
+    header = read_table(doc["profile"], PROFILE_FIELDS, "profile", file)
+    spec = _read_trajectory(doc["trajectory"], file)
+    try:
+        trajectory = build_trajectory(spec, "trajectory")
+    except ValueError as exc:
+        raise ConfigError(file, str(exc), "trajectory") from exc
+    return Profile(
+        name=header["name"] or path.stem,
+        path=path,
+        description=header["description"],
+        trajectory=trajectory,
+        trajectory_spec=MappingProxyType(spec),
+        vehicle=read_table(doc["vehicle"], VEHICLE_FIELDS, "vehicle", file)["preset"],
+        duration_s=trajectory.duration_s,
+        rates=_read_rates(doc["rates"], file),
+        wind=_read_wind(doc["wind"], file),
+        sensors=SensorConfig(**read_table(doc["sensors"], SENSOR_FIELDS, "sensors", file)),
+        controller=MappingProxyType(dict(doc["controller"])),
+        score=Score(**read_table(doc["score"], SCORE_FIELDS, "score", file)),
+    )
+
+
+def _read_trajectory(table: Mapping[str, Any], file: str) -> dict[str, Any]:
+    # The type decides which keys are allowed, so read it on its own first.
+    only_type = {key: value for key, value in table.items() if key == "type"}
+    kind = read_table(only_type, (TRAJECTORY_TYPE,), "trajectory", file)["type"]
+    return read_table(table, (TRAJECTORY_TYPE, *TRAJECTORY_FIELDS[kind]), "trajectory", file)
+
+
+def _read_rates(table: Mapping[str, Any], file: str) -> Rates:
+    rates = Rates(**read_table(table, RATE_FIELDS, "rates", file))
+    for field in RATE_FIELDS[1:]:
+        key, rate = field.key, getattr(rates, field.key)
+        if rates.plant_hz % rate:
+            top = min(rates.plant_hz, int(field.max))
+            candidates = range(top, int(field.min) - 1, -1)
+            divisors = [d for d in candidates if rates.plant_hz % d == 0]
+            raise ConfigError(
+                file,
+                f"rates.{key} = {rate} must divide rates.plant_hz = {rates.plant_hz} "
+                f"(allowed: {', '.join(map(str, divisors))} Hz)",
+                f"rates.{key}",
+            )
+    if rates.outer_hz > rates.inner_hz:
+        raise ConfigError(
+            file,
+            f"rates.outer_hz = {rates.outer_hz} must be <= rates.inner_hz = {rates.inner_hz}",
+            "rates.outer_hz",
+        )
+    return rates
+
+
+def _read_wind(table: Mapping[str, Any], file: str) -> WindConfig:
+    wind = read_table(table, WIND_FIELDS, "wind", file)
+    events = tuple(
+        GustEvent(**read_table(gust, GUST_FIELDS, dotted("wind", f"gust[{i}]"), file))
+        for i, gust in enumerate(wind.pop("gust"))
+    )
+    return WindConfig(**wind, events=events)

@@ -1,0 +1,1 @@
+"""Bundled quadrotor plant standing in for an autopilot and airframe (physics in ``physics``)."""

@@ -1,0 +1,173 @@
+"""Sensor model of the plant: delayed truth plus white noise and occasional outliers.
+
+What the autopilot emulation reports as its state estimate and IMU. The paper's ANESO
+(24) is built to smooth exactly these: measurement noise and sporadic peaks. Per sample
+and per sensor (position, velocity, attitude, gyro, accelerometer) an outlier happens
+with ``outlier_probability`` and adds ``outlier_scale`` times that sensor's sigma, with
+a random sign per axis, on top of the noise.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass, fields
+from typing import Protocol
+
+import numpy as np
+
+from offboard.types import Quat, Vec3
+
+_BLOCK = 1024  # samples of random numbers drawn per numpy call
+_SENSORS = 5  # position, velocity, attitude, gyro, accelerometer; 3 axes each
+
+
+@dataclass(frozen=True, slots=True)
+class SensorConfig:
+    """Noise standard deviations (1 sigma, per axis), outliers and delay."""
+
+    position_noise_m: float = 0.02
+    velocity_noise_m_s: float = 0.05
+    attitude_noise_rad: float = 0.005  # per axis of a small body-frame rotation
+    gyro_noise_rad_s: float = 0.01
+    accel_noise_m_s2: float = 0.2
+    outlier_probability: float = 0.0  # per sample per sensor
+    outlier_scale: float = 10.0  # spike size as a multiple of that sensor's sigma
+    delay_s: float = 0.0  # age of every measurement, rounded to whole plant steps
+
+    def __post_init__(self) -> None:
+        for spec in fields(self):
+            value = getattr(self, spec.name)
+            if not value >= 0.0:
+                raise ValueError(f"SensorConfig.{spec.name} = {value} must be >= 0")
+        if self.outlier_probability > 1.0:
+            raise ValueError(
+                f"SensorConfig.outlier_probability = {self.outlier_probability} is out of "
+                "range (0 .. 1)"
+            )
+
+
+@dataclass(frozen=True, slots=True)
+class Measurement:
+    """One noisy sample. ``t_s`` is when the truth was sampled (now minus the delay)."""
+
+    t_s: float
+    position_m: Vec3  # NED
+    velocity_m_s: Vec3  # NED
+    attitude_q: Quat  # body FRD -> NED, unit norm
+    gyro_rad_s: Vec3  # body FRD
+    accel_body_m_s2: Vec3  # specific force, body FRD
+    outlier: bool  # some sensor in this sample carries an outlier (a non-zero spike)
+
+
+class _Truth(Protocol):
+    """The plant quantities the sensors read (see ``QuadrotorPlant``)."""
+
+    @property
+    def t_s(self) -> float: ...
+    @property
+    def position_m(self) -> Vec3: ...
+    @property
+    def velocity_m_s(self) -> Vec3: ...
+    @property
+    def attitude_q(self) -> Quat: ...
+    @property
+    def body_rates_rad_s(self) -> Vec3: ...
+    @property
+    def specific_force_body_m_s2(self) -> Vec3: ...
+
+
+def _perturb(q: Quat, rx: float, ry: float, rz: float) -> Quat:
+    """q (x) exp([rx, ry, rz] / 2): ``q`` turned by a small body-frame rotation vector."""
+    angle = math.sqrt(rx * rx + ry * ry + rz * rz)
+    if angle < 1e-12:
+        dw, s = 1.0, 0.5
+    else:
+        dw, s = math.cos(0.5 * angle), math.sin(0.5 * angle) / angle
+    dx, dy, dz = s * rx, s * ry, s * rz
+    qw, qx, qy, qz = q
+    w = qw * dw - qx * dx - qy * dy - qz * dz
+    x = qw * dx + qx * dw + qy * dz - qz * dy
+    y = qw * dy - qx * dz + qy * dw + qz * dx
+    z = qw * dz + qx * dy - qy * dx + qz * dw
+    norm = 1.0 / math.sqrt(w * w + x * x + y * y + z * z)
+    return (w * norm, x * norm, y * norm, z * norm)
+
+
+class Sensors:
+    """Samples a plant once per step and returns delayed, noisy measurements.
+
+    Call :meth:`record` after every plant step and :meth:`measure` whenever a sample is
+    due. The delay is ``round(delay_s / plant_dt_s)`` plant steps; until that many steps
+    are recorded, the oldest recorded sample is returned. The random stream is seeded
+    by ``[seed, 1]``, independent of the wind's ``[seed, 0]``: same seed -> the same
+    measurements for the same truth.
+    """
+
+    def __init__(self, config: SensorConfig, seed: int, plant_dt_s: float) -> None:
+        if not plant_dt_s > 0.0:
+            raise ValueError(f"plant_dt_s = {plant_dt_s} must be > 0 s")
+        self.config = config
+        self.delay_steps = round(config.delay_s / plant_dt_s)
+        self._buffer: deque[tuple[float, Vec3, Vec3, Quat, Vec3, Vec3]] = deque(
+            maxlen=self.delay_steps + 1
+        )
+        self._rng = np.random.default_rng([seed, 1])
+        self._errors: list[list[float]] = []  # per sample: 15 errors, see _draw_block
+        self._outliers: list[bool] = []
+        self._sigmas = (
+            config.position_noise_m,
+            config.velocity_noise_m_s,
+            config.attitude_noise_rad,
+            config.gyro_noise_rad_s,
+            config.accel_noise_m_s2,
+        )
+
+    def record(self, plant: _Truth) -> None:
+        """Store the plant's current truth (call once per plant step)."""
+        self._buffer.append(
+            (
+                plant.t_s,
+                plant.position_m,
+                plant.velocity_m_s,
+                plant.attitude_q,
+                plant.body_rates_rad_s,
+                plant.specific_force_body_m_s2,
+            )
+        )
+
+    def measure(self) -> Measurement:
+        """The truth recorded ``delay_steps`` steps ago, with noise and outliers."""
+        if not self._buffer:
+            raise RuntimeError("Sensors.measure() before any Sensors.record(plant)")
+        if not self._errors:
+            self._draw_block()
+        e = self._errors.pop()
+        t_s, (px, py, pz), (vx, vy, vz), q, (gx, gy, gz), (ax, ay, az) = self._buffer[0]
+        return Measurement(
+            t_s=t_s,
+            position_m=(px + e[0], py + e[1], pz + e[2]),
+            velocity_m_s=(vx + e[3], vy + e[4], vz + e[5]),
+            attitude_q=_perturb(q, e[6], e[7], e[8]),
+            gyro_rad_s=(gx + e[9], gy + e[10], gz + e[11]),
+            accel_body_m_s2=(ax + e[12], ay + e[13], az + e[14]),
+            outlier=self._outliers.pop(),
+        )
+
+    def _draw_block(self) -> None:
+        """Draw the errors of the next ``_BLOCK`` samples at once (numpy, vectorised).
+
+        Per sample: 15 normals (noise) and 20 uniforms (5 outlier draws, 15 signs), in
+        the order position, velocity, attitude, gyro, accelerometer, x/y/z each.
+        """
+        normals = self._rng.standard_normal((_BLOCK, 3 * _SENSORS))
+        uniforms = self._rng.random((_BLOCK, 4 * _SENSORS))
+        sigma = np.repeat(self._sigmas, 3)
+        spike_size = self.config.outlier_scale * sigma
+        spiked = np.repeat(uniforms[:, :_SENSORS] < self.config.outlier_probability, 3, axis=1)
+        signs = np.where(uniforms[:, _SENSORS:] < 0.5, 1.0, -1.0)
+        errors = normals * sigma + np.where(spiked, signs * spike_size, 0.0)
+        outliers = (spiked & (spike_size > 0.0)).any(axis=1)
+        # pop() from the end yields the samples in drawn order
+        self._errors = errors[::-1].tolist()
+        self._outliers = outliers[::-1].tolist()

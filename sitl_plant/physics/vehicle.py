@@ -1,0 +1,231 @@
+"""Vehicle constants of the plant: the parameters of the paper's eqs (1)-(8), validated.
+
+A preset is a TOML file in ``sitl_plant/vehicles/``; every key carries its unit in its
+name. :func:`load_vehicle` checks each key (missing, unknown, wrong type, out of range)
+and raises :class:`VehicleConfigError` naming the file, the key and the allowed range.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+
+GRAVITY_M_S2 = 9.80665
+"""Standard gravity g of eq (1) [m/s^2]; gravity acts along +e3 (NED down)."""
+
+
+PRESET_DIR = Path(__file__).resolve().parent.parent / "vehicles"
+"""The bundled presets (``sitl_plant/vehicles``, installed as package data)."""
+
+
+class VehicleConfigError(ValueError):
+    """A vehicle preset is malformed; the message names the file, the key and the range."""
+
+
+# key -> (lower bound, upper bound, unit for messages). Arrays have three elements,
+# each checked against the same bounds.
+_RANGES: dict[str, tuple[float, float, str]] = {
+    "mass_kg": (0.05, 50.0, "kg"),
+    "inertia_kg_m2": (1e-6, 10.0, "kg m^2"),
+    "arm_length_m": (0.02, 2.0, "m"),
+    "thrust_coeff_n_s2_rad2": (1e-9, 1e-2, "N s^2/rad^2"),
+    "torque_ratio_m": (1e-4, 0.2, "m"),
+    "rotor_inertia_kg_m2": (0.0, 1e-2, "kg m^2"),
+    "motor_time_constant_s": (0.002, 0.5, "s"),
+    "rotor_speed_min_rad_s": (0.0, 10000.0, "rad/s"),
+    "rotor_speed_max_rad_s": (1.0, 20000.0, "rad/s"),
+    "drag_coeff_n_s_m": (0.0, 10.0, "N s/m"),
+    "drag_lift_coeff_n_s2_m2": (0.0, 1.0, "N s^2/m^2"),
+    "angular_damping_n_m_s_rad": (0.0, 1.0, "N m s/rad"),
+    "thrust_curve_factor": (0.0, 1.0, ""),
+}
+_VECTOR_KEYS = frozenset({"inertia_kg_m2", "drag_coeff_n_s_m"})
+
+
+@dataclass(frozen=True, slots=True)
+class VehicleParams:
+    """Rigid body, rotor and drag constants (SI units, the unit in each name).
+
+    Rotor numbering is PX4 quad-X: 1 front-right CCW, 2 rear-left CCW, 3 front-left CW,
+    4 rear-right CW; index ``i`` of a 4-tuple is motor ``i + 1``.
+    """
+
+    mass_kg: float
+    inertia_kg_m2: tuple[float, float, float]  # diag(Jxx, Jyy, Jzz) of eq (4)
+    arm_length_m: float  # l in (7): centre of mass to rotor axis
+    thrust_coeff_n_s2_rad2: float  # c_t in (6): rotor thrust = c_t r^2
+    torque_ratio_m: float  # c_r = c_m / c_t in (7)
+    rotor_inertia_kg_m2: float  # J_r in (8)
+    motor_time_constant_s: float  # tau_m: r_dot = (sat(r_cmd) - r) / tau_m
+    rotor_speed_min_rad_s: float
+    rotor_speed_max_rad_s: float
+    drag_coeff_n_s_m: tuple[float, float, float]  # k_x, k_y, k_z in (5)
+    drag_lift_coeff_n_s2_m2: float  # k_h in (5)
+    angular_damping_n_m_s_rad: float  # rotational drag torque -k_w * omega
+    thrust_curve_factor: float  # true THR_MDL_FAC-style f: T = T_max (f u^2 + (1-f) u)
+    source: str = field(default="VehicleParams", compare=False)  # named in error messages
+
+    def __post_init__(self) -> None:
+        for spec in fields(self):
+            if spec.name in _RANGES:
+                _check_range(self.source, spec.name, getattr(self, spec.name))
+        jxx, jyy, jzz = self.inertia_kg_m2
+        if jxx + jyy < jzz or jyy + jzz < jxx or jzz + jxx < jyy:
+            raise VehicleConfigError(
+                f"{self.source}: inertia_kg_m2 = {_show(self.inertia_kg_m2)} violates the "
+                "triangle inequality of principal moments (each <= sum of the other two)"
+            )
+        if self.rotor_speed_min_rad_s >= self.rotor_speed_max_rad_s:
+            raise VehicleConfigError(
+                f"{self.source}: rotor_speed_min_rad_s = {self.rotor_speed_min_rad_s} must be "
+                f"below rotor_speed_max_rad_s = {self.rotor_speed_max_rad_s} rad/s"
+            )
+        if self.thrust_to_weight <= 1.0:
+            raise VehicleConfigError(
+                f"{self.source}: max thrust {self.max_thrust_n:.3g} N cannot lift the weight "
+                f"{self.weight_n:.3g} N (raise thrust_coeff_n_s2_rad2 or rotor_speed_max_rad_s)"
+            )
+        if self.min_thrust_n >= self.weight_n:
+            raise VehicleConfigError(
+                f"{self.source}: idle thrust {self.min_thrust_n:.3g} N at rotor_speed_min_rad_s "
+                f"lifts the weight {self.weight_n:.3g} N (the vehicle could never descend)"
+            )
+
+    @property
+    def weight_n(self) -> float:
+        """m g [N]."""
+        return self.mass_kg * GRAVITY_M_S2
+
+    @property
+    def max_thrust_n(self) -> float:
+        """Collective thrust with every rotor at ``rotor_speed_max_rad_s``: 4 c_t r_max^2 [N]."""
+        return 4.0 * self.thrust_coeff_n_s2_rad2 * self.rotor_speed_max_rad_s**2
+
+    @property
+    def min_thrust_n(self) -> float:
+        """Collective thrust with every rotor idling at ``rotor_speed_min_rad_s`` [N]."""
+        return 4.0 * self.thrust_coeff_n_s2_rad2 * self.rotor_speed_min_rad_s**2
+
+    @property
+    def thrust_to_weight(self) -> float:
+        """max_thrust_n / (m g) [-]."""
+        return self.max_thrust_n / self.weight_n
+
+    @property
+    def hover_rotor_speed_rad_s(self) -> float:
+        """Rotor speed at which 4 c_t r^2 = m g [rad/s]."""
+        return math.sqrt(self.weight_n / (4.0 * self.thrust_coeff_n_s2_rad2))
+
+    @property
+    def hover_thrust_normalized(self) -> float:
+        """Normalized collective thrust u in 0..1 whose thrust curve gives m g."""
+        return self.normalized_from_thrust(self.weight_n)
+
+    @property
+    def arm_moment_m(self) -> float:
+        """a = l sqrt(2)/2, the roll and pitch lever arm in G1 (7) [m]."""
+        return self.arm_length_m * math.sqrt(0.5)
+
+    @property
+    def g1(self) -> tuple[tuple[float, float, float, float], ...]:
+        """G1 of eq (7), rows (f, tau_phi, tau_theta, tau_psi) per unit rotor thrust."""
+        a = self.arm_moment_m
+        c_r = self.torque_ratio_m
+        return (
+            (1.0, 1.0, 1.0, 1.0),
+            (-a, a, a, -a),
+            (a, -a, a, -a),
+            (c_r, c_r, -c_r, -c_r),
+        )
+
+    def thrust_from_normalized(self, u: float) -> float:
+        """Collective thrust [N] for normalized command u in 0..1: T_max (f u^2 + (1-f) u)."""
+        f = self.thrust_curve_factor
+        return self.max_thrust_n * (f * u * u + (1.0 - f) * u)
+
+    def normalized_from_thrust(self, thrust_n: float) -> float:
+        """Inverse of :meth:`thrust_from_normalized`, for thrust in 0..max_thrust_n.
+
+        Solves f u^2 + (1-f) u = h in the cancellation-free form 2h / (b + sqrt(b^2 + 4fh)),
+        b = 1 - f, which also holds for f = 0.
+        """
+        f = self.thrust_curve_factor
+        b = 1.0 - f
+        h = thrust_n / self.max_thrust_n
+        return 2.0 * h / (b + math.sqrt(b * b + 4.0 * f * h))
+
+
+def _allowed(key: str) -> str:
+    low, high, unit = _RANGES[key]
+    return f"({low:g} .. {high:g} {unit})" if unit else f"({low:g} .. {high:g})"
+
+
+def _show(value: float | tuple[float, ...]) -> str:
+    if isinstance(value, tuple):
+        return "[" + ", ".join(f"{element:g}" for element in value) + "]"
+    return f"{value:g}"
+
+
+def _check_range(source: str, key: str, value: float | tuple[float, ...]) -> None:
+    low, high, _ = _RANGES[key]
+    elements = value if key in _VECTOR_KEYS else (value,)
+    if not all(low <= element <= high for element in elements):
+        raise VehicleConfigError(
+            f"{source}: {key} = {_show(value)} is out of range {_allowed(key)}"
+        )
+
+
+def _is_number(value: object) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool)
+
+
+def _parse_value(source: str, key: str, value: object) -> float | tuple[float, float, float]:
+    if key in _VECTOR_KEYS:
+        if not (isinstance(value, list) and len(value) == 3 and all(map(_is_number, value))):
+            raise VehicleConfigError(
+                f"{source}: {key} = {value!r} must be a list of 3 numbers {_allowed(key)}"
+            )
+        return (float(value[0]), float(value[1]), float(value[2]))
+    if not _is_number(value):
+        raise VehicleConfigError(f"{source}: {key} = {value!r} must be a number {_allowed(key)}")
+    return float(value)
+
+
+def _resolve(name_or_path: str | Path) -> Path:
+    path = Path(name_or_path)
+    if isinstance(name_or_path, Path) or path.suffix == ".toml" or len(path.parts) > 1:
+        return path
+    candidate = PRESET_DIR / f"{name_or_path}.toml"
+    if not candidate.is_file():
+        known = ", ".join(sorted(p.stem for p in PRESET_DIR.glob("*.toml")))
+        raise VehicleConfigError(f"unknown vehicle preset {name_or_path!r} (known: {known})")
+    return candidate
+
+
+def load_vehicle(name_or_path: str | Path) -> VehicleParams:
+    """Load and validate a vehicle preset.
+
+    A bare name such as ``"x390"`` is a bundled preset (``sitl_plant/vehicles/x390.toml``);
+    anything with a ``.toml`` suffix or a directory part is a file path.
+    """
+    path = _resolve(name_or_path)
+    source = path.name
+    try:
+        with path.open("rb") as stream:
+            table = tomllib.load(stream)
+    except OSError as error:
+        raise VehicleConfigError(f"{source}: cannot read {path}: {error.strerror}") from error
+    except tomllib.TOMLDecodeError as error:
+        raise VehicleConfigError(f"{source}: not valid TOML: {error}") from error
+    unknown = sorted(set(table) - set(_RANGES))
+    if unknown:
+        raise VehicleConfigError(
+            f"{source}: unknown key {unknown[0]!r} (allowed: {', '.join(_RANGES)})"
+        )
+    missing = [key for key in _RANGES if key not in table]
+    if missing:
+        raise VehicleConfigError(f"{source}: missing key {missing[0]!r}")
+    values = {key: _parse_value(source, key, table[key]) for key in _RANGES}
+    return VehicleParams(**values, source=source)

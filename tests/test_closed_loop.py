@@ -1,0 +1,156 @@
+"""Closed-loop tests: each controller flies the bundled plant in lockstep, and the
+evaluation reproduces what README "Findings" reports (aggressive circle, 3 seeds)."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from offboard.cli import main as offboard_main
+from offboard.control.cascade import CONTROLLERS
+from offboard.controller_config import load_controller_config
+from offboard.evaluate import evaluate, format_table
+from offboard.profile import load_profile
+from sitl_plant.lockstep import LoopRates, run_closed_loop
+from sitl_plant.physics import load_vehicle
+
+PROFILES = Path(__file__).resolve().parent.parent / "mission_profiles"
+
+
+def _fly(controller: str, profile_name: str, seed: int = 0):
+    profile = load_profile(PROFILES / profile_name)
+    cfg = load_controller_config(profile.controller, str(profile.path))
+    r = profile.rates
+    return profile, run_closed_loop(
+        controller, cfg, load_vehicle(profile.vehicle), profile.trajectory, profile.wind,
+        profile.sensors, seed, LoopRates(r.plant_hz, r.inner_hz, r.outer_hz),
+        profile.score.initial_offset_m,
+    )
+
+
+@pytest.mark.parametrize("controller", CONTROLLERS)
+def test_hover_holds_position(controller):
+    # GIVEN the hover profile (light wind, noisy sensors, no outliers)
+    # WHEN each controller holds (0, 0, -10) for 10 s
+    # THEN the true position stays within 0.15 m of the setpoint after 2 s, and the
+    #      observer-based controllers estimate the (small) disturbance force.
+    _, tr = _fly(controller, "hover.toml")
+    err = np.linalg.norm(tr.position_m - tr.ref_position_m, axis=1)
+    assert err[tr.t_s >= 2.0].max() < 0.15
+    assert (tr.d_f_hat_n is None) == (controller == "pid")
+    assert tr.motor_saturation_fraction < 0.01
+
+
+@pytest.mark.parametrize("controller", CONTROLLERS)
+def test_step_response_settles(controller):
+    # GIVEN a 1 m north + 1 m east step at t = 2 s in still air
+    # WHEN each controller responds
+    # THEN it settles within 0.1 m of the new position (response time well under the
+    #      6 s left), overshoot below 30 %, altitude held within 0.1 m.
+    profile, tr = _fly(controller, "step.toml")
+    err = tr.position_m - tr.ref_position_m
+    after = tr.t_s >= profile.score.response_from_s + 4.0
+    assert np.abs(err[after, :2]).max() < 0.1
+    assert np.abs(err[:, 2]).max() < 0.1
+    # Overshoot: position beyond the target along the step direction.
+    assert (tr.position_m[:, 0] - tr.ref_position_m[-1, 0]).max() < 0.3
+
+
+@pytest.fixture(scope="module")
+def circle_summary():
+    summary, _ = evaluate(PROFILES / "aggressive_circle.toml", [0, 1, 2], list(CONTROLLERS),
+                          log=None)
+    return summary
+
+
+def test_aggressive_circle_reference_peaks(circle_summary):
+    # THEN the reference is the paper's aggressive test: >= 14 m/s and >= 19 m/s^2.
+    ref = circle_summary["reference"]
+    assert ref["max_speed_m_s"] >= 14.0
+    assert ref["max_accel_m_s2"] >= 19.0
+
+
+def test_aggressive_circle_tracking(circle_summary):
+    # GIVEN the aggressive circle over seeds 0-2 (same wind and sensor errors for all)
+    # THEN proposed tracks within 0.15 m RMSE on x and y, both observer-based cascades
+    #      beat the PX4-style PID clearly, and proposed and TC + ESO track within 2 % of
+    #      each other (on this nominal-noise profile the paper's ordering Proposed < TC+ESO
+    #      does not reproduce: they are equal to within 1 %; README "Findings").
+    c = circle_summary["controllers"]
+    for axis in "xy":
+        assert c["proposed"]["rmse_m"][axis] <= 0.15
+        assert c["tc_eso"]["rmse_m"][axis] < 0.5 * c["pid"]["rmse_m"][axis]
+        assert c["proposed"]["rmse_m"][axis] < 0.5 * c["pid"]["rmse_m"][axis]
+        assert c["proposed"]["rmse_m"][axis] <= 1.02 * c["tc_eso"]["rmse_m"][axis]
+
+
+def test_aggressive_circle_estimation_smoothness(circle_summary):
+    # THEN ANESO's d_f estimate is at most half as rough as the linear ESO's with the same
+    #      k3, k4, and no less accurate (error RMS within 1.1x); likewise d_l.
+    p, e = circle_summary["controllers"]["proposed"], circle_summary["controllers"]["tc_eso"]
+    assert p["d_f_roughness_n_s"] <= 0.5 * e["d_f_roughness_n_s"]
+    assert p["d_f_error_rms_n"] <= 1.1 * e["d_f_error_rms_n"]
+    assert p["d_l_roughness_rad_s3"] <= 0.5 * e["d_l_roughness_rad_s3"]
+    assert p["d_l_error_rms_rad_s2"] <= 1.1 * e["d_l_error_rms_rad_s2"]
+    assert circle_summary["controllers"]["pid"]["d_f_error_rms_n"] is None
+
+
+def test_table_has_table_one_layout(circle_summary):
+    text = format_table(circle_summary)
+    assert "MD [m]" in text and "RMSE [m]" in text and "Response time [s]" in text
+    for label in ("PID", "TC + ESO", "Proposed"):
+        assert label in text
+
+
+def test_noisy_regime_reproduces_tracking_ordering():
+    # GIVEN the same circle with degraded sensing (twice the velocity noise, 4x outliers)
+    # WHEN TC + ESO and Proposed fly it on seeds 0-1
+    # THEN Proposed tracks at least as well as TC + ESO: the regime where the paper's
+    #      tracking claim reproduces (README "Findings").
+    summary, _ = evaluate(PROFILES / "aggressive_circle_noisy.toml", [0, 1],
+                          ["tc_eso", "proposed"], log=None)
+    c = summary["controllers"]
+    for axis in "xy":
+        assert c["proposed"]["rmse_m"][axis] <= c["tc_eso"]["rmse_m"][axis]
+
+
+def test_evaluate_cli_writes_json_and_plots(tmp_path, capsys):
+    # GIVEN the step profile, one seed, two controllers
+    # WHEN `offboard evaluate` runs with --json and --plots
+    # THEN the JSON follows the documented schema and the five figures exist.
+    out = tmp_path / "ev.json"
+    rc = offboard_main(["evaluate", "--profile", str(PROFILES / "step.toml"), "--seeds", "1",
+                        "--controllers", "pid,proposed", "--json", str(out),
+                        "--plots", str(tmp_path / "plots")])
+    assert rc == 0
+    doc = json.loads(out.read_text())
+    assert doc["profile"] == "step" and doc["seeds"] == [0]
+    assert set(doc["reference"]) == {"max_speed_m_s", "max_accel_m_s2", "duration_s"}
+    prop = doc["controllers"]["proposed"]
+    assert set(prop) == {"md_m", "rmse_m", "response_time_s", "d_f_error_rms_n",
+                         "d_f_roughness_n_s", "d_l_error_rms_rad_s2", "d_l_roughness_rad_s3",
+                         "motor_saturation_fraction"}
+    assert set(prop["md_m"]) == {"x", "y", "z"} and set(prop["response_time_s"]) == {"x", "y"}
+    assert all(math.isfinite(v) for v in prop["rmse_m"].values())
+    assert 0.2 < prop["response_time_s"]["x"] < 4.0
+    assert doc["controllers"]["pid"]["d_f_error_rms_n"] is None
+    names = sorted(p.name for p in (tmp_path / "plots").iterdir())
+    assert names == ["fig4_d_f.png", "fig5_d_l.png", "fig6a_trajectory.png",
+                     "fig6b_tracking_error.png", "fig7_velocity_acceleration.png"]
+    assert "Response time" in capsys.readouterr().out
+
+
+def test_evaluate_cli_rejects_bad_input(tmp_path, capsys):
+    bad = tmp_path / "bad.toml"
+    bad.write_text((PROFILES / "step.toml").read_text().replace("duration_s = 8.0",
+                                                               "duration_s = -8.0"))
+    assert offboard_main(["evaluate", "--profile", str(bad), "--seeds", "1"]) == 2
+    err = capsys.readouterr().err
+    assert "bad.toml" in err and "trajectory.duration_s" in err
+    with pytest.raises(SystemExit):
+        offboard_main(["evaluate", "--controllers", "pid,lqr"])
+    assert "lqr" in capsys.readouterr().err

@@ -1,0 +1,588 @@
+"""Plant physics (sitl_plant.physics): eqs (1)-(8) of the paper, wind, sensors, presets.
+
+GIVEN/WHEN/THEN; expected values are worked out in the comments. The x390 preset:
+m = 1.2 kg, J = diag(0.0070, 0.0075, 0.0135) kg m^2, l = 0.195 m, c_t = 5.3e-6 N s^2,
+c_r = 0.016 m, J_r = 2e-5 kg m^2, tau_m = 0.03 s, r in [150, 1400] rad/s,
+k = (0.25, 0.25, 0.35) N s/m, k_h = 0.002 N s^2/m^2.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import statistics
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from sitl_plant.physics import (
+    GRAVITY_M_S2,
+    PRESET_DIR,
+    GustEvent,
+    QuadrotorPlant,
+    SensorConfig,
+    Sensors,
+    VehicleConfigError,
+    WindConfig,
+    WindField,
+    load_vehicle,
+)
+
+G = GRAVITY_M_S2
+X390 = load_vehicle("x390")
+# The same airframe without drag or rotational damping, for the conservation tests.
+NO_DRAG = dataclasses.replace(
+    X390,
+    drag_coeff_n_s_m=(0.0, 0.0, 0.0),
+    drag_lift_coeff_n_s2_m2=0.0,
+    angular_damping_n_m_s_rad=0.0,
+)
+HOVER = X390.hover_rotor_speed_rad_s
+
+
+def run(plant: QuadrotorPlant, cmd: tuple[float, ...], seconds: float) -> None:
+    for _ in range(round(seconds / plant.dt_s)):
+        plant.step(cmd)
+
+
+def close3(a, b, tol: float) -> bool:
+    return all(abs(x - y) <= tol for x, y in zip(a, b, strict=True))
+
+
+def rotate(q, v):
+    """R(q) v, body -> NED, written independently of the plant (matrix form)."""
+    w, x, y, z = q
+    r = (
+        (1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)),
+        (2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)),
+        (2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)),
+    )
+    return tuple(sum(r[i][j] * v[j] for j in range(3)) for i in range(3))
+
+
+# -- vehicle preset ---------------------------------------------------------------------
+
+
+def test_x390_preset_can_fly_the_paper_trajectory_and_has_realistic_drag():
+    # GIVEN the bundled preset
+    p = X390
+    # THEN 4 c_t r_max^2 = 4 * 5.3e-6 * 1400^2 = 41.55 N; weight 1.2 * 9.80665 = 11.77 N
+    assert p.max_thrust_n == pytest.approx(41.552)
+    assert p.thrust_to_weight == pytest.approx(3.531, abs=1e-3)
+    # 2 g horizontal + gravity needs sqrt(1 + 2^2) = 2.24 g of thrust: T/W >= 3 leaves margin
+    assert p.thrust_to_weight >= 3.0
+    # hover r = sqrt(m g / (4 c_t)) = sqrt(11.768 / 2.12e-5) = 745.0 rad/s
+    assert p.hover_rotor_speed_rad_s == pytest.approx(745.05, abs=0.01)
+    # drag at 15 m/s: k_x * 15 = 3.75 N = 0.32 g, within the 0.2-0.4 g of this class
+    assert 0.2 < p.drag_coeff_n_s_m[0] * 15.0 / p.weight_n < 0.4
+    # the thrust curve at the hover command gives m g, and u = 1 gives the max thrust
+    assert p.thrust_from_normalized(p.hover_thrust_normalized) == pytest.approx(p.weight_n)
+    assert p.thrust_from_normalized(1.0) == pytest.approx(p.max_thrust_n)
+    # h = 11.768 / 41.552 = 0.2832; f = 0.65: u = 2h / (0.35 + sqrt(0.35^2 + 4 f h)) = 0.4436
+    assert p.hover_thrust_normalized == pytest.approx(0.4436, abs=1e-4)
+
+
+def test_g1_matches_eq_7_with_px4_quad_x_numbering():
+    a = 0.195 * math.sqrt(2) / 2
+    expected = ((1, 1, 1, 1), (-a, a, a, -a), (a, -a, a, -a), (0.016, 0.016, -0.016, -0.016))
+    for row, expected_row in zip(X390.g1, expected, strict=True):
+        assert row == pytest.approx(expected_row)
+
+
+def write_preset(tmp_path, **changes):
+    """x390.toml in tmp_path with keys replaced (None removes a key)."""
+    lines = []
+    for line in (PRESET_DIR / "x390.toml").read_text().splitlines():
+        key = line.split("=")[0].strip()
+        if key in changes:
+            value = changes.pop(key)
+            if value is not None:
+                lines.append(f"{key} = {value}")
+        else:
+            lines.append(line)
+    lines.extend(f"{key} = {value}" for key, value in changes.items())
+    path = tmp_path / "x390.toml"
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def test_load_vehicle_from_a_path_equals_the_bundled_preset(tmp_path):
+    assert load_vehicle(write_preset(tmp_path)) == X390
+
+
+@pytest.mark.parametrize(
+    ("changes", "message"),
+    [
+        ({"mass_kg": -1}, "x390.toml: mass_kg = -1 is out of range (0.05 .. 50 kg)"),
+        ({"mass_kg": '"heavy"'}, "x390.toml: mass_kg = 'heavy' must be a number"),
+        ({"mass_kg": "true"}, "x390.toml: mass_kg = True must be a number"),
+        ({"mass_kg": None}, "x390.toml: missing key 'mass_kg'"),
+        ({"wingspan_m": 1.0}, "x390.toml: unknown key 'wingspan_m'"),
+        ({"drag_coeff_n_s_m": "[0.1, 0.2]"}, "drag_coeff_n_s_m = [0.1, 0.2] must be a list of 3"),
+        (
+            {"drag_coeff_n_s_m": "[0.1, -0.2, 0.3]"},
+            "x390.toml: drag_coeff_n_s_m = [0.1, -0.2, 0.3] is out of range (0 .. 10 N s/m)",
+        ),
+        ({"thrust_curve_factor": 1.5}, "thrust_curve_factor = 1.5 is out of range (0 .. 1)"),
+        ({"inertia_kg_m2": "[0.001, 0.001, 0.01]"}, "triangle inequality"),
+        ({"rotor_speed_min_rad_s": 1500.0}, "must be below rotor_speed_max_rad_s"),
+        ({"thrust_coeff_n_s2_rad2": 1e-6}, "cannot lift the weight"),
+    ],
+)
+def test_invalid_preset_names_file_key_and_range(tmp_path, changes, message):
+    # GIVEN a preset with one bad key WHEN it is loaded THEN the error says what and where
+    with pytest.raises(VehicleConfigError) as error:
+        load_vehicle(write_preset(tmp_path, **changes))
+    assert message in str(error.value)
+
+
+def test_params_built_in_code_are_validated_too():
+    with pytest.raises(VehicleConfigError, match=r"VehicleParams: motor_time_constant_s = 0 "):
+        dataclasses.replace(X390, motor_time_constant_s=0.0, source="VehicleParams")
+
+
+def test_unknown_preset_name_lists_the_known_ones():
+    with pytest.raises(VehicleConfigError, match=r"unknown vehicle preset 'x999' \(known: .*x390"):
+        load_vehicle("x999")
+
+
+# -- rigid body and rotors --------------------------------------------------------------
+
+
+def test_hover_is_an_equilibrium():
+    # GIVEN a level vehicle at the hover rotor speed, no wind (drag is zero at v = 0)
+    plant = QuadrotorPlant(X390, position_m=(1.0, 2.0, -10.0), yaw_rad=0.3)
+    q0 = plant.attitude_q
+    # WHEN it is commanded at the hover speed for 2 s
+    run(plant, (HOVER,) * 4, 2.0)
+    # THEN 4 c_t r^2 = m g: the position drifts < 1e-6 m and the attitude does not move
+    assert plant.t_s == pytest.approx(2.0)
+    assert close3(plant.position_m, (1.0, 2.0, -10.0), 1e-6)
+    assert close3(plant.attitude_q, q0, 1e-12)
+    # an ideal accelerometer reads the thrust: -f/m e3 = -g e3 in body axes
+    assert close3(plant.specific_force_body_m_s2, (0.0, 0.0, -G), 1e-9)
+    assert plant.thrust_n == pytest.approx(X390.weight_n)
+
+
+def test_free_fall_follows_half_g_t_squared():
+    # GIVEN a vehicle whose motors have all failed (efficiency 0), no drag
+    plant = QuadrotorPlant(NO_DRAG, position_m=(0.0, 0.0, -100.0))
+    plant.motor_efficiency = (0.0, 0.0, 0.0, 0.0)
+    # WHEN it falls for 1.5 s
+    run(plant, (HOVER,) * 4, 1.5)
+    # THEN z = -100 + g t^2 / 2 = -100 + 11.0325 m, v_z = g t = 14.710 m/s (RK4 is exact
+    # for this polynomial), and the accelerometer reads zero (free fall)
+    assert plant.position_m[2] == pytest.approx(-100.0 + 0.5 * G * 1.5**2, abs=1e-9)
+    assert plant.velocity_m_s[2] == pytest.approx(G * 1.5, abs=1e-9)
+    assert plant.acceleration_m_s2 == pytest.approx((0.0, 0.0, G))
+    assert close3(plant.specific_force_body_m_s2, (0.0, 0.0, 0.0), 1e-12)
+    assert plant.thrust_n == 0.0
+
+
+def test_level_vehicle_in_constant_wind_is_carried_to_the_wind_speed():
+    # GIVEN a level hovering vehicle in a steady 5 m/s wind from the south (blowing north)
+    wind = WindField(WindConfig(mean_m_s=(5.0, 0.0, 0.0)), seed=0)
+    plant = QuadrotorPlant(X390, wind=wind)
+    # WHEN it holds hover thrust and a level attitude (no torques: equal rotor speeds)
+    run(plant, (HOVER,) * 4, 4.8)
+    # THEN m dv_x/dt = -k_x (v_x - 5), so v_x = 5 (1 - exp(-t k_x / m)); time constant
+    # m / k_x = 1.2 / 0.25 = 4.8 s: v_x(4.8 s) = 5 (1 - e^-1) = 3.1606 m/s
+    assert plant.velocity_m_s[0] == pytest.approx(5.0 * (1.0 - math.exp(-1.0)), abs=1e-6)
+    assert plant.wind_m_s == (5.0, 0.0, 0.0)
+    # the drag pushes north: -k_x (v_x - 5) = 0.25 * (5 - 3.16) = 0.46 N
+    assert plant.drag_force_n[0] == pytest.approx(0.25 * (5.0 - 3.1606), abs=1e-3)
+    # WHEN it keeps drifting for 10 time constants THEN it moves with the air
+    run(plant, (HOVER,) * 4, 43.2)
+    assert plant.velocity_m_s[0] == pytest.approx(5.0, abs=5e-4)
+
+
+def test_drag_eq_5_in_body_axes_for_a_yawed_vehicle():
+    # GIVEN different k_x, k_y and a vehicle yawed +90 deg (nose east, right side south)
+    params = dataclasses.replace(X390, drag_coeff_n_s_m=(0.2, 0.4, 0.35))
+    plant = QuadrotorPlant(params, yaw_rad=math.pi / 2)
+    # WHEN it flies north at 15 m/s
+    plant.set_state(velocity_m_s=(15.0, 0.0, 0.0))
+    # THEN v_B = R^T v = (0, -15, 0): d_B = (0, 0.4 * 15, k_h * 15^2) = (0, 6, 0.45) N,
+    # d_NED = R d_B = 6 * (body y = south = (-1, 0, 0)) + 0.45 * down = (-6, 0, 0.45) N
+    assert close3(plant.drag_force_n, (-6.0, 0.0, 0.45), 1e-9)
+    # and d_f of (1) is exactly the drag in flight
+    assert close3(plant.external_force_n, plant.drag_force_n, 1e-9)
+
+
+def test_x390_drag_at_15_m_s_is_a_third_of_a_g():
+    plant = QuadrotorPlant(X390)
+    plant.set_state(velocity_m_s=(15.0, 0.0, 0.0))
+    # k_x * 15 = 3.75 N backwards; k_h * 15^2 = 0.45 N along +z_B (as eq (5) is written)
+    assert close3(plant.drag_force_n, (-3.75, 0.0, 0.45), 1e-9)
+
+
+def test_motor_reaches_63_percent_of_a_step_in_one_time_constant():
+    # GIVEN rotors at 500 rad/s
+    plant = QuadrotorPlant(X390)
+    plant.set_state(rotor_speeds_rad_s=(500.0,) * 4)
+    # WHEN commanded to 1000 rad/s for tau_m = 30 ms
+    run(plant, (1000.0,) * 4, 0.030)
+    # THEN r = 500 + 500 (1 - e^-1) = 816.06 rad/s
+    expected = 500.0 + 500.0 * (1.0 - math.exp(-1.0))
+    assert plant.rotor_speeds_rad_s == pytest.approx((expected,) * 4, abs=1e-4)
+
+
+def test_torque_free_rotation_conserves_angular_momentum_and_energy():
+    # GIVEN no rotor effect, no damping and a tumbling body about all three axes
+    plant = QuadrotorPlant(NO_DRAG)
+    plant.motor_efficiency = (0.0, 0.0, 0.0, 0.0)
+    omega0 = (3.0, -2.0, 5.0)
+    plant.set_state(attitude_q=(0.9, 0.1, -0.3, 0.2), body_rates_rad_s=omega0)
+    j = NO_DRAG.inertia_kg_m2
+
+    def momentum_world():
+        h_body = tuple(ji * wi for ji, wi in zip(j, plant.body_rates_rad_s, strict=True))
+        return rotate(plant.attitude_q, h_body)
+
+    def energy():
+        return 0.5 * sum(ji * wi * wi for ji, wi in zip(j, plant.body_rates_rad_s, strict=True))
+
+    h0, e0 = momentum_world(), energy()
+    # WHEN it rotates for 2 s (J_xx != J_yy != J_zz: the rates change, w x Jw != 0)
+    run(plant, (0.0,) * 4, 2.0)
+    # THEN the NED angular momentum R J w (so also |J w|) and 1/2 w.Jw are constant
+    assert not close3(plant.body_rates_rad_s, omega0, 0.1)
+    assert close3(momentum_world(), h0, 1e-7 * math.dist(h0, (0, 0, 0)))
+    assert energy() == pytest.approx(e0, rel=1e-7)
+
+
+def test_left_rotors_faster_rolls_right():
+    # GIVEN hover; WHEN motors 2 (rear-left) and 3 (front-left) speed up, 1 and 4 slow down
+    plant = QuadrotorPlant(X390)
+    run(plant, (HOVER - 20, HOVER + 20, HOVER + 20, HOVER - 20), 0.05)
+    # THEN roll row [-a, a, a, -a]: tau_phi > 0, right wing down, p > 0; no pitch or yaw
+    p, q, r = plant.body_rates_rad_s
+    assert plant.torque_n_m[0] > 0.0
+    assert p > 0.1
+    assert abs(q) < 1e-9
+    assert abs(r) < 1e-9
+
+
+def test_front_rotors_faster_pitches_nose_up():
+    # GIVEN hover; WHEN motors 1 (front-right) and 3 (front-left) speed up
+    plant = QuadrotorPlant(X390)
+    run(plant, (HOVER + 20, HOVER - 20, HOVER + 20, HOVER - 20), 0.05)
+    # THEN pitch row [a, -a, a, -a]: tau_theta > 0, nose up, q > 0
+    p, q, r = plant.body_rates_rad_s
+    assert q > 0.1
+    assert abs(p) < 1e-9
+    assert abs(r) < 1e-9
+
+
+def test_ccw_rotors_faster_yaws_nose_right():
+    # GIVEN steady rotors 1, 2 (CCW) at 800 and 3, 4 (CW) at 690 rad/s (r_dot = 0)
+    plant = QuadrotorPlant(X390)
+    plant.set_state(rotor_speeds_rad_s=(800.0, 800.0, 690.0, 690.0))
+    # THEN yaw row [c_r, c_r, -c_r, -c_r]: tau_psi = c_r c_t 2 (800^2 - 690^2)
+    # = 0.016 * 5.3e-6 * 2 * 163900 = 0.02780 N m, no roll or pitch torque
+    expected = 0.016 * 5.3e-6 * 2.0 * (800.0**2 - 690.0**2)
+    assert close3(plant.torque_n_m, (0.0, 0.0, expected), 1e-12)
+    # WHEN it flies on THEN the body yaws clockwise seen from above: r > 0
+    run(plant, (800.0, 800.0, 690.0, 690.0), 0.1)
+    assert plant.body_rates_rad_s[2] > 0.1
+
+
+def test_spinning_up_ccw_rotors_adds_the_g2_reaction_torque():
+    # GIVEN hover; WHEN motors 1 and 2 are commanded 100 rad/s faster
+    plant = QuadrotorPlant(X390)
+    plant.step((HOVER + 100.0, HOVER + 100.0, HOVER, HOVER))
+    # THEN at the start of the step r_dot = 100 / 0.03 on motors 1, 2 and the G1 yaw term
+    # is zero (equal speeds): tau_psi = J_r (r_dot1 + r_dot2) = 2e-5 * 6666.7 = 0.1333 N m
+    assert plant.torque_n_m[2] == pytest.approx(2e-5 * 2.0 * 100.0 / 0.03)
+
+
+def test_failed_motor_loses_its_thrust_and_torques():
+    # GIVEN hover with motor 1 (front-right, CCW) failed
+    plant = QuadrotorPlant(X390)
+    plant.motor_efficiency = (0.0, 1.0, 1.0, 1.0)
+    # WHEN its speed command jumps (the dead rotor's spin-up reacts on nothing)
+    plant.step((HOVER + 100.0, HOVER, HOVER, HOVER))
+    # THEN per-rotor thrust t = m g / 4 = 2.942 N: f = 3 t, tau_phi = a (t2 + t3 - t4) = a t,
+    # tau_theta = a (-t2 + t3 - t4) = -a t, tau_psi = c_r (t2 - t3 - t4) = -c_r t, no G2 term
+    t = X390.weight_n / 4.0
+    a = X390.arm_moment_m
+    assert plant.thrust_n == pytest.approx(3.0 * t)
+    assert plant.torque_n_m == pytest.approx((a * t, -a * t, -0.016 * t))
+
+
+def test_eq_1_and_the_accelerometer_for_a_tilted_vehicle_in_wind():
+    # GIVEN a vehicle rolled 30 deg, rotating, flying through wind, rotors unequal
+    wind = WindField(WindConfig(mean_m_s=(3.0, -2.0, 0.5)), seed=4)
+    plant = QuadrotorPlant(X390, wind=wind)
+    q0 = (math.cos(math.radians(15.0)), math.sin(math.radians(15.0)), 0.0, 0.0)
+    plant.set_state(attitude_q=q0, velocity_m_s=(8.0, 1.0, -2.0), body_rates_rad_s=(0.5, -0.2, 0.1))
+    # WHEN it steps once (the derived quantities describe the start of the step, q0)
+    plant.step((700.0, 760.0, 720.0, 740.0))
+    # THEN m a = -f R e3 + m g e3 + d_a (1), with R written out independently
+    f = plant.thrust_n
+    thrust = rotate(q0, (0.0, 0.0, -f))
+    m = X390.mass_kg
+    expected_a = tuple((t + d) / m for t, d in zip(thrust, plant.drag_force_n, strict=True))
+    expected_a = (expected_a[0], expected_a[1], expected_a[2] + G)
+    assert plant.acceleration_m_s2 == pytest.approx(expected_a, abs=1e-12)
+    assert plant.external_force_n == pytest.approx(plant.drag_force_n, abs=1e-9)
+    # and the accelerometer reads R^T (a - g e3): rotated back it gives a - g e3
+    ax, ay, az = plant.acceleration_m_s2
+    f_world = rotate(q0, plant.specific_force_body_m_s2)
+    assert f_world == pytest.approx((ax, ay, az - G), abs=1e-12)
+    # with 4 c_t r^2 summed over the rotor speeds at the start of the step (all hover)
+    assert f == pytest.approx(4 * 5.3e-6 * HOVER**2)
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    st.lists(st.lists(st.floats(), min_size=4, max_size=4), min_size=1, max_size=20),
+)
+def test_rotor_speeds_never_leave_their_range(commands):
+    # GIVEN any commands, including negative, huge, infinite and NaN (NaN idles the motor)
+    plant = QuadrotorPlant(X390)
+    for cmd in commands:
+        # WHEN stepped THEN every rotor speed stays in [r_min, r_max] = [150, 1400] rad/s
+        plant.step(tuple(cmd))
+        assert all(150.0 <= r <= 1400.0 for r in plant.rotor_speeds_rad_s)
+
+
+unit = st.floats(min_value=-1.0, max_value=1.0)
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    st.tuples(unit, unit, unit, unit).filter(lambda q: math.hypot(*q) > 0.1),
+    st.tuples(*(st.floats(min_value=-20.0, max_value=20.0),) * 3),
+    st.lists(st.floats(min_value=150.0, max_value=1400.0), min_size=4, max_size=4),
+)
+def test_quaternion_stays_unit_from_any_attitude(q, rates, cmd):
+    # GIVEN any attitude (normalised by set_state), body rates up to 20 rad/s, any commands
+    plant = QuadrotorPlant(X390)
+    plant.set_state(attitude_q=q, body_rates_rad_s=rates)
+    # WHEN stepped 50 times THEN |q| = 1 (renormalised every step)
+    for _ in range(50):
+        plant.step(tuple(cmd))
+    assert math.hypot(*plant.attitude_q) == pytest.approx(1.0, abs=1e-12)
+
+
+# -- ground -----------------------------------------------------------------------------
+
+
+def test_vehicle_rests_on_the_ground_and_lifts_off_with_enough_thrust():
+    # GIVEN the ground plane and a vehicle placed on it
+    plant = QuadrotorPlant(X390, ground=True)
+    # THEN it rests with the rotors idling
+    assert plant.on_ground
+    assert plant.rotor_speeds_rad_s == (150.0,) * 4
+    # WHEN idling for 1 s THEN it stays put; the accelerometer reads 1 g up (-g on z_B)
+    run(plant, (150.0,) * 4, 1.0)
+    assert plant.on_ground
+    assert plant.position_m == (0.0, 0.0, 0.0)
+    assert close3(plant.specific_force_body_m_s2, (0.0, 0.0, -G), 1e-9)
+    # the ground carries the weight less the idle thrust: d_f_z = -(m g - 4 c_t 150^2)
+    idle_thrust = 4 * 5.3e-6 * 150.0**2
+    assert plant.external_force_n[2] == pytest.approx(-(X390.weight_n - idle_thrust))
+    # WHEN full thrust is commanded THEN it climbs (z < 0 in NED) and leaves the ground
+    run(plant, (1400.0,) * 4, 0.5)
+    assert not plant.on_ground
+    assert plant.position_m[2] < -0.1
+
+
+def test_landing_stops_at_the_ground_upright_keeping_the_heading():
+    # GIVEN a vehicle 2 m up, tilted, yawed 1 rad, falling with the motors idling
+    plant = QuadrotorPlant(X390, position_m=(0.0, 0.0, -2.0), ground=True)
+    half = 0.5
+    plant.set_state(
+        attitude_q=(math.cos(half), 0.0, 0.0, math.sin(half)),
+        velocity_m_s=(1.0, 0.0, 0.0),
+    )
+    assert not plant.on_ground
+    # WHEN it drops for 1.5 s (reaches the ground after ~0.64 s)
+    deepest = -math.inf
+    for _ in range(1500):
+        plant.step((150.0,) * 4)
+        deepest = max(deepest, plant.position_m[2])
+    # THEN it never goes below the plane, rests with no vertical speed, upright, yaw kept
+    assert deepest == 0.0
+    assert plant.on_ground
+    assert plant.velocity_m_s[2] == 0.0
+    assert plant.attitude_q == pytest.approx((math.cos(half), 0.0, 0.0, math.sin(half)))
+    # horizontal motion decays with the ground friction time constant (0.1 s): ~0.9 s of
+    # contact leaves well under 1 % of the speed
+    assert abs(plant.velocity_m_s[0]) < 0.01
+
+
+# -- wind -------------------------------------------------------------------------------
+
+
+def gust_series(seed: int, steps: int, config: WindConfig, dt_s: float = 0.01):
+    wind = WindField(config, seed)
+    series = []
+    for i in range(steps):
+        series.append(wind.velocity_m_s(i * dt_s))
+        wind.step(dt_s)
+    return series
+
+
+def test_wind_is_deterministic_per_seed():
+    config = WindConfig(mean_m_s=(1.0, 0.0, 0.0), gust_std_m_s=1.0)
+    assert gust_series(7, 1000, config) == gust_series(7, 1000, config)
+    assert gust_series(7, 1000, config) != gust_series(8, 1000, config)
+
+
+def test_gust_has_the_configured_stationary_std_and_correlation_time():
+    # GIVEN sigma = 1.5 m/s, T = 0.5 s, sampled every 10 ms for 1000 s
+    config = WindConfig(mean_m_s=(2.0, 0.0, -1.0), gust_std_m_s=1.5, gust_time_constant_s=0.5)
+    series = gust_series(3, 100_000, config)
+    north = [w[0] - 2.0 for w in series]
+    # THEN ~1000 s / (2 T) = 1000 independent samples: the std estimate is within ~2 %
+    for axis, mean in zip(range(3), (2.0, 0.0, -1.0), strict=True):
+        values = [w[axis] for w in series]
+        assert statistics.fmean(values) == pytest.approx(mean, abs=0.2)
+        assert statistics.pstdev(values) == pytest.approx(1.5, rel=0.08)
+    # and the autocorrelation at lag T is exp(-1) = 0.37
+    lag = 50
+    c = statistics.correlation(north[:-lag], north[lag:])
+    assert c == pytest.approx(math.exp(-1.0), abs=0.08)
+
+
+def test_plant_reads_the_wind_field_and_its_caller_advances_it():
+    # GIVEN a gusty wind field shared by the simulation loop and the plant
+    wind = WindField(WindConfig(mean_m_s=(1.0, 0.0, 0.0), gust_std_m_s=2.0), seed=9)
+    plant = QuadrotorPlant(X390, wind=wind)
+    before = wind.velocity_m_s(0.0)
+    # WHEN the plant steps THEN it uses the current wind and leaves the gust alone
+    plant.step((HOVER,) * 4)
+    assert plant.wind_m_s == before
+    assert wind.velocity_m_s(plant.t_s) == before
+    # WHEN the loop advances the wind THEN the next step sees the new gust
+    wind.step(plant.dt_s)
+    plant.step((HOVER,) * 4)
+    assert plant.wind_m_s == wind.velocity_m_s(plant.t_s) != before
+
+
+def test_one_minus_cosine_gust_event_peaks_halfway():
+    event = GustEvent(start_s=2.0, duration_s=1.0, peak_m_s=(0.0, 4.0, 0.0))
+    wind = WindField(WindConfig(mean_m_s=(1.0, 0.0, 0.0), events=(event,)), seed=0)
+    assert wind.velocity_m_s(1.9) == (1.0, 0.0, 0.0)
+    assert wind.velocity_m_s(2.5) == pytest.approx((1.0, 4.0, 0.0))
+    # (1 - cos(2 pi 0.25)) / 2 = 0.5 a quarter of the way in
+    assert wind.velocity_m_s(2.25) == pytest.approx((1.0, 2.0, 0.0))
+    assert wind.velocity_m_s(3.1) == (1.0, 0.0, 0.0)
+
+
+# -- sensors ----------------------------------------------------------------------------
+
+
+def test_sensor_config_rejects_negative_noise_and_probabilities_above_one():
+    with pytest.raises(ValueError, match="gyro_noise_rad_s = -0.1 must be >= 0"):
+        SensorConfig(gyro_noise_rad_s=-0.1)
+    with pytest.raises(ValueError, match="outlier_probability = 2"):
+        SensorConfig(outlier_probability=2.0)
+
+
+def hovering_truth() -> QuadrotorPlant:
+    plant = QuadrotorPlant(X390, position_m=(1.0, -2.0, -5.0), yaw_rad=0.4)
+    plant.set_state(velocity_m_s=(0.5, 0.2, -0.1), body_rates_rad_s=(0.1, -0.2, 0.3))
+    return plant
+
+
+def test_sensors_are_deterministic_per_seed():
+    def samples(seed):
+        plant = hovering_truth()
+        sensors = Sensors(SensorConfig(outlier_probability=0.1), seed, plant.dt_s)
+        out = []
+        for _ in range(300):
+            plant.step((HOVER,) * 4)
+            sensors.record(plant)
+            out.append(sensors.measure())
+        return out
+
+    assert samples(5) == samples(5)
+    assert samples(5) != samples(6)
+
+
+def test_sensor_noise_has_the_configured_std():
+    # GIVEN the default noise levels and a fixed truth
+    plant = hovering_truth()
+    sensors = Sensors(SensorConfig(), seed=11, plant_dt_s=plant.dt_s)
+    sensors.record(plant)
+    truth_q = plant.attitude_q
+    w, x, y, z = truth_q
+    errors: dict[str, list[float]] = {k: [] for k in ("pos", "vel", "att", "gyro", "acc")}
+    # WHEN sampled 20000 times
+    for _ in range(20_000):
+        m = sensors.measure()
+        errors["pos"] += [a - b for a, b in zip(m.position_m, plant.position_m, strict=True)]
+        errors["vel"] += [a - b for a, b in zip(m.velocity_m_s, plant.velocity_m_s, strict=True)]
+        errors["gyro"] += [a - b for a, b in zip(m.gyro_rad_s, plant.body_rates_rad_s, strict=True)]
+        errors["acc"] += [
+            a - b for a, b in zip(m.accel_body_m_s2, plant.specific_force_body_m_s2, strict=True)
+        ]
+        # small rotation vector of q_true^-1 (x) q_meas: twice its vector part
+        mw, mx, my, mz = m.attitude_q
+        errors["att"] += [
+            2.0 * (w * mx - x * mw - y * mz + z * my),
+            2.0 * (w * my + x * mz - y * mw - z * mx),
+            2.0 * (w * mz - x * my + y * mx - z * mw),
+        ]
+        assert math.hypot(*m.attitude_q) == pytest.approx(1.0, abs=1e-12)
+    # THEN each std is its sigma (60000 values: estimate within ~0.3 %, 3 % allowed)
+    expected = {"pos": 0.02, "vel": 0.05, "att": 0.005, "gyro": 0.01, "acc": 0.2}
+    for name, sigma in expected.items():
+        assert statistics.fmean(errors[name]) == pytest.approx(0.0, abs=0.02 * sigma), name
+        assert statistics.pstdev(errors[name]) == pytest.approx(sigma, rel=0.03), name
+
+
+def test_outliers_occur_at_the_configured_rate_and_size():
+    # GIVEN outlier probability 0.05 per sensor, spikes of 10 sigma
+    plant = hovering_truth()
+    sensors = Sensors(SensorConfig(outlier_probability=0.05), seed=2, plant_dt_s=plant.dt_s)
+    sensors.record(plant)
+    n = 20_000
+    samples = [sensors.measure() for _ in range(n)]
+    # THEN P(some of 5 sensors spikes) = 1 - 0.95^5 = 0.226 (binomial std 0.003)
+    flagged = sum(m.outlier for m in samples) / n
+    assert flagged == pytest.approx(1.0 - 0.95**5, abs=0.015)
+    # and the position sensor spikes 5 % of the time by 10 sigma = 0.2 m per axis: an
+    # error above 5 sigma = 0.1 m on every axis at once needs a spike (noise: p ~ 1e-6)
+    spiked = [
+        all(abs(a - b) > 0.1 for a, b in zip(m.position_m, plant.position_m, strict=True))
+        for m in samples
+    ]
+    assert sum(spiked) / n == pytest.approx(0.05, abs=0.008)
+    assert all(m.outlier for m, s in zip(samples, spiked, strict=True) if s)
+
+
+def test_measurements_are_delayed_by_whole_plant_steps():
+    # GIVEN a noise-free 20 ms delay at a 1 kHz plant (20 steps)
+    quiet = SensorConfig(
+        position_noise_m=0.0,
+        velocity_noise_m_s=0.0,
+        attitude_noise_rad=0.0,
+        gyro_noise_rad_s=0.0,
+        accel_noise_m_s2=0.0,
+        delay_s=0.02,
+    )
+    plant = QuadrotorPlant(NO_DRAG, position_m=(0.0, 0.0, -50.0))
+    plant.motor_efficiency = (0.0, 0.0, 0.0, 0.0)
+    sensors = Sensors(quiet, seed=0, plant_dt_s=plant.dt_s)
+    assert sensors.delay_steps == 20
+    history = []
+    # WHEN the vehicle falls for 100 steps, recorded every step
+    for _ in range(100):
+        plant.step((0.0,) * 4)
+        sensors.record(plant)
+        history.append((plant.t_s, plant.position_m, plant.velocity_m_s))
+    m = sensors.measure()
+    # THEN the measurement is the truth of 20 steps ago: t = 0.100 - 0.020 = 0.080 s,
+    # z = -50 + g 0.08^2 / 2 = -49.96862 m
+    t_s, position, velocity = history[-21]
+    assert m.t_s == pytest.approx(0.080)
+    assert m.t_s == t_s
+    assert m.position_m == position
+    assert m.velocity_m_s == velocity
+    assert m.position_m[2] == pytest.approx(-50.0 + 0.5 * G * 0.08**2)
+    assert not m.outlier
