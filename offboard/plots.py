@@ -101,21 +101,34 @@ def write_plots(traces: Mapping[str, Any], out_dir: str | Path, title: str = "")
         observed = {n: tr for n, tr in traces.items() if getattr(tr, hat_attr) is not None}
         if not observed:
             continue
-        fig, axs = plt.subplots(3, 1, sharex=True, figsize=(8.0, 6.4))
+        # Left: the whole run; right: a 2 s window in the middle, where the ESO's
+        # high-frequency oscillation and peaks against ANESO's smoothness are visible.
+        fig, axs = plt.subplots(3, 2, figsize=(11.0, 6.8), sharex="col",
+                                gridspec_kw={"width_ratios": [2.2, 1.0]})
         ref_tr = next(iter(observed.values()))
-        for i, ax in enumerate(axs):
-            ax.plot(getattr(ref_tr, t_attr), getattr(ref_tr, true_attr)[:, i], "k", lw=1.0,
-                    label="truth")
-            for name in ("tc_eso", "proposed"):
-                if name in observed:
-                    tr = observed[name]
-                    ax.plot(getattr(tr, t_attr), getattr(tr, hat_attr)[:, i],
-                            color=COLORS[name], lw=0.6, alpha=0.85, label=LABELS[name])
-            ax.set_ylabel(f"{sym},{AXES[i][0]} [{unit}]")
-            ax.grid(alpha=0.3)
+        t_ref = getattr(ref_tr, t_attr)
+        mid = 0.5 * (t_ref[0] + t_ref[-1])
+        win = (t_ref >= mid - 1.0) & (t_ref <= mid + 1.0)
+        for i in range(3):
+            for col, sel in ((0, slice(None)), (1, win)):
+                ax = axs[i, col]
+                ax.plot(t_ref[sel], getattr(ref_tr, true_attr)[sel, i], color="0.3", lw=0.7,
+                        label="truth")
+                for name in ("tc_eso", "proposed"):
+                    if name in observed:
+                        tr = observed[name]
+                        t = getattr(tr, t_attr)
+                        keep = sel if col == 0 else (t >= mid - 1.0) & (t <= mid + 1.0)
+                        ax.plot(t[keep], getattr(tr, hat_attr)[keep, i], color=COLORS[name],
+                                lw=0.8 if col else 0.6, alpha=0.9, label=LABELS[name])
+                ax.grid(alpha=0.3)
+            axs[i, 0].set_ylabel(f"{sym},{AXES[i][0]} [{unit}]")
         num = "4" if sym == "d_f" else "5"
-        axs[0].set_title(f"Fig. {num}: {sym} estimates, ANESO vs ESO vs truth {title}".strip())
-        axs[0].legend(fontsize=8, ncol=3)
-        axs[-1].set_xlabel("time [s]")
+        axs[0, 0].set_title(f"Fig. {num}: {sym} estimates, ANESO vs ESO vs truth {title}".strip(),
+                            fontsize=10)
+        axs[0, 1].set_title(f"zoom {mid - 1.0:.1f} .. {mid + 1.0:.1f} s", fontsize=10)
+        axs[0, 0].legend(fontsize=8, ncol=3)
+        axs[-1, 0].set_xlabel("time [s]")
+        axs[-1, 1].set_xlabel("time [s]")
         save(fig, fig_name)
     return written

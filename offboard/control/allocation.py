@@ -87,6 +87,15 @@ class Allocator:
         py = torque_n_m[1] * self._a4
         pz = torque_n_m[2] * self._c4
         rp = (-px + py, px - py, px + py, -px - py)
+        if not saturated:
+            # Feasible as demanded (the common case): G1^-1 exactly, yaw included.
+            full = (base + rp[0] + pz, base + rp[1] + pz, base + rp[2] - pz, base + rp[3] - pz)
+            if min(full) >= t_min and max(full) <= t_max:
+                ct = self._ct
+                return Allocation(
+                    (math.sqrt(full[0] / ct), math.sqrt(full[1] / ct), math.sqrt(full[2] / ct),
+                     math.sqrt(full[3] / ct)),
+                    thrust_n, torque_n_m, False)
         # Roll/pitch: shift the collective to fit, within the allowed shift.
         hi = max(rp)
         lo = min(rp)

@@ -23,9 +23,11 @@ error dynamics at ``-w0`` (the A of the paper's proof, ``[-k1, 1; -k2, 0]`` afte
 by ``b``, is Hurwitz).
 
 Discretisation: forward Euler on sub-steps ``h <= 1 / k1`` (so ``w0 h <= 0.5``), the
-measurement and input held over the step. For the linear part forward Euler maps the
-double pole at ``-w0`` to a double pole at ``1 - w0 h`` inside the unit circle, so the
-discrete observer is stable and non-oscillatory for ``w0 h < 1``; the adaptive levels are
+input held over the step and the measurement interpolated linearly from the previous
+one (a held measurement would bias ``z2`` by the state's motion when ``n > 1``). For the
+linear part forward Euler maps the double pole at ``-w0`` to a double pole at ``1 - w0 h``
+inside the unit circle, so the discrete observer is stable and non-oscillatory for
+``w0 h < 1``; the adaptive levels are
 linear first-order filters, discretised exactly (zero-order hold on ``|e|``).
 """
 
@@ -71,7 +73,7 @@ class Aneso3:
     """Three independent ANESO (or linear ESO) channels, eq (24) / (31) per axis."""
 
     __slots__ = (
-        "gains", "b", "k1", "k2", "z1", "z2", "s", "d", "_h_cache",
+        "gains", "b", "k1", "k2", "z1", "z2", "s", "d", "_h_cache", "_y_prev",
     )
 
     def __init__(self, gains: ObserverGains, input_gain: float) -> None:
@@ -88,6 +90,7 @@ class Aneso3:
         """Start from a state estimate ``z1`` and uncertainty estimate ``z2``."""
         self.z1 = list(z1)
         self.z2 = list(z2)
+        self._y_prev = list(z1)
         self.s = [self.gains.s0] * 3
         self.d = [self.gains.d0] * 3
 
@@ -130,17 +133,22 @@ class Aneso3:
         k1, k2, b = self.k1, self.k2, self.b
         z1, z2, s, d = self.z1, self.z2, self.s, self.d
         adaptive = self.gains.adaptive
+        hk2 = h * k2
+        y_prev = self._y_prev
         for i in range(3):
             yi, ui = y[i], u[i]
+            # Sub-step j sees y interpolated to the end of that sub-step.
+            y0, dy = y_prev[i], (yi - y_prev[i]) / n
+            y_prev[i] = yi
             z1i, z2i, si, di = z1[i], z2[i], s[i], d[i]
-            for _ in range(n):
-                e = yi - z1i
+            for j in range(1, n + 1):
+                e = (y0 + j * dy if j < n else yi) - z1i
                 if adaptive:
                     ae = e if e >= 0.0 else -e
-                    phi = ae - di
+                    phi = ae - di  # dz_d: the part of |e| beyond the dead-zone
                     if phi <= 0.0:
                         phi = 0.0
-                    elif phi > si:
+                    elif phi > si:  # sat_s
                         phi = si
                     if e < 0.0:
                         phi = -phi
@@ -149,6 +157,6 @@ class Aneso3:
                 else:
                     phi = e
                 z1i += h * (ui + b * z2i + k1 * phi)
-                z2i += h * k2 * phi
+                z2i += hk2 * phi
             z1[i], z2[i], s[i], d[i] = z1i, z2i, si, di
         return (z2[0], z2[1], z2[2])

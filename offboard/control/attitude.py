@@ -22,7 +22,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from offboard.control.rotation import q_conj, q_from_axes, q_mul, q_rotate
+from offboard.control.rotation import q_conj, q_from_axes, q_mul
 from offboard.types import Quat, Vec3
 
 
@@ -119,18 +119,36 @@ def rate_setpoint(q: Quat, q_d: Quat, w_r: Vec3, gains: AttitudeGains) -> Vec3:
 
     ``w_r`` is given in the desired body frame and rotated into the current one by the
     error ``q_e`` (equal at zero error). Each axis is limited to ``max_rate_rad_s``.
+    Written out in floats (it runs every tick): ``q_e = q^-1 ⊗ q_d`` (32), the reduced
+    errors (33)-(34) and ``R(q_e) w_r``.
     """
-    q_e = q_mul(q_conj(q), q_d)  # (32)
-    ex, ey, eyaw = _reduced_errors(q_e)
-    wrx, wry, wrz = q_rotate(q_e, w_r)
+    aw, ax, ay, az = q[0], -q[1], -q[2], -q[3]
+    bw, bx, by, bz = q_d
+    w = aw * bw - ax * bx - ay * by - az * bz
+    x = aw * bx + ax * bw + ay * bz - az * by
+    y = aw * by - ax * bz + ay * bw + az * bx
+    z = aw * bz + ax * by - ay * bx + az * bw
+    r = math.sqrt(w * w + z * z)
+    if r < 1e-9:
+        ex, ey, eyaw = 1.0, 0.0, 0.0
+    else:
+        inv = 1.0 / r
+        ex, ey = (w * x - y * z) * inv, (w * y + x * z) * inv
+        eyaw = z * inv if w >= 0.0 else -z * inv
+    # R(q_e) w_r = v + 2 w (u x v) + 2 u x (u x v)
+    vx, vy, vz = w_r
+    tx = 2.0 * (y * vz - z * vy)
+    ty = 2.0 * (z * vx - x * vz)
+    tz = 2.0 * (x * vy - y * vx)
     kw = gains.k_w_per_s
     lim = gains.max_rate_rad_s
     kt = gains.k_qt_rad_s2
-    wx = wrx + kt * ex / kw[0]
-    wy = wry + kt * ey / kw[1]
-    wz = wrz + gains.k_qy_rad_s2 * eyaw / kw[2]
+    wx = vx + w * tx + (y * tz - z * ty) + kt * ex / kw[0]
+    wy = vy + w * ty + (z * tx - x * tz) + kt * ey / kw[1]
+    wz = vz + w * tz + (x * ty - y * tx) + gains.k_qy_rad_s2 * eyaw / kw[2]
+    lx, ly, lz = lim
     return (
-        max(-lim[0], min(lim[0], wx)),
-        max(-lim[1], min(lim[1], wy)),
-        max(-lim[2], min(lim[2], wz)),
+        lx if wx > lx else (-lx if wx < -lx else wx),
+        ly if wy > ly else (-ly if wy < -ly else wy),
+        lz if wz > lz else (-lz if wz < -lz else wz),
     )

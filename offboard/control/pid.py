@@ -149,7 +149,8 @@ class PidPositionController:
         bz = _limit_tilt(bz, g.max_tilt_rad)
         thr_min = g.min_thrust_fraction * G_M_S2
         thr_max = self.thrust_model.max_thrust_n / self.mass
-        collective = min((acc[2] - G_M_S2) / bz[2], -thr_min)
+        # PX4 clamps to -MPC_THR_MIN; a floor keeps the direction defined if that is 0.
+        collective = min((acc[2] - G_M_S2) / bz[2], -max(thr_min, 1e-6))
         thr = [bz[0] * collective, bz[1] * collective, bz[2] * collective]
         # Anti-windup vertical.
         if (thr[2] >= -thr_min and ve[2] >= 0.0) or (thr[2] <= -thr_max and ve[2] <= 0.0):

@@ -62,7 +62,6 @@ class ThrustModel:
         if r >= 1.0:
             return 1.0
         f = self.curve_factor
-        if f < 1e-9:
-            return r
-        # Positive root of f u^2 + (1 - f) u - r = 0.
-        return (-(1.0 - f) + math.sqrt((1.0 - f) ** 2 + 4.0 * f * r)) / (2.0 * f)
+        # Positive root of f u^2 + (1 - f) u - r = 0, in the form that does not cancel
+        # for small f (and is exact for f = 0).
+        return 2.0 * r / ((1.0 - f) + math.sqrt((1.0 - f) ** 2 + 4.0 * f * r))

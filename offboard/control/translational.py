@@ -62,8 +62,10 @@ def limit_thrust_vector(
     the same vertical plane likewise); then clamps the magnitude to ``[f_min, f_max]``.
     Returns ``(f, zx, zy, zz)`` with ``z`` the unit direction.
     """
-    if tz < 1e-3 * f_min:
-        tz = 1e-3 * f_min
+    # Never point the thrust up: keep a small downward component (also when f_min = 0).
+    tz_min = max(1e-3 * f_min, 1e-6)
+    if tz < tz_min:
+        tz = tz_min
     h = math.sqrt(tx * tx + ty * ty)
     h_max = tz * math.tan(max_tilt_rad)
     if h > h_max:
