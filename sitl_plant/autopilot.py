@@ -1,0 +1,705 @@
+"""Autopilot emulation around the bundled plant: modes, arming, takeoff/land, offboard rules.
+
+Pure: no sockets, no clock. :meth:`Autopilot.step` advances simulated time by one plant
+step (1 ms); every time-out (setpoint loss, auto-disarm) is in simulated time, so the
+MAVLink server can run it in real time, accelerated, or in lockstep from a test.
+
+Per step, as ``sitl_plant.lockstep`` wires it: the sensors' measurement feeds the paper's
+rotational subsystem (``make_rate_loop("proposed", ...)``: ANESO (31) + (36)) and the G1
+allocation (7) at 1 kHz. The rate setpoint and normalized thrust come either from the
+offboard stream (PX4 OFFBOARD) or from the autopilot's own PX4-style position
+controller (``PidPositionController``, 250 Hz) for takeoff, hold, land and RTL.
+Normalized thrust becomes newtons through the vehicle's true thrust curve, as an ESC and
+motor would; the built-in controller maps newtons back through its own thrust model,
+built from the flavour's parameters (MPC_THR_HOVER/THR_MDL_FAC or
+MOT_THST_HOVER/MOT_THST_EXPO), so setting those changes behaviour.
+
+Facts checked against the autopilots are cited in ``/work/shared/PROTOCOL_NOTES.md``
+(custom_mode union: PX4 ``px4_custom_mode.h``; offboard rules and COM_OBL_RC_ACT:
+``commander_params.c``; SET_ATTITUDE_TARGET type_mask: ``mavlink_receiver.cpp``;
+ArduPilot mode numbers: ``ArduCopter/mode.h``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections import deque
+from dataclasses import dataclass
+from enum import Enum, StrEnum
+
+from offboard.control.allocation import Allocator
+from offboard.control.cascade import ControllerConfig, make_rate_loop
+from offboard.control.pid import PidPositionController, px4_attitude_rates
+from offboard.control.rotation import q_body_z
+from offboard.control.thrust_model import G_M_S2, ThrustModel
+from offboard.types import ZERO3, Reference, Vec3
+from sitl_plant.lockstep import measured_state, rotor_geometry
+from sitl_plant.physics import (
+    QuadrotorPlant,
+    SensorConfig,
+    Sensors,
+    VehicleParams,
+    WindConfig,
+    WindField,
+)
+
+PLANT_DT_S = 0.001
+"""Plant and inner-loop step [s] (1 kHz, as PX4's rate controller on a fast IMU)."""
+OUTER_EVERY = 4
+"""The built-in position controller runs every 4th step (250 Hz)."""
+
+# MAV_RESULT values (common.xml), kept local so this module needs no pymavlink.
+RESULT_ACCEPTED = 0
+RESULT_TEMPORARILY_REJECTED = 1
+RESULT_DENIED = 2
+RESULT_UNSUPPORTED = 3
+RESULT_FAILED = 4
+
+# MAV_CMD ids handled here.
+CMD_NAV_RETURN_TO_LAUNCH = 20
+CMD_NAV_LAND = 21
+CMD_NAV_TAKEOFF = 22
+CMD_DO_SET_MODE = 176
+CMD_COMPONENT_ARM_DISARM = 400
+ARM_FORCE_MAGIC = 21196  # param2 that forces arm/disarm (PX4 and ArduPilot)
+
+# MAV_LANDED_STATE
+LANDED_ON_GROUND = 1
+LANDED_IN_AIR = 2
+LANDED_TAKEOFF = 3
+LANDED_LANDING = 4
+
+TAKEOFF_CLIMB_M_S = 1.5  # PX4 MPC_TKO_SPEED default
+LAND_DESCENT_M_S = 0.7  # PX4 MPC_LAND_SPEED default
+DEFAULT_TAKEOFF_ALT_M = 2.5  # PX4 MIS_TAKEOFF_ALT default, used when param7 is NaN
+TAKEOFF_DONE_M = 0.1  # takeoff complete within this of the target altitude
+RTL_ARRIVED_M = 0.5  # RTL switches to landing within this horizontal distance of home
+ESTIMATOR_INIT_S = 0.5  # pre-arm: no position estimate before this much simulated time
+LAND_DISARM_S = {"px4": 2.0, "ardupilot": 1.0}  # COM_DISARM_LAND / ArduPilot land detector
+APM_SPEED_UP_M_S = 2.5  # ArduPilot WPNAV_SPEED_UP default 250 cm/s
+APM_SPEED_DN_M_S = 1.5  # ArduPilot WPNAV_SPEED_DN default 150 cm/s
+HOME_ALT_AMSL_M = 0.0
+"""Stated geodetic origin: home is at 0 m AMSL, so PX4's AMSL takeoff altitude (param7)
+equals the height above home."""
+
+
+class Flavor(StrEnum):
+    PX4 = "px4"
+    ARDUPILOT = "ardupilot"
+
+
+class Mode(Enum):
+    """Flight modes as the emulation runs them; each flavour names and numbers them."""
+
+    MANUAL = "manual"  # no RC in SITL: behaves as position hold once airborne
+    ALTCTL = "altctl"  # likewise
+    POSCTL = "posctl"
+    TAKEOFF = "takeoff"
+    HOLD = "hold"  # PX4 AUTO.LOITER, ArduPilot LOITER
+    MISSION = "mission"  # no mission protocol yet: holds position
+    RTL = "rtl"
+    LAND = "land"
+    OFFBOARD = "offboard"  # PX4 OFFBOARD, ArduPilot GUIDED
+
+
+def px4_custom_mode(main_mode: int, sub_mode: int = 0) -> int:
+    """PX4's custom_mode union {u16 reserved; u8 main_mode; u8 sub_mode}."""
+    return (main_mode << 16) | (sub_mode << 24)
+
+
+_PX4_MODES: dict[Mode, int] = {
+    Mode.MANUAL: px4_custom_mode(1),
+    Mode.ALTCTL: px4_custom_mode(2),
+    Mode.POSCTL: px4_custom_mode(3),
+    Mode.TAKEOFF: px4_custom_mode(4, 2),
+    Mode.HOLD: px4_custom_mode(4, 3),
+    Mode.MISSION: px4_custom_mode(4, 4),
+    Mode.RTL: px4_custom_mode(4, 5),
+    Mode.LAND: px4_custom_mode(4, 6),
+    Mode.OFFBOARD: px4_custom_mode(6),
+}
+# ArduPilot Copter (ArduCopter/mode.h): TAKEOFF is GUIDED with a takeoff target.
+_APM_MODES: dict[Mode, int] = {
+    Mode.MANUAL: 0,  # STABILIZE
+    Mode.ALTCTL: 2,  # ALT_HOLD
+    Mode.MISSION: 3,  # AUTO
+    Mode.OFFBOARD: 4,  # GUIDED
+    Mode.HOLD: 5,  # LOITER
+    Mode.RTL: 6,
+    Mode.LAND: 9,
+}
+_APM_BY_NUMBER = {v: k for k, v in _APM_MODES.items()}
+_PX4_BY_NUMBER = {v: k for k, v in _PX4_MODES.items()}
+_PX4_MAIN_ONLY = {1: Mode.MANUAL, 2: Mode.ALTCTL, 3: Mode.POSCTL, 6: Mode.OFFBOARD}
+
+# COM_OBL_RC_ACT: 0 position, 1 altitude, 2 manual, 3 return, 4 land, 5 hold,
+# 6 terminate, 7 disarm (commander_params.c). None = disarm.
+_PX4_LOSS_ACTION: dict[int, Mode | None] = {
+    0: Mode.POSCTL, 1: Mode.ALTCTL, 2: Mode.MANUAL, 3: Mode.RTL, 4: Mode.LAND,
+    5: Mode.HOLD, 6: None, 7: None,
+}
+
+
+@dataclass(frozen=True, slots=True)
+class ParamSpec:
+    default: float
+    minimum: float
+    maximum: float
+    is_int: bool
+    description: str
+
+
+def _param_table(flavor: Flavor, vehicle: VehicleParams) -> dict[str, ParamSpec]:
+    # The hover-thrust parameters default to the vehicle's true values, as if PX4's
+    # hover-thrust estimator / ArduPilot's MOT_HOVER_LEARN had converged.
+    hover = round(vehicle.hover_thrust_normalized, 4)
+    fac = vehicle.thrust_curve_factor
+    if flavor is Flavor.PX4:
+        return {
+            "MPC_THR_HOVER": ParamSpec(hover, 0.1, 0.8, False, "hover thrust, normalized"),
+            "THR_MDL_FAC": ParamSpec(fac, 0.0, 1.0, False, "thrust curve factor f"),
+            "COM_OF_LOSS_T": ParamSpec(1.0, 0.0, 60.0, False, "offboard loss timeout in s"),
+            "COM_OBL_RC_ACT": ParamSpec(0, 0, 7, True, "offboard loss action"),
+            "MPC_TILTMAX_AIR": ParamSpec(45.0, 20.0, 89.0, False, "max tilt in deg"),
+        }
+    return {
+        "MOT_THST_HOVER": ParamSpec(hover, 0.2, 0.8, False, "hover thrust, normalized"),
+        "MOT_THST_EXPO": ParamSpec(fac, -1.0, 1.0, False, "thrust curve expo"),
+        "GUID_OPTIONS": ParamSpec(0, 0, 1023, True, "guided options bitmask"),
+        "GUID_TIMEOUT": ParamSpec(3.0, 0.1, 5.0, False, "guided setpoint timeout in s"),
+        "ANGLE_MAX": ParamSpec(3000, 1000, 8000, True, "max lean angle in centidegrees"),
+    }
+
+
+@dataclass(frozen=True, slots=True)
+class CommandResult:
+    result: int  # MAV_RESULT
+    reason: str = ""
+
+
+@dataclass(frozen=True, slots=True)
+class RateSetpoint:
+    body_rates_rad_s: Vec3
+    thrust_normalized: float
+    t_s: float
+
+
+@dataclass(frozen=True, slots=True)
+class PositionTarget:
+    """SET_POSITION_TARGET_LOCAL_NED, NED; ``None`` where the type_mask ignores it."""
+
+    position_m: Vec3 | None
+    velocity_m_s: Vec3
+    acceleration_m_s2: Vec3
+    yaw_rad: float | None
+    yaw_rate_rad_s: float
+    t_s: float
+
+
+@dataclass(frozen=True, slots=True)
+class GuidedSetpoint:
+    """ArduPilot GUIDED angle/rate target: body rates and a climb rate [m/s, up] or a
+    normalized thrust (GUID_OPTIONS bit 3)."""
+
+    body_rates_rad_s: Vec3
+    climb_rate_m_s: float
+    thrust_normalized: float | None
+    t_s: float
+
+
+class Autopilot:
+    """One emulated autopilot and its airframe, advanced by :meth:`step` (1 ms)."""
+
+    def __init__(
+        self,
+        flavor: Flavor | str,
+        vehicle: VehicleParams,
+        cfg: ControllerConfig,
+        seed: int = 0,
+        sensors: SensorConfig | None = None,
+        wind: WindConfig | None = None,
+    ) -> None:
+        self.flavor = Flavor(flavor)
+        self.vehicle = vehicle
+        self.cfg = cfg
+        self.wind = WindField(wind or WindConfig(), seed)
+        self.plant = QuadrotorPlant(vehicle, self.wind, dt_s=PLANT_DT_S, ground=True)
+        self.sensors = Sensors(sensors or SensorConfig(), seed, PLANT_DT_S)
+        self.sensors.record(self.plant)
+        self.measurement = self.sensors.measure()
+        self.rate_loop = make_rate_loop("proposed", cfg, vehicle.inertia_kg_m2,
+                                        vehicle.motor_time_constant_s)
+        self.allocator = Allocator(rotor_geometry(vehicle))
+        self._specs = _param_table(self.flavor, vehicle)
+        self.params: dict[str, float] = {k: s.default for k, s in self._specs.items()}
+        self._pos_ctrl = self._make_pos_ctrl()
+        self.armed = False
+        self.mode = Mode.POSCTL if self.flavor is Flavor.PX4 else Mode.MANUAL
+        self.airborne = False
+        # (MAV_SEVERITY, text), drained by the links; bounded for lockstep use without one
+        self.status_texts: deque[tuple[int, str]] = deque(maxlen=64)
+        self._steps = 0
+        self._target: Vec3 = ZERO3
+        self._target_yaw = 0.0
+        self._ref_z = 0.0
+        self._ref_vz = 0.0
+        self._rate_cmd: Vec3 = ZERO3
+        self._thrust_u = 0.0
+        self._landed_since: float | None = None
+        self._takeoff_target_z: float | None = None
+        self._offboard_sp: RateSetpoint | None = None
+        self._guided_sp: GuidedSetpoint | None = None
+        self._position_sp: PositionTarget | None = None
+        self._climb_int = 0.0
+        self._stream_start_s: float | None = None
+        self._last_sp_s: float | None = None
+
+    # -- time ---------------------------------------------------------------------------
+
+    @property
+    def t_s(self) -> float:
+        """Simulated time since start [s]."""
+        return self.plant.t_s
+
+    def step(self) -> None:
+        """Advance one plant step of 1 ms: supervision, control, physics, sensors."""
+        k = self._steps
+        self._supervise()
+        meas = self.sensors.measure()
+        self.measurement = meas
+        rotor_cmd: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0)  # clamped to idle by the plant
+        if self.armed and self.mode is Mode.OFFBOARD and self._offboard_sp is not None \
+                and self.flavor is Flavor.PX4:
+            self._rate_cmd = self._offboard_sp.body_rates_rad_s
+            self._thrust_u = self._offboard_sp.thrust_normalized
+            if self._thrust_u > 0.0 and not self.airborne:
+                self._start_flying()
+            fly = self.airborne
+        elif self.armed and self.mode is Mode.OFFBOARD and self._position_sp is not None:
+            if k % OUTER_EVERY == 0:
+                self._position_target_control(meas)
+            fly = self.airborne
+        elif self.armed and self.mode is Mode.OFFBOARD and self._guided_sp is not None:
+            if k % OUTER_EVERY == 0:
+                self._guided_rate_control(meas)
+            fly = self.airborne
+        elif self.armed and self.airborne:
+            if k % OUTER_EVERY == 0:
+                self._position_control(meas)
+            fly = True
+        else:
+            fly = False
+        if fly:
+            tau = self.rate_loop.update(meas.gyro_rad_s, self._rate_cmd, PLANT_DT_S)
+            thrust_n = self.vehicle.thrust_from_normalized(min(1.0, max(0.0, self._thrust_u)))
+            alloc = self.allocator.allocate(thrust_n, tau)
+            self.rate_loop.applied(alloc.torque_n_m, alloc.saturated)
+            rotor_cmd = alloc.rotor_speeds_rad_s
+        self.wind.step(PLANT_DT_S)
+        self.plant.step(rotor_cmd)
+        self.sensors.record(self.plant)
+        self._steps += 1
+
+    def run_for(self, duration_s: float) -> None:
+        """Lockstep helper: advance ``duration_s`` of simulated time."""
+        for _ in range(int(round(duration_s / PLANT_DT_S))):
+            self.step()
+
+    # -- state for telemetry --------------------------------------------------------------
+
+    @property
+    def custom_mode(self) -> int:
+        if self.flavor is Flavor.PX4:
+            return _PX4_MODES[self.mode]
+        mode = Mode.OFFBOARD if self.mode is Mode.TAKEOFF else self.mode
+        if mode is Mode.POSCTL:
+            mode = Mode.HOLD
+        return _APM_MODES[mode]
+
+    @property
+    def landed_state(self) -> int:
+        if not self.airborne:
+            return LANDED_ON_GROUND
+        if self.mode is Mode.LAND or (self.mode is Mode.RTL and self._ref_vz > 0.0):
+            return LANDED_LANDING
+        if self.mode is Mode.TAKEOFF:
+            return LANDED_TAKEOFF
+        return LANDED_IN_AIR
+
+    @property
+    def offboard_stream_ok(self) -> bool:
+        """PX4's proof of life: setpoints at > 2 Hz for more than 1 s."""
+        t = self.t_s
+        return (self._stream_start_s is not None and self._last_sp_s is not None
+                and t - self._last_sp_s < 0.5 and t - self._stream_start_s > 1.0)
+
+    # -- commands ------------------------------------------------------------------------
+
+    def command(self, command_id: int, params: tuple[float, ...]) -> CommandResult:
+        """COMMAND_LONG/COMMAND_INT ``command_id`` with ``params`` (7 floats)."""
+        p = (tuple(params) + (0.0,) * 7)[:7]
+        if command_id == CMD_COMPONENT_ARM_DISARM:
+            force = int(p[1]) == ARM_FORCE_MAGIC
+            return self.arm(force) if p[0] >= 0.5 else self.disarm(force)
+        if command_id == CMD_DO_SET_MODE:
+            if not int(p[0]) & 1:  # MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+                return self._refuse(RESULT_UNSUPPORTED, "only custom modes are supported")
+            if self.flavor is Flavor.PX4:
+                return self.set_custom_mode(px4_custom_mode(int(p[1]), int(p[2])))
+            return self.set_custom_mode(int(p[1]))
+        if command_id == CMD_NAV_TAKEOFF:
+            return self.takeoff(p[6])
+        if command_id == CMD_NAV_LAND:
+            return self.set_mode(Mode.LAND)
+        if command_id == CMD_NAV_RETURN_TO_LAUNCH:
+            return self.set_mode(Mode.RTL)
+        return CommandResult(RESULT_UNSUPPORTED, f"command {command_id} not supported")
+
+    def arm(self, force: bool = False) -> CommandResult:
+        if self.armed:
+            return CommandResult(RESULT_ACCEPTED)
+        if not force:
+            if self.t_s < ESTIMATOR_INIT_S:
+                return self._refuse(RESULT_TEMPORARILY_REJECTED,
+                                    "Arming denied: no position estimate yet")
+            if self.mode in (Mode.LAND, Mode.RTL):
+                return self._refuse(RESULT_DENIED, "Arming denied: mode not armable")
+            if self.mode is Mode.OFFBOARD and self.flavor is Flavor.PX4 \
+                    and not self.offboard_stream_ok:
+                return self._refuse(RESULT_DENIED, "Arming denied: no offboard signal")
+        self.armed = True
+        self._landed_since = self.t_s
+        self._note(6, "Armed")
+        return CommandResult(RESULT_ACCEPTED)
+
+    def disarm(self, force: bool = False) -> CommandResult:
+        if not self.armed:
+            return CommandResult(RESULT_ACCEPTED)
+        if self.airborne and not force:
+            return self._refuse(RESULT_DENIED, "Disarming denied: not landed")
+        self._disarm("Disarmed")
+        return CommandResult(RESULT_ACCEPTED)
+
+    def set_custom_mode(self, custom_mode: int) -> CommandResult:
+        """A HEARTBEAT/SET_MODE custom_mode number of this flavour."""
+        if self.flavor is Flavor.PX4:
+            main_mode = (custom_mode >> 16) & 0xFF
+            mode = _PX4_BY_NUMBER.get(custom_mode & 0xFFFF0000)
+            if mode is None:  # non-AUTO main modes ignore the sub mode
+                mode = _PX4_MAIN_ONLY.get(main_mode)
+        else:
+            mode = _APM_BY_NUMBER.get(custom_mode)
+        if mode is None:
+            return self._refuse(RESULT_UNSUPPORTED, f"mode {custom_mode:#x} not supported")
+        return self.set_mode(mode)
+
+    def set_mode(self, mode: Mode) -> CommandResult:
+        if mode is self.mode:
+            return CommandResult(RESULT_ACCEPTED)
+        if mode is Mode.OFFBOARD and self.flavor is Flavor.PX4 and not self.offboard_stream_ok:
+            return self._refuse(RESULT_TEMPORARILY_REJECTED,
+                                "Switching to Offboard denied: no offboard signal")
+        if mode is Mode.TAKEOFF:
+            return self.takeoff(float("nan"))
+        if mode in (Mode.LAND, Mode.RTL) and not self.airborne:
+            self.mode = mode
+            if self.armed:
+                self._disarm("Disarmed: landed")
+            return CommandResult(RESULT_ACCEPTED)
+        if self.mode is Mode.OFFBOARD:
+            self._pos_ctrl.reset()  # its integrators are stale after offboard flight
+            self._guided_sp = None
+            self._position_sp = None
+        self.mode = mode
+        self._hold_here()
+        if mode is Mode.LAND:
+            self._ref_vz = LAND_DESCENT_M_S
+        elif mode is Mode.RTL:
+            self._target = (0.0, 0.0, self._target[2])
+        return CommandResult(RESULT_ACCEPTED)
+
+    def takeoff(self, altitude_m: float) -> CommandResult:
+        """MAV_CMD_NAV_TAKEOFF: climb to ``altitude_m`` above home, then hold."""
+        if not self.armed:
+            return self._refuse(RESULT_DENIED, "Takeoff denied: disarmed")
+        if self.flavor is Flavor.ARDUPILOT and self.mode is not Mode.OFFBOARD:
+            return self._refuse(RESULT_DENIED, "Takeoff denied: mode is not GUIDED")
+        alt = DEFAULT_TAKEOFF_ALT_M if math.isnan(altitude_m) else altitude_m - HOME_ALT_AMSL_M
+        if not 0.5 <= alt <= 100.0:
+            return self._refuse(RESULT_DENIED, f"Takeoff denied: altitude {alt:.1f} m")
+        if not self.airborne:
+            self._start_flying()
+        self._hold_here()
+        self._guided_sp = None
+        self.mode = Mode.TAKEOFF
+        self._takeoff_target_z = -alt
+        self._ref_vz = -TAKEOFF_CLIMB_M_S
+        return CommandResult(RESULT_ACCEPTED)
+
+    def set_attitude_target(self, type_mask: int, body_rates_rad_s: Vec3,
+                            thrust: float) -> bool:
+        """SET_ATTITUDE_TARGET as PX4 applies it; returns False when it is not taken.
+
+        PX4 (mavlink_receiver.cpp) uses body rates when neither the roll- nor the
+        pitch-rate ignore bit (1, 2) is set, reads the scalar thrust 0..1 unless bit 64
+        is set, and only a setpoint with thrust counts as an offboard signal (PR 27627).
+        Attitude targets (bit 128 clear, rates ignored) are not emulated yet. ArduPilot:
+        see :meth:`_guided_attitude_target`.
+        """
+        if self.flavor is Flavor.ARDUPILOT:
+            return self._guided_attitude_target(type_mask, body_rates_rad_s, thrust)
+        if type_mask & 0b11 or type_mask & 64:
+            return False
+        values = (*body_rates_rad_s, thrust)
+        if not all(math.isfinite(v) for v in values):
+            return False
+        rates = body_rates_rad_s
+        if type_mask & 4:
+            rates = (rates[0], rates[1], 0.0)
+        t = self.t_s
+        if self._last_sp_s is None or t - self._last_sp_s >= 0.5:  # gap: < 2 Hz
+            self._stream_start_s = t
+        self._last_sp_s = t
+        self._offboard_sp = RateSetpoint(rates, min(1.0, max(0.0, thrust)), t)
+        self._position_sp = None
+        return True
+
+    def set_position_target(self, type_mask: int, position_m: Vec3, velocity_m_s: Vec3,
+                            acceleration_m_s2: Vec3, yaw_rad: float,
+                            yaw_rate_rad_s: float) -> bool:
+        """SET_POSITION_TARGET_LOCAL_NED (LOCAL_NED frame), flown by the built-in
+        position controller: PX4 in OFFBOARD (it counts as an offboard signal),
+        ArduPilot in GUIDED. type_mask bits 1-4 ignore position, 8-32 velocity,
+        64-256 acceleration, 1024 yaw, 2048 yaw rate; an ignored vector is zero
+        feed-forward (position: hold the current one). Returns False when not taken.
+        """
+        values = (*position_m, *velocity_m_s, *acceleration_m_s2)
+        use_pos = not type_mask & 0b111
+        use_vel = not type_mask & 0b111000
+        use_acc = not type_mask & 0b111000000
+        given = (values[0:3] if use_pos else ()) + (values[3:6] if use_vel else ()) + (
+            values[6:9] if use_acc else ())
+        if not given or not all(math.isfinite(v) for v in given):
+            return False
+        if self.flavor is Flavor.ARDUPILOT and self.mode is not Mode.OFFBOARD:
+            return False
+        t = self.t_s
+        if self.flavor is Flavor.PX4:
+            if self._last_sp_s is None or t - self._last_sp_s >= 0.5:
+                self._stream_start_s = t
+            self._last_sp_s = t
+        yaw = yaw_rad if not type_mask & 1024 and math.isfinite(yaw_rad) else None
+        rate = yaw_rate_rad_s if not type_mask & 2048 and math.isfinite(yaw_rate_rad_s) \
+            else 0.0
+        self._position_sp = PositionTarget(
+            tuple(position_m) if use_pos else None,
+            tuple(velocity_m_s) if use_vel else ZERO3,
+            tuple(acceleration_m_s2) if use_acc else ZERO3, yaw, rate, t)
+        self._offboard_sp = None
+        self._guided_sp = None
+        return True
+
+    def _guided_attitude_target(self, type_mask: int, rates: Vec3, thrust: float) -> bool:
+        """ArduPilot Copter GUIDED (GCS_MAVLink_Copter.cpp, rates since 4.2, PR 18833).
+
+        Only in GUIDED; the thrust field cannot be ignored (bit 64); body rates are used
+        when all three are given, a mix re-initialises guided (position hold); with the
+        attitude ignored (bit 128) the rates drive it. The thrust field is a climb rate
+        (0.5 hold, 1 climb at WPNAV_SPEED_UP, 0 descend at WPNAV_SPEED_DN) unless
+        GUID_OPTIONS bit 3 (8) makes it thrust. Attitude quaternions are not emulated yet.
+        """
+        if self.mode is not Mode.OFFBOARD or type_mask & 64 or not type_mask & 128:
+            return False
+        if not all(math.isfinite(v) for v in (*rates, thrust)):
+            return False
+        ignored = type_mask & 0b111
+        if ignored and ignored != 0b111:
+            self._guided_sp = None
+            self._hold_here()
+            return False
+        if ignored == 0b111:
+            rates = ZERO3
+        use_thrust = bool(int(self.params["GUID_OPTIONS"]) & 8)
+        if use_thrust:
+            climb, u = 0.0, min(1.0, max(0.0, thrust))
+        else:
+            c = min(1.0, max(0.0, thrust))
+            climb = (c - 0.5) * 2.0 * (APM_SPEED_UP_M_S if c > 0.5 else APM_SPEED_DN_M_S)
+            u = None
+        if not self.airborne and self.armed and (climb > 0.0 or (u is not None and u > 0.0)):
+            self._start_flying()  # a positive thrust or climb rate triggers takeoff
+            self._climb_int = 0.0
+        self._guided_sp = GuidedSetpoint(rates, climb, u, self.t_s)
+        self._position_sp = None
+        return True
+
+    def _guided_rate_control(self, meas) -> None:
+        sp = self._guided_sp
+        assert sp is not None
+        dt = OUTER_EVERY * PLANT_DT_S
+        if self.t_s - sp.t_s > self.params["GUID_TIMEOUT"]:
+            # Time-out: roll/pitch level, yaw rate zero, climb rate zero.
+            yaw = _yaw_of(meas.attitude_q)
+            q_level = (math.cos(0.5 * yaw), 0.0, 0.0, math.sin(0.5 * yaw))
+            g = self.cfg.pid
+            self._rate_cmd = px4_attitude_rates(meas.attitude_q, q_level, g.att_p_per_s, 0.0,
+                                                g.max_rate_rad_s)
+            climb, u = 0.0, None
+        else:
+            self._rate_cmd = sp.body_rates_rad_s
+            climb, u = sp.climb_rate_m_s, sp.thrust_normalized
+        if u is None:
+            # Vertical velocity PI (NED, down positive) -> collective thrust.
+            g = self.cfg.pid
+            e = -climb - meas.velocity_m_s[2]
+            self._climb_int = min(G_M_S2, max(-G_M_S2, self._climb_int
+                                               + g.vel_i_per_s2[2] * e * dt))
+            a_down = g.vel_p_per_s[2] * e + self._climb_int
+            r33 = max(0.3, q_body_z(meas.attitude_q)[2])
+            thrust_n = self.vehicle.mass_kg * (G_M_S2 - a_down) / r33
+            u = self._pos_ctrl.thrust_model.to_normalized(thrust_n)
+        self._thrust_u = u
+
+    # -- parameters ----------------------------------------------------------------------
+
+    def param_spec(self, name: str) -> ParamSpec | None:
+        return self._specs.get(name)
+
+    def set_param(self, name: str, value: float) -> bool:
+        """Set a parameter (clamped to its range); False for an unknown name or NaN."""
+        spec = self._specs.get(name)
+        if spec is None or not math.isfinite(value):
+            return False
+        v = min(spec.maximum, max(spec.minimum, value))
+        if v != value:
+            self._note(4, f"{name} clamped to {v:g}")
+        self.params[name] = float(round(v)) if spec.is_int else v
+        self._pos_ctrl = self._make_pos_ctrl()
+        return True
+
+    # -- internals -----------------------------------------------------------------------
+
+    def _make_pos_ctrl(self) -> PidPositionController:
+        p = self.params
+        if self.flavor is Flavor.PX4:
+            hover, fac = p["MPC_THR_HOVER"], p["THR_MDL_FAC"]
+            tilt = math.radians(p["MPC_TILTMAX_AIR"])
+        else:
+            hover, fac = p["MOT_THST_HOVER"], min(1.0, max(0.0, p["MOT_THST_EXPO"]))
+            tilt = math.radians(p["ANGLE_MAX"] / 100.0)
+        gains = dataclasses.replace(self.cfg.pid, max_tilt_rad=tilt)
+        return PidPositionController(self.vehicle.mass_kg,
+                                     ThrustModel(self.vehicle.mass_kg, hover, fac), gains)
+
+    def _note(self, severity: int, text: str) -> None:
+        self.status_texts.append((severity, text))
+
+    def _refuse(self, result: int, reason: str) -> CommandResult:
+        self._note(4, reason)  # MAV_SEVERITY_WARNING
+        return CommandResult(result, reason)
+
+    def _disarm(self, why: str) -> None:
+        self.armed = False
+        self.airborne = False
+        self._thrust_u = 0.0
+        self._takeoff_target_z = None
+        if self.flavor is Flavor.PX4 and self.mode in (Mode.LAND, Mode.RTL, Mode.TAKEOFF):
+            self.mode = Mode.HOLD  # PX4 leaves the auto modes after landing
+        elif self.mode is Mode.TAKEOFF:
+            self.mode = Mode.OFFBOARD  # ArduPilot: takeoff is part of GUIDED
+        self._note(6, why)
+
+    def _start_flying(self) -> None:
+        self.airborne = True
+        self._landed_since = None
+        self.rate_loop.reset(self.measurement.gyro_rad_s)
+        self._pos_ctrl.reset()
+
+    def _hold_here(self) -> None:
+        m = self.measurement
+        self._target = m.position_m
+        self._ref_z = m.position_m[2]
+        self._ref_vz = 0.0
+        self._target_yaw = _yaw_of(m.attitude_q)
+
+    def _position_control(self, meas) -> None:
+        dt = OUTER_EVERY * PLANT_DT_S
+        z = self._ref_z + self._ref_vz * dt
+        vz = self._ref_vz
+        if self._takeoff_target_z is not None and z <= self._takeoff_target_z:
+            z, vz = self._takeoff_target_z, 0.0
+        if self.mode is Mode.LAND:
+            z = min(z, 1.0)  # bound the reference 1 m below ground: bounded wind-up
+        self._ref_z = z
+        ref = Reference(self.t_s, (self._target[0], self._target[1], z), (0.0, 0.0, vz),
+                        yaw_rad=self._target_yaw)
+        sp = self._pos_ctrl.update(measured_state(meas), ref, dt)
+        self._rate_cmd, self._thrust_u = sp.body_rates_rad_s, sp.thrust_normalized
+
+    def _position_target_control(self, meas) -> None:
+        sp = self._position_sp
+        assert sp is not None
+        p = sp.position_m if sp.position_m is not None else meas.position_m
+        if not self.airborne and (p[2] < -0.2 or sp.velocity_m_s[2] < -0.1):
+            self._start_flying()  # a target above the ground takes off
+        if not self.airborne:
+            return
+        yaw = self._target_yaw if sp.yaw_rad is None else sp.yaw_rad
+        ref = Reference(self.t_s, p, sp.velocity_m_s, sp.acceleration_m_s2, yaw_rad=yaw,
+                        yaw_rate_rad_s=sp.yaw_rate_rad_s)
+        out = self._pos_ctrl.update(measured_state(meas), ref, OUTER_EVERY * PLANT_DT_S)
+        self._rate_cmd, self._thrust_u = out.body_rates_rad_s, out.thrust_normalized
+
+    def _supervise(self) -> None:
+        t = self.t_s
+        meas = self.measurement
+        # Offboard setpoint loss (PX4 COM_OF_LOSS_T -> COM_OBL_RC_ACT).
+        if self.mode is Mode.OFFBOARD and self.flavor is Flavor.PX4 and (
+                self._last_sp_s is None or t - self._last_sp_s > self.params["COM_OF_LOSS_T"]):
+            action = _PX4_LOSS_ACTION[int(self.params["COM_OBL_RC_ACT"])]
+            self._note(4, "Offboard signal lost: failsafe")
+            self._offboard_sp = None
+            self._position_sp = None
+            if action is None:
+                self._disarm("Disarmed: offboard loss")
+                self.mode = Mode.POSCTL
+            else:
+                # Leave offboard to a position hold here, then run the action.
+                self._pos_ctrl.reset()
+                self.mode = Mode.POSCTL
+                self._hold_here()
+                self.set_mode(action)
+        if not self.armed:
+            return
+        # Takeoff complete -> hold (PX4 AUTO.LOITER, ArduPilot stays GUIDED).
+        if self.mode is Mode.TAKEOFF and self._takeoff_target_z is not None \
+                and self._ref_z <= self._takeoff_target_z \
+                and abs(meas.position_m[2] - self._takeoff_target_z) <= TAKEOFF_DONE_M:
+            self._ref_z = self._takeoff_target_z
+            self._takeoff_target_z = None
+            self._ref_vz = 0.0
+            self.mode = Mode.HOLD if self.flavor is Flavor.PX4 else Mode.OFFBOARD
+            self._note(6, "Takeoff complete")
+        # RTL: over home -> descend.
+        if self.mode is Mode.RTL and self._ref_vz == 0.0 and math.hypot(
+                meas.position_m[0], meas.position_m[1]) < RTL_ARRIVED_M:
+            self._ref_vz = LAND_DESCENT_M_S
+        # Land detector (ground contact, not climbing) -> auto-disarm.
+        descending = self.mode in (Mode.LAND, Mode.RTL) and self._ref_vz > 0.0
+        if self.plant.on_ground and (descending or not self.airborne):
+            if self._landed_since is None:
+                self._landed_since = t
+                if self.airborne:
+                    self.airborne = False
+                    self._note(6, "Landing detected")
+            wait = LAND_DISARM_S[self.flavor.value] if descending else 10.0  # COM_DISARM_PRFLT
+            if t - self._landed_since >= wait:
+                self._disarm("Disarmed: landed")
+        elif self.airborne:
+            self._landed_since = None
+
+
+def _yaw_of(q: tuple[float, float, float, float]) -> float:
+    qw, qx, qy, qz = q
+    return math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
