@@ -1,0 +1,158 @@
+"""Companion-side parts of the offboard application: telemetry intake and clock mapping,
+geofence, and flight logs readable by pymavlink."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import common as mavlink
+
+from offboard.config import ConfigError
+from offboard.geofence import Geofence, geofence_from_table
+from offboard.telemetry import ClockMap, TelemetryIntake
+from offboard.tlog import TlogWriter, TraceWriter
+from offboard.trajectory import Circle, Hover
+
+MAV = mavlink.MAVLink(None, 1, 1)
+
+
+def test_clock_map_takes_the_least_delayed_sample():
+    # GIVEN remote samples at 0.00, 0.01, 0.02 s received 5, 2 and 9 ms late, local = remote
+    #       + 100 s + latency
+    # WHEN mapped
+    # THEN the offset is the minimum (100.002 s): a sample maps to its send time + 2 ms.
+    cm = ClockMap()
+    for remote, lat in ((0.00, 0.005), (0.01, 0.002), (0.02, 0.009)):
+        cm.update(remote, 100.0 + remote + lat)
+    assert cm.offset_s == pytest.approx(100.002)
+    assert cm.to_local(0.5) == pytest.approx(100.502)
+
+
+def test_clock_map_resets_on_autopilot_reboot():
+    cm = ClockMap()
+    cm.update(50.0, 1000.0)
+    cm.update(0.1, 1001.0)  # remote clock went back: reboot
+    assert cm.offset_s == pytest.approx(1000.9)
+
+
+def _pos(t_ms, p=(1.0, 2.0, -3.0), v=(0.5, 0.0, 0.0)):
+    return mavlink.MAVLink_local_position_ned_message(t_ms, *p, *v)
+
+
+def _att(t_ms, q=(1.0, 0.0, 0.0, 0.0), w=(0.0, 0.0, 0.1)):
+    return mavlink.MAVLink_attitude_quaternion_message(t_ms, *q, *w, [0.0] * 4)
+
+
+def _imu(t_us, acc=(0.0, 0.0, -9.80665)):
+    return mavlink.MAVLink_highres_imu_message(t_us, *acc, 0.0, 0.0, 0.1, 0, 0, 0, 0, 0, 0,
+                                               0, 0, 0)
+
+
+def test_intake_builds_state_once_position_and_attitude_known():
+    # GIVEN position at boot time 1.000 s, then IMU, then attitude at 1.004 s
+    # WHEN handled (received 1 ms after each stamp, local clock = boot time + 10 s)
+    # THEN no state until attitude arrives; then a state stamped 1.004 + 10.001 = 11.005 s
+    #      (mapped: remote time + the least offset seen, which includes the 1 ms latency), with
+    #      NED acceleration R f + g e3 = 0 for a level vehicle reading -g on z.
+    intake = TelemetryIntake()
+    assert intake.handle(_pos(1000), 11.001) is None
+    assert intake.handle(_imu(1_002_000), 11.003) is None
+    st = intake.handle(_att(1004), 11.005)
+    assert st is not None
+    assert st.t_s == pytest.approx(11.005, abs=1e-9)
+    assert st.position_m == (1.0, 2.0, -3.0) and st.velocity_m_s == (0.5, 0.0, 0.0)
+    assert st.acceleration_m_s2 == pytest.approx((0.0, 0.0, 0.0), abs=1e-9)
+    assert st.body_rates_rad_s == pytest.approx((0.0, 0.0, 0.1))
+    # A new position sample gives a new state.
+    st2 = intake.handle(_pos(1008, p=(1.1, 2.0, -3.0)), 11.009)
+    assert st2.t_s == pytest.approx(11.009, abs=1e-9) and st2.position_m[0] == 1.1
+
+
+def test_intake_rejects_nan_and_non_unit_quaternions():
+    intake = TelemetryIntake()
+    intake.handle(_pos(1000), 5.0)
+    assert intake.handle(_pos(1004, p=(math.nan, 0.0, 0.0)), 5.004) is None
+    assert intake.handle(_att(1004, q=(2.0, 0.0, 0.0, 0.0)), 5.004) is None
+    assert intake.rejected == 2
+    assert intake.state() is None  # attitude never accepted
+
+
+def test_intake_odometry_body_velocity_rotated_to_ned():
+    # GIVEN ODOMETRY with pose in LOCAL_NED, velocity in BODY_FRD, yawed 90 deg (east)
+    # THEN body-forward 2 m/s is 2 m/s east in NED.
+    c = math.cos(math.pi / 4)
+    msg = mavlink.MAVLink_odometry_message(
+        2_000_000, 1, 12, 0.0, 0.0, -5.0, [c, 0.0, 0.0, c], 2.0, 0.0, 0.0, 0.0, 0.0, 0.0,
+        [math.nan] * 21, [math.nan] * 21, 0, 0, 0)
+    st = TelemetryIntake().handle(msg, 3.0)
+    assert st.velocity_m_s == pytest.approx((0.0, 2.0, 0.0), abs=1e-9)
+
+
+def test_stream_rate_and_age_tracked():
+    intake = TelemetryIntake()
+    for k in range(50):
+        intake.handle(_pos(1000 + 10 * k), 1.0 + 0.01 * k)
+        intake.handle(_att(1000 + 10 * k), 1.0 + 0.01 * k)
+    assert intake.rate_hz("LOCAL_POSITION_NED") == pytest.approx(100.0, rel=0.01)
+    # Last samples at boot 1.49 s -> local 1.49 s; at local 1.6 s they are 0.11 s old.
+    assert intake.age_s(1.6) == pytest.approx(0.11, abs=1e-6)
+
+
+def test_geofence_box_and_cylinder():
+    box = Geofence("box", (-20.0, -20.0, -30.0), (20.0, 20.0, 0.0), margin_m=1.0)
+    assert box.violation((0.0, 0.0, -10.0)) is None
+    assert "north" in box.violation((21.0, 0.0, -10.0))
+    assert "down" in box.violation((0.0, 0.0, -31.0))
+    cyl = Geofence("cylinder", (0.0, 0.0, -30.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), 15.0)
+    assert cyl.violation((10.0, 10.0, -5.0)) is None
+    assert "radius" in cyl.violation((11.0, 11.0, -5.0))
+
+
+def test_geofence_checks_the_whole_trajectory_with_margin():
+    # GIVEN the 10.2 m aggressive circle around the origin at 20 m
+    circle = Circle((0.0, 0.0, -20.0), 10.2, 14.3, 5.0, 12.0)
+    # THEN a 12 m cylinder fence with 1 m margin admits it, an 11 m one does not.
+    ok = Geofence("cylinder", (0, 0, -40.0), (0, 0, 0.0), (0.0, 0.0, 0.0), 12.0, 1.0)
+    assert ok.check_trajectory(circle) is None
+    tight = Geofence("cylinder", (0, 0, -40.0), (0, 0, 0.0), (0.0, 0.0, 0.0), 11.0, 1.0)
+    breach = tight.check_trajectory(circle)
+    assert breach is not None and "radius" in breach.reason
+    assert Geofence("box", (-5, -5, -15.0), (5, 5, 0.0)).check_trajectory(
+        Hover((0.0, 0.0, -20.0), 1.0)) is not None
+
+
+def test_geofence_table_errors_name_key():
+    with pytest.raises(ConfigError, match=r"p.toml: geofence.min_m\[0\]"):
+        geofence_from_table({"kind": "box", "min_m": [5, 0, -5], "max_m": [1, 1, 0]}, "p.toml")
+    with pytest.raises(ConfigError, match="geofence.kind"):
+        geofence_from_table({"kind": "sphere"}, "p.toml")
+
+
+def test_tlog_is_readable_by_pymavlink(tmp_path):
+    # GIVEN heartbeats and a position written with TlogWriter
+    # WHEN pymavlink opens the .tlog
+    # THEN it reads the same messages back with their timestamps.
+    path = tmp_path / "flight.tlog"
+    log = TlogWriter(path)
+    hb = mavlink.MAVLink_heartbeat_message(2, 12, 0, 0, 4, 3)
+    log.write(hb.pack(MAV), unix_time_s=1_700_000_000.0)
+    log.write(_pos(1234).pack(MAV), unix_time_s=1_700_000_000.5)
+    log.close()
+    log.close()  # idempotent
+    conn = mavutil.mavlink_connection(str(path))
+    m1 = conn.recv_match(blocking=False)
+    m2 = conn.recv_match(blocking=False)
+    assert m1.get_type() == "HEARTBEAT" and m2.get_type() == "LOCAL_POSITION_NED"
+    assert m2.time_boot_ms == 1234
+    assert m2._timestamp == pytest.approx(1_700_000_000.5)
+
+
+def test_trace_writer_rejects_wrong_width_and_flushes(tmp_path):
+    tr = TraceWriter(tmp_path / "t.csv", ["t_s", "x_m"])
+    tr.write([0.0, 1.0])
+    with pytest.raises(ValueError, match="2 columns"):
+        tr.write([0.0])
+    tr.close()
+    assert (tmp_path / "t.csv").read_text().splitlines() == ["t_s,x_m", "0.0,1.0"]
