@@ -20,6 +20,7 @@ test: $(STAMP)
 	$(VENV)/bin/pytest -q
 
 demo: $(STAMP)
+	$(VENV)/bin/offboard demo --profile mission_profiles/aggressive_circle.toml --json out/demo.json
 	$(VENV)/bin/offboard evaluate --profile mission_profiles/aggressive_circle.toml \
 		--seeds 3 --controllers pid,tc_eso,proposed --json out/evaluate.json --plots out/plots
 

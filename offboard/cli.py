@@ -51,6 +51,36 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--json", metavar="OUT", help="write the summary JSON here")
     ev.add_argument("--plots", metavar="DIR", help="write the figures (PNG) here (first seed)")
 
+    fl = sub.add_parser("fly", help="fly a profile on a PX4/ArduPilot vehicle over MAVLink")
+    fl.add_argument("--connect", default="udpin://0.0.0.0:14540",
+                    help="udpin://HOST:PORT, udpout://HOST:PORT, tcp://HOST:PORT, "
+                    "serial:///dev/ttyAMA0:921600 (default PX4's offboard port)")
+    fl.add_argument("--profile", default="mission_profiles/aggressive_circle.toml")
+    fl.add_argument("--controller", choices=CONTROLLERS, default="proposed")
+    fl.add_argument("--mass-kg", type=float, help="vehicle mass (default: the profile's preset)")
+    fl.add_argument("--rate-hz", type=float, default=250.0, help="setpoint rate cap")
+    fl.add_argument("--log-dir", default="logs")
+    fl.add_argument("--configure", action="store_true",
+                    help="ArduPilot: set GUID_OPTIONS bit 3 (thrust as thrust) if missing")
+    fl.add_argument("--no-land-on-failsafe", action="store_true",
+                    help="after a failsafe hold, stay in hold instead of landing")
+    fl.add_argument("--system-id", type=int, default=1, help="our MAVLink system id")
+    fl.add_argument("--signing-key", help="MAVLink 2 signing key file (32 bytes or 64 hex)")
+    fl.add_argument("--json", metavar="OUT", help="write the flight summary here")
+
+    de = sub.add_parser("demo", help="fly a profile on the bundled plant over real MAVLink")
+    de.add_argument("--profile", default="mission_profiles/aggressive_circle.toml")
+    de.add_argument("--flavor", choices=("px4", "ardupilot"), default="px4")
+    de.add_argument("--controller", choices=CONTROLLERS, default="proposed")
+    de.add_argument("--log-dir", default="logs")
+    de.add_argument("--seed", type=int, default=0)
+    de.add_argument("--json", metavar="OUT", help="write the flight summary here")
+
+    pl = sub.add_parser("plot", help="draw the evaluate figures from a flight's trace")
+    pl.add_argument("log", help="a flight trace, logs/flight-*.csv")
+    pl.add_argument("--out", default=None, help="output folder (default: next to the log)")
+    pl.add_argument("--label", default="proposed", help="controller name for the legend")
+
     be = sub.add_parser("bench", help="benchmark the per-tick paths (JSON out)")
     be.add_argument("--json", metavar="OUT", help="write the results JSON here")
     be.add_argument("--repeat", type=int, default=2000, help="samples per micro-benchmark")
@@ -96,9 +126,67 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def _finish_flight(summary: dict, json_out: str | None) -> int:
+    from offboard.app import format_summary, write_summary
+
+    print(format_summary(summary))
+    if json_out:
+        write_summary(summary, json_out)
+        print(f"wrote {json_out}")
+    if summary.get("result") != "done":
+        print(f"offboard: flight ended in {summary.get('result')}: "
+              f"{summary.get('error', summary.get('transitions', [[0, '', '']])[-1][2])}",
+              file=sys.stderr)
+        return 1
+    return 0
+
+
+def _cmd_fly(args: argparse.Namespace) -> int:
+    import asyncio
+
+    from offboard.app import FlyArgs, fly
+
+    summary = asyncio.run(fly(FlyArgs(
+        args.connect, args.profile, args.controller, args.mass_kg, args.rate_hz, args.log_dir,
+        args.configure, not args.no_land_on_failsafe, args.system_id, args.signing_key)))
+    return _finish_flight(summary, args.json)
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    import asyncio
+
+    from offboard.app import demo
+
+    summary = asyncio.run(demo(args.profile, args.flavor, args.controller, args.log_dir,
+                               args.seed))
+    return _finish_flight(summary, args.json)
+
+
+def _cmd_plot(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from offboard.plots import FlightTrace, write_plots
+
+    try:
+        trace = FlightTrace(args.log)
+    except (OSError, KeyError, ValueError) as exc:
+        print(f"offboard plot: {args.log}: {exc}", file=sys.stderr)
+        return 2
+    out = args.out or str(Path(args.log).with_suffix("")) + "-plots"
+    paths = write_plots({args.label: trace}, out, f"({Path(args.log).name})")
+    print(f"wrote {len(paths)} figures to {out}")
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
+        if args.command == "plot":
+            return _cmd_plot(args)
+        if args.command == "fly":
+            return _cmd_fly(args)
+        if args.command == "demo":
+            return _cmd_demo(args)
         if args.command == "evaluate":
             return _cmd_evaluate(args)
         if args.command == "bench":

@@ -98,7 +98,8 @@ def write_plots(traces: Mapping[str, Any], out_dir: str | Path, title: str = "")
         ("fig4_d_f.png", "t_s", "d_f_hat_n", "d_f_true_n", "N", "d_f"),
         ("fig5_d_l.png", "t_inner_s", "d_l_hat_rad_s2", "d_l_true_rad_s2", "rad/s^2", "d_l"),
     ):
-        observed = {n: tr for n, tr in traces.items() if getattr(tr, hat_attr) is not None}
+        observed = {n: tr for n, tr in traces.items()
+                    if getattr(tr, hat_attr, None) is not None}
         if not observed:
             continue
         # Left: the whole run; right: a 2 s window in the middle, where the ESO's
@@ -112,15 +113,14 @@ def write_plots(traces: Mapping[str, Any], out_dir: str | Path, title: str = "")
         for i in range(3):
             for col, sel in ((0, slice(None)), (1, win)):
                 ax = axs[i, col]
-                ax.plot(t_ref[sel], getattr(ref_tr, true_attr)[sel, i], color="0.3", lw=0.7,
-                        label="truth")
-                for name in ("tc_eso", "proposed"):
-                    if name in observed:
-                        tr = observed[name]
-                        t = getattr(tr, t_attr)
-                        keep = sel if col == 0 else (t >= mid - 1.0) & (t <= mid + 1.0)
-                        ax.plot(t[keep], getattr(tr, hat_attr)[keep, i], color=COLORS[name],
-                                lw=0.8 if col else 0.6, alpha=0.9, label=LABELS[name])
+                truth = getattr(ref_tr, true_attr, None)
+                if truth is not None:  # a flight log has no truth
+                    ax.plot(t_ref[sel], truth[sel, i], color="0.3", lw=0.7, label="truth")
+                for name, tr in observed.items():
+                    t = getattr(tr, t_attr)
+                    keep = sel if col == 0 else (t >= mid - 1.0) & (t <= mid + 1.0)
+                    ax.plot(t[keep], getattr(tr, hat_attr)[keep, i], color=COLORS.get(name),
+                            lw=0.8 if col else 0.6, alpha=0.9, label=LABELS.get(name, name))
                 ax.grid(alpha=0.3)
             axs[i, 0].set_ylabel(f"{sym},{AXES[i][0]} [{unit}]")
         num = "4" if sym == "d_f" else "5"
@@ -132,3 +132,38 @@ def write_plots(traces: Mapping[str, Any], out_dir: str | Path, title: str = "")
         axs[-1, 1].set_xlabel("time [s]")
         save(fig, fig_name)
     return written
+
+
+class FlightTrace:
+    """A flight's controller trace (``offboard fly`` CSV) with ClosedLoopTrace's attributes.
+
+    Positions are the companion's estimates (there is no truth in flight); ``d_f_true_n``
+    and the rotational-loop series are absent.
+    """
+
+    d_f_true_n = None
+    t_inner_s = None
+    d_l_hat_rad_s2 = None
+    d_l_true_rad_s2 = None
+
+    def __init__(self, path: str | Path, phases: tuple[str, ...] = ("track",)) -> None:
+        import csv
+
+        with open(path, newline="") as f:
+            rows = [r for r in csv.DictReader(f) if not phases or r["phase"] in phases]
+        if not rows:
+            raise ValueError(f"{path}: no trace rows in phases {', '.join(phases)}")
+
+        def cols(*names: str) -> np.ndarray:
+            return np.array([[float(r[n]) for n in names] for r in rows])
+
+        t = cols("t_s")[:, 0]
+        self.t_s = t - t[0]  # seconds since the first plotted row
+        self.ref_position_m = cols("ref_x_m", "ref_y_m", "ref_z_m")
+        self.ref_velocity_m_s = cols("ref_vx_m_s", "ref_vy_m_s", "ref_vz_m_s")
+        self.ref_acceleration_m_s2 = cols("ref_ax_m_s2", "ref_ay_m_s2", "ref_az_m_s2")
+        self.position_m = cols("x_m", "y_m", "z_m")
+        self.velocity_m_s = cols("vx_m_s", "vy_m_s", "vz_m_s")
+        self.acceleration_m_s2 = cols("ax_m_s2", "ay_m_s2", "az_m_s2")
+        d_f = cols("d_fx_n", "d_fy_n", "d_fz_n")
+        self.d_f_hat_n = None if np.isnan(d_f).all() else d_f

@@ -14,6 +14,14 @@ motor would; the built-in controller maps newtons back through its own thrust mo
 built from the flavour's parameters (MPC_THR_HOVER/THR_MDL_FAC or
 MOT_THST_HOVER/MOT_THST_EXPO), so setting those changes behaviour.
 
+Attitude targets (SET_ATTITUDE_TARGET with the attitude used) are flown by PX4's
+attitude P law (``px4_attitude_rates``, MC_ROLL_P/MC_PITCH_P/MC_YAW_P 6.5/6.5/2.8) at
+250 Hz into the same rate loop. The built-in controllers use PX4's default gains
+(``BUILTIN_PID_OVERRIDES``), not the ``[pid]`` gains tuned for the paper's 2 g circle.
+Faults (``sitl_plant.faults``) are scheduled with :meth:`Autopilot.schedule_fault`.
+Disarmed, the rotors are commanded 0 and spin down through the plant's motor model, then
+stop (``motor_efficiency`` 0, see :meth:`Autopilot._apply_motor_efficiency`).
+
 Facts checked against the autopilots are cited in ``/work/shared/PROTOCOL_NOTES.md``
 (custom_mode union: PX4 ``px4_custom_mode.h``; offboard rules and COM_OBL_RC_ACT:
 ``commander_params.c``; SET_ATTITUDE_TARGET type_mask: ``mavlink_receiver.cpp``;
@@ -27,15 +35,21 @@ import math
 from collections import deque
 from dataclasses import dataclass
 from enum import Enum, StrEnum
+from functools import cache
+from typing import Any, NamedTuple
 
 from offboard.control.allocation import Allocator
 from offboard.control.cascade import ControllerConfig, make_rate_loop
 from offboard.control.pid import PidPositionController, px4_attitude_rates
-from offboard.control.rotation import q_body_z
+from offboard.control.rotation import q_body_z, q_normalize
 from offboard.control.thrust_model import G_M_S2, ThrustModel
-from offboard.types import ZERO3, Reference, Vec3
+from offboard.controller_config import load_controller_config
+from offboard.types import ZERO3, Quat, Reference, Vec3
+from sitl_plant.faults import FaultEvent, FaultKind, FaultLogEntry
 from sitl_plant.lockstep import measured_state, rotor_geometry
 from sitl_plant.physics import (
+    GustEvent,
+    Measurement,
     QuadrotorPlant,
     SensorConfig,
     Sensors,
@@ -82,6 +96,44 @@ APM_SPEED_DN_M_S = 1.5  # ArduPilot WPNAV_SPEED_DN default 150 cm/s
 HOME_ALT_AMSL_M = 0.0
 """Stated geodetic origin: home is at 0 m AMSL, so PX4's AMSL takeoff altitude (param7)
 equals the height above home."""
+APM_UNIT_Q_TOL = 1e-3
+"""ArduPilot ``Quaternion::is_unit_length``: ``|q.q - 1| < 1e-3``; GUIDED drops a
+SET_ATTITUDE_TARGET whose used quaternion fails it (``GCS_MAVLink_Copter.cpp``)."""
+SPUN_DOWN_FRACTION = 1.01
+"""Disarmed rotors count as stopped once within 1 % of the plant's idle clamp."""
+_NAN3: Vec3 = (math.nan, math.nan, math.nan)
+_NAN4: Quat = (math.nan, math.nan, math.nan, math.nan)
+_HALF_STEP_S = 0.5 * PLANT_DT_S  # fault windows are compared to the clock with this slack
+
+BUILTIN_PID_OVERRIDES: dict[str, Any] = {
+    "pid": {
+        # PX4 defaults (mc_pos_control_params.c): MPC_XY_P 0.95, MPC_Z_P 1 [m/s per m];
+        # MPC_XY_VEL_P_ACC 1.8, MPC_Z_VEL_P_ACC 4 [m/s^2 per m/s]; MPC_XY_VEL_I_ACC 0.4,
+        # MPC_Z_VEL_I_ACC 2 [m/s^2 per m]; MPC_XY_VEL_D_ACC 0.2, MPC_Z_VEL_D_ACC 0;
+        # MPC_XY_VEL_MAX 12 m/s; MPC_TILTMAX_AIR 45 deg (the tilt is then taken from the
+        # flavour's MPC_TILTMAX_AIR / ANGLE_MAX parameter). Attitude: MC_ROLL_P,
+        # MC_PITCH_P 6.5, MC_YAW_P 2.8 [rad/s per rad]; MC_ROLLRATE_MAX, MC_PITCHRATE_MAX
+        # 220 deg/s, MC_YAWRATE_MAX 200 deg/s.
+        "pos_p_per_s": [0.95, 0.95, 1.0],
+        "vel_p_per_s": [1.8, 1.8, 4.0],
+        "vel_i_per_s2": [0.4, 0.4, 2.0],
+        "vel_d": [0.2, 0.2, 0.0],
+        "max_speed_xy_m_s": 12.0,
+        "max_tilt_deg": 45.0,
+        "att_p_per_s": [6.5, 6.5, 2.8],
+        "max_rate_deg_s": [220.0, 220.0, 200.0],
+    },
+}
+"""Gains of the autopilot's own controller (takeoff, hold, land, RTL, position targets,
+the attitude loop of attitude targets), merged over ``offboard/defaults/controller.toml``
+whose ``[pid]`` section is tuned for the paper's 2 g circle (20 m/s, 70 deg): a real
+autopilot flies its defaults, and this controller is the comparator for offboard flight."""
+
+
+@cache
+def builtin_controller_config() -> ControllerConfig:
+    """The controller config with ``BUILTIN_PID_OVERRIDES`` (loaded once, frozen)."""
+    return load_controller_config(BUILTIN_PID_OVERRIDES, "<autopilot>")
 
 
 class Flavor(StrEnum):
@@ -180,9 +232,14 @@ class CommandResult:
 
 @dataclass(frozen=True, slots=True)
 class RateSetpoint:
+    """PX4 OFFBOARD SET_ATTITUDE_TARGET: body rates, or with ``attitude_q`` an attitude
+    target (``body_rates_rad_s`` then holds the yaw-rate feed-forward only)."""
+
     body_rates_rad_s: Vec3
     thrust_normalized: float
     t_s: float
+    attitude_q: Quat | None = None  # body FRD -> NED, unit
+    type_mask: int = 128
 
 
 @dataclass(frozen=True, slots=True)
@@ -195,6 +252,7 @@ class PositionTarget:
     yaw_rad: float | None
     yaw_rate_rad_s: float
     t_s: float
+    type_mask: int = 0
 
 
 @dataclass(frozen=True, slots=True)
@@ -206,10 +264,56 @@ class GuidedSetpoint:
     climb_rate_m_s: float
     thrust_normalized: float | None
     t_s: float
+    attitude_q: Quat | None = None  # body FRD -> NED, unit; rates are feed-forward then
+    type_mask: int = 128
+    thrust_field: float = math.nan  # the message's thrust field as received
+
+
+class AttitudeTargetEcho(NamedTuple):
+    """What the attitude/rate loops follow, for ATTITUDE_TARGET (id 83).
+
+    ``q`` body FRD -> NED (NaN when the attitude is not controlled: rate targets);
+    ``body_rates_rad_s`` the rate setpoint or feed-forward [rad/s] (NaN where ignored);
+    ``thrust`` normalized 0..1 (ArduPilot climb-rate mode: the field as received);
+    ``type_mask`` as ATTITUDE_TARGET's (1, 2, 4 rates, 64 thrust, 128 attitude ignored).
+    """
+
+    time_s: float
+    q: Quat
+    body_rates_rad_s: Vec3
+    thrust: float
+    type_mask: int
+
+
+class PositionTargetEcho(NamedTuple):
+    """The position target being flown, for POSITION_TARGET_LOCAL_NED (id 85), LOCAL_NED.
+
+    NED [m, m/s, m/s^2, rad, rad/s]; NaN where the ``type_mask`` ignores a field (bits
+    as SET_POSITION_TARGET_LOCAL_NED: 1-4 position, 8-32 velocity, 64-256 acceleration,
+    1024 yaw, 2048 yaw rate).
+    """
+
+    time_s: float
+    type_mask: int
+    position_m: Vec3
+    velocity_m_s: Vec3
+    acceleration_m_s2: Vec3
+    yaw_rad: float
+    yaw_rate_rad_s: float
 
 
 class Autopilot:
-    """One emulated autopilot and its airframe, advanced by :meth:`step` (1 ms)."""
+    """One emulated autopilot and its airframe, advanced by :meth:`step` (1 ms).
+
+    ``cfg`` supplies the rate loop (the paper's rotational subsystem); the built-in
+    position and attitude controllers use :func:`builtin_controller_config` (PX4
+    defaults), available as ``builtin_cfg``.
+
+    For the link layer (read-only): ``attitude_target`` and ``position_target`` (the
+    targets being applied, to echo as ATTITUDE_TARGET / POSITION_TARGET_LOCAL_NED),
+    ``telemetry_suppressed`` (a telemetry-dropout fault is active: send no telemetry),
+    ``fault_log``; faults are added with :meth:`schedule_fault`.
+    """
 
     def __init__(
         self,
@@ -231,6 +335,7 @@ class Autopilot:
         self.rate_loop = make_rate_loop("proposed", cfg, vehicle.inertia_kg_m2,
                                         vehicle.motor_time_constant_s)
         self.allocator = Allocator(rotor_geometry(vehicle))
+        self.builtin_cfg = builtin_controller_config()
         self._specs = _param_table(self.flavor, vehicle)
         self.params: dict[str, float] = {k: s.default for k, s in self._specs.items()}
         self._pos_ctrl = self._make_pos_ctrl()
@@ -254,6 +359,19 @@ class Autopilot:
         self._climb_int = 0.0
         self._stream_start_s: float | None = None
         self._last_sp_s: float | None = None
+        self._att_echo: AttitudeTargetEcho | None = None
+        self._pos_echo: PositionTargetEcho | None = None
+        # Faults: every scheduled event, the ones currently active, the transitions.
+        self._faults: list[FaultEvent] = []
+        self._active_faults: list[FaultEvent] = []
+        self._fault_pending: list[FaultEvent] = []  # not started yet
+        self._next_fault_s = math.inf  # the next start or end, to skip the check per step
+        self.fault_log: list[FaultLogEntry] = []
+        self._spike: tuple[Vec3, Vec3, Vec3] | None = None  # position, velocity, gyro
+        self._telemetry_suppressed = False
+        self._fault_efficiency: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)
+        self._spun_down = False
+        self._apply_motor_efficiency()
 
     # -- time ---------------------------------------------------------------------------
 
@@ -267,12 +385,22 @@ class Autopilot:
         k = self._steps
         self._supervise()
         meas = self.sensors.measure()
+        if self._spike is not None:
+            meas = self._spiked(meas)
         self.measurement = meas
         rotor_cmd: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0)  # clamped to idle by the plant
         if self.armed and self.mode is Mode.OFFBOARD and self._offboard_sp is not None \
                 and self.flavor is Flavor.PX4:
-            self._rate_cmd = self._offboard_sp.body_rates_rad_s
-            self._thrust_u = self._offboard_sp.thrust_normalized
+            sp = self._offboard_sp
+            if sp.attitude_q is None:
+                self._rate_cmd = sp.body_rates_rad_s
+            elif k % OUTER_EVERY == 0:
+                # PX4 mc_att_control (AttitudeControl::update) at 250 Hz, yaw-rate ff.
+                g = self.builtin_cfg.pid
+                self._rate_cmd = px4_attitude_rates(meas.attitude_q, sp.attitude_q,
+                                                    g.att_p_per_s, sp.body_rates_rad_s[2],
+                                                    g.max_rate_rad_s)
+            self._thrust_u = sp.thrust_normalized
             if self._thrust_u > 0.0 and not self.airborne:
                 self._start_flying()
             fly = self.airborne
@@ -296,10 +424,14 @@ class Autopilot:
             alloc = self.allocator.allocate(thrust_n, tau)
             self.rate_loop.applied(alloc.torque_n_m, alloc.saturated)
             rotor_cmd = alloc.rotor_speeds_rad_s
+        if not self.armed and not self._spun_down:
+            self._apply_motor_efficiency()
         self.wind.step(PLANT_DT_S)
         self.plant.step(rotor_cmd)
         self.sensors.record(self.plant)
         self._steps += 1
+        if self.t_s >= self._next_fault_s - _HALF_STEP_S:
+            self._update_faults()
 
     def run_for(self, duration_s: float) -> None:
         """Lockstep helper: advance ``duration_s`` of simulated time."""
@@ -326,6 +458,38 @@ class Autopilot:
         if self.mode is Mode.TAKEOFF:
             return LANDED_TAKEOFF
         return LANDED_IN_AIR
+
+    @property
+    def attitude_target(self) -> AttitudeTargetEcho | None:
+        """The attitude/rate target being applied (for ATTITUDE_TARGET), None when
+        disarmed or on the ground with no target: offboard attitude or rate setpoints
+        (stamped when received) or the built-in controller's output (250 Hz).
+        ``(time_s, q, body_rates_rad_s, thrust, type_mask)``."""
+        return self._att_echo if self.armed else None
+
+    @property
+    def position_target(self) -> PositionTargetEcho | None:
+        """The position target being flown (for POSITION_TARGET_LOCAL_NED), None when
+        none is: an offboard SET_POSITION_TARGET_LOCAL_NED as received (ignored fields
+        NaN), or the built-in controller's reference in takeoff/hold/land/RTL (type_mask
+        0). ``(time_s, type_mask, position_m, velocity_m_s, acceleration_m_s2, yaw_rad,
+        yaw_rate_rad_s)``."""
+        return self._pos_echo if self.armed else None
+
+    @property
+    def telemetry_suppressed(self) -> bool:
+        """True while a ``telemetry_dropout`` fault is active: the link sends nothing."""
+        return self._telemetry_suppressed
+
+    @property
+    def faults(self) -> tuple[FaultEvent, ...]:
+        """Every scheduled fault, in scheduling order."""
+        return tuple(self._faults)
+
+    @property
+    def active_faults(self) -> tuple[FaultEvent, ...]:
+        """The faults active now."""
+        return tuple(self._active_faults)
 
     @property
     def offboard_stream_ok(self) -> bool:
@@ -370,6 +534,7 @@ class Autopilot:
                 return self._refuse(RESULT_DENIED, "Arming denied: no offboard signal")
         self.armed = True
         self._landed_since = self.t_s
+        self._apply_motor_efficiency()
         self._note(6, "Armed")
         return CommandResult(RESULT_ACCEPTED)
 
@@ -438,31 +603,56 @@ class Autopilot:
         return CommandResult(RESULT_ACCEPTED)
 
     def set_attitude_target(self, type_mask: int, body_rates_rad_s: Vec3,
-                            thrust: float) -> bool:
+                            thrust: float, q: Quat | None = None) -> bool:
         """SET_ATTITUDE_TARGET as PX4 applies it; returns False when it is not taken.
 
-        PX4 (mavlink_receiver.cpp) uses body rates when neither the roll- nor the
-        pitch-rate ignore bit (1, 2) is set, reads the scalar thrust 0..1 unless bit 64
-        is set, and only a setpoint with thrust counts as an offboard signal (PR 27627).
-        Attitude targets (bit 128 clear, rates ignored) are not emulated yet. ArduPilot:
-        see :meth:`_guided_attitude_target`.
+        ``q`` is the message's attitude (w, x, y, z), body FRD -> NED (MAVLink: it
+        rotates LOCAL_NED to BODY_FRD axes, the same quaternion as ATTITUDE_QUATERNION
+        reports); ``None`` (callers that do not pass it) refuses attitude targets.
+
+        PX4 (mavlink_receiver.cpp): with the attitude used (bit 128 clear) it flies ``q``
+        (normalized) with scalar thrust 0..1 and takes only the yaw rate as feed-forward
+        (``yaw_sp_move_rate``, unless bit 4); otherwise it uses body rates when neither
+        the roll- nor the pitch-rate ignore bit (1, 2) is set. It reads the thrust unless
+        bit 64 is set, and only a setpoint with thrust counts as an offboard signal
+        (PR 27627). The attitude loop is PX4's P law (``px4_attitude_rates``, MC_*_P
+        6.5/6.5/2.8) into the rate loop. ArduPilot: see :meth:`_guided_attitude_target`.
         """
         if self.flavor is Flavor.ARDUPILOT:
-            return self._guided_attitude_target(type_mask, body_rates_rad_s, thrust)
-        if type_mask & 0b11 or type_mask & 64:
+            return self._guided_attitude_target(type_mask, body_rates_rad_s, thrust, q)
+        use_att = not type_mask & 128
+        if type_mask & 64 or (use_att and q is None) or (not use_att and type_mask & 0b11):
             return False
-        values = (*body_rates_rad_s, thrust)
+        values = (*body_rates_rad_s, thrust, *(q if use_att else ()))
         if not all(math.isfinite(v) for v in values):
             return False
-        rates = body_rates_rad_s
-        if type_mask & 4:
-            rates = (rates[0], rates[1], 0.0)
+        q_d: Quat | None = None
+        if use_att:
+            # mavlink_receiver.cpp: `if (attitude) {... yaw_sp_move_rate = (type_mask &
+            # ..._BODY_YAW_RATE_IGNORE) ? NAN : body_yaw_rate ...} else if (body_rates)`:
+            # the attitude wins over rates, and only the yaw rate is feed-forward.
+            if math.sqrt(sum(c * c for c in q)) < 1e-6:
+                return False
+            q_d = q_normalize(tuple(float(c) for c in q))
+            rates = (0.0, 0.0, 0.0 if type_mask & 4 else float(body_rates_rad_s[2]))
+        else:
+            rates = body_rates_rad_s
+            if type_mask & 4:
+                rates = (rates[0], rates[1], 0.0)
         t = self.t_s
         if self._last_sp_s is None or t - self._last_sp_s >= 0.5:  # gap: < 2 Hz
             self._stream_start_s = t
         self._last_sp_s = t
-        self._offboard_sp = RateSetpoint(rates, min(1.0, max(0.0, thrust)), t)
+        u = min(1.0, max(0.0, thrust))
+        self._offboard_sp = RateSetpoint(rates, u, t, q_d, type_mask)
         self._position_sp = None
+        if use_att:
+            echo_rates = (math.nan, math.nan, math.nan if type_mask & 4 else rates[2])
+        else:
+            echo_rates = rates
+        if self.mode is Mode.OFFBOARD:  # streamed before the switch: not applied yet
+            self._att_echo = AttitudeTargetEcho(t, q_d or _NAN4, echo_rates, u, type_mask)
+            self._pos_echo = None
         return True
 
     def set_position_target(self, type_mask: int, position_m: Vec3, velocity_m_s: Vec3,
@@ -495,24 +685,41 @@ class Autopilot:
         self._position_sp = PositionTarget(
             tuple(position_m) if use_pos else None,
             tuple(velocity_m_s) if use_vel else ZERO3,
-            tuple(acceleration_m_s2) if use_acc else ZERO3, yaw, rate, t)
+            tuple(acceleration_m_s2) if use_acc else ZERO3, yaw, rate, t, type_mask)
         self._offboard_sp = None
         self._guided_sp = None
+        if self.mode is not Mode.OFFBOARD:
+            return True  # PX4: streamed before the switch, not applied yet
+        self._pos_echo = PositionTargetEcho(
+            t, type_mask, tuple(position_m) if use_pos else _NAN3,
+            tuple(velocity_m_s) if use_vel else _NAN3,
+            tuple(acceleration_m_s2) if use_acc else _NAN3,
+            math.nan if yaw is None else yaw, rate if not type_mask & 2048 else math.nan)
         return True
 
-    def _guided_attitude_target(self, type_mask: int, rates: Vec3, thrust: float) -> bool:
+    def _guided_attitude_target(self, type_mask: int, rates: Vec3, thrust: float,
+                                q: Quat | None = None) -> bool:
         """ArduPilot Copter GUIDED (GCS_MAVLink_Copter.cpp, rates since 4.2, PR 18833).
 
         Only in GUIDED; the thrust field cannot be ignored (bit 64); body rates are used
         when all three are given, a mix re-initialises guided (position hold); with the
-        attitude ignored (bit 128) the rates drive it. The thrust field is a climb rate
-        (0.5 hold, 1 climb at WPNAV_SPEED_UP, 0 descend at WPNAV_SPEED_DN) unless
-        GUID_OPTIONS bit 3 (8) makes it thrust. Attitude quaternions are not emulated yet.
+        attitude ignored (bit 128) the rates drive it, with the attitude used ``q`` must
+        be unit length (``|q.q - 1| < 1e-3``, else the message is dropped) and the rates
+        are its feed-forward (``set_angle``). The thrust field is a climb rate (0.5
+        hold, 1 climb at WPNAV_SPEED_UP, 0 descend at WPNAV_SPEED_DN) unless
+        GUID_OPTIONS bit 3 (8) makes it thrust.
         """
-        if self.mode is not Mode.OFFBOARD or type_mask & 64 or not type_mask & 128:
+        use_att = not type_mask & 128
+        if self.mode is not Mode.OFFBOARD or type_mask & 64 or (use_att and q is None):
             return False
-        if not all(math.isfinite(v) for v in (*rates, thrust)):
+        if not all(math.isfinite(v) for v in (*rates, thrust, *(q if use_att else ()))):
             return False
+        q_d: Quat | None = None
+        if use_att:
+            if abs(sum(c * c for c in q) - 1.0) >= APM_UNIT_Q_TOL:
+                self._note(4, "Guided: attitude quaternion not unit length, ignored")
+                return False
+            q_d = q_normalize(tuple(float(c) for c in q))
         ignored = type_mask & 0b111
         if ignored and ignored != 0b111:
             self._guided_sp = None
@@ -530,8 +737,10 @@ class Autopilot:
         if not self.airborne and self.armed and (climb > 0.0 or (u is not None and u > 0.0)):
             self._start_flying()  # a positive thrust or climb rate triggers takeoff
             self._climb_int = 0.0
-        self._guided_sp = GuidedSetpoint(rates, climb, u, self.t_s)
+        self._guided_sp = GuidedSetpoint(rates, climb, u, self.t_s, q_d, type_mask,
+                                         float(thrust))
         self._position_sp = None
+        self._pos_echo = None
         return True
 
     def _guided_rate_control(self, meas) -> None:
@@ -542,16 +751,30 @@ class Autopilot:
             # Time-out: roll/pitch level, yaw rate zero, climb rate zero.
             yaw = _yaw_of(meas.attitude_q)
             q_level = (math.cos(0.5 * yaw), 0.0, 0.0, math.sin(0.5 * yaw))
-            g = self.cfg.pid
+            g = self.builtin_cfg.pid
             self._rate_cmd = px4_attitude_rates(meas.attitude_q, q_level, g.att_p_per_s, 0.0,
                                                 g.max_rate_rad_s)
             climb, u = 0.0, None
+            self._att_echo = AttitudeTargetEcho(self.t_s, q_level, ZERO3, 0.5, 0)
+        elif sp.attitude_q is not None:
+            # AC_AttitudeControl input_quaternion with the rates as feed-forward; the
+            # attitude P law is PX4's here (one attitude loop for both flavours).
+            g = self.builtin_cfg.pid
+            fb = px4_attitude_rates(meas.attitude_q, sp.attitude_q, g.att_p_per_s, 0.0,
+                                    g.max_rate_rad_s)
+            ff = sp.body_rates_rad_s
+            self._rate_cmd = (fb[0] + ff[0], fb[1] + ff[1], fb[2] + ff[2])
+            climb, u = sp.climb_rate_m_s, sp.thrust_normalized
+            self._att_echo = AttitudeTargetEcho(sp.t_s, sp.attitude_q, ff, sp.thrust_field,
+                                                sp.type_mask)
         else:
             self._rate_cmd = sp.body_rates_rad_s
             climb, u = sp.climb_rate_m_s, sp.thrust_normalized
+            self._att_echo = AttitudeTargetEcho(sp.t_s, _NAN4, sp.body_rates_rad_s,
+                                                sp.thrust_field, sp.type_mask)
         if u is None:
             # Vertical velocity PI (NED, down positive) -> collective thrust.
-            g = self.cfg.pid
+            g = self.builtin_cfg.pid
             e = -climb - meas.velocity_m_s[2]
             self._climb_int = min(G_M_S2, max(-G_M_S2, self._climb_int
                                                + g.vel_i_per_s2[2] * e * dt))
@@ -588,7 +811,7 @@ class Autopilot:
         else:
             hover, fac = p["MOT_THST_HOVER"], min(1.0, max(0.0, p["MOT_THST_EXPO"]))
             tilt = math.radians(p["ANGLE_MAX"] / 100.0)
-        gains = dataclasses.replace(self.cfg.pid, max_tilt_rad=tilt)
+        gains = dataclasses.replace(self.builtin_cfg.pid, max_tilt_rad=tilt)
         return PidPositionController(self.vehicle.mass_kg,
                                      ThrustModel(self.vehicle.mass_kg, hover, fac), gains)
 
@@ -604,6 +827,9 @@ class Autopilot:
         self.airborne = False
         self._thrust_u = 0.0
         self._takeoff_target_z = None
+        self._att_echo = None
+        self._pos_echo = None
+        self._apply_motor_efficiency()
         if self.flavor is Flavor.PX4 and self.mode in (Mode.LAND, Mode.RTL, Mode.TAKEOFF):
             self.mode = Mode.HOLD  # PX4 leaves the auto modes after landing
         elif self.mode is Mode.TAKEOFF:
@@ -636,6 +862,7 @@ class Autopilot:
                         yaw_rad=self._target_yaw)
         sp = self._pos_ctrl.update(measured_state(meas), ref, dt)
         self._rate_cmd, self._thrust_u = sp.body_rates_rad_s, sp.thrust_normalized
+        self._echo_builtin(ref, sp)
 
     def _position_target_control(self, meas) -> None:
         sp = self._position_sp
@@ -650,6 +877,100 @@ class Autopilot:
                         yaw_rate_rad_s=sp.yaw_rate_rad_s)
         out = self._pos_ctrl.update(measured_state(meas), ref, OUTER_EVERY * PLANT_DT_S)
         self._rate_cmd, self._thrust_u = out.body_rates_rad_s, out.thrust_normalized
+        self._att_echo = AttitudeTargetEcho(self.t_s, out.attitude_q, out.body_rates_rad_s,
+                                            out.thrust_normalized, 0)
+
+    def _echo_builtin(self, ref: Reference, sp) -> None:
+        self._att_echo = AttitudeTargetEcho(self.t_s, sp.attitude_q, sp.body_rates_rad_s,
+                                            sp.thrust_normalized, 0)
+        self._pos_echo = PositionTargetEcho(self.t_s, 0, ref.position_m, ref.velocity_m_s,
+                                            ref.acceleration_m_s2, ref.yaw_rad,
+                                            ref.yaw_rate_rad_s)
+
+    # -- faults --------------------------------------------------------------------------
+
+    def schedule_fault(self, event: FaultEvent) -> None:
+        """Add a fault; it starts and ends in simulated time, each transition logged in
+        ``fault_log`` and as a STATUSTEXT. A window already in the past starts and ends
+        at once. A gust goes into the wind field now (it is zero outside its window)."""
+        if not isinstance(event, FaultEvent):
+            raise TypeError(f"schedule_fault needs a FaultEvent, got {event!r}")
+        self._faults.append(event)
+        self._fault_pending.append(event)
+        if event.kind is FaultKind.GUST:
+            cfg = self.wind.config
+            gust = GustEvent(event.start_s, event.duration_s, event.vector)
+            self.wind.config = dataclasses.replace(cfg, events=(*cfg.events, gust))
+        self._update_faults()
+
+    def _update_faults(self) -> None:
+        """Start and end the faults whose window edge has come (half a step of slack)."""
+        t = self.t_s + _HALF_STEP_S
+        changed = False
+        for ev in [e for e in self._fault_pending if e.start_s <= t]:
+            self._fault_pending.remove(ev)
+            self._active_faults.append(ev)
+            self._log_fault("start", ev)
+            changed = True
+        for ev in [e for e in self._active_faults if e.end_s <= t]:
+            self._active_faults.remove(ev)
+            self._log_fault("end", ev)
+            changed = True
+        if changed:
+            active = self._active_faults
+            self._telemetry_suppressed = any(
+                e.kind is FaultKind.TELEMETRY_DROPOUT for e in active)
+            spikes = {name: [0.0, 0.0, 0.0] for name in ("position", "velocity", "gyro")}
+            any_spike = False
+            eff = [1.0, 1.0, 1.0, 1.0]
+            for e in active:
+                if e.kind is FaultKind.SENSOR_SPIKE:
+                    any_spike = True
+                    acc = spikes[e.sensor]
+                    for i in range(3):
+                        acc[i] += e.vector[i]
+                elif e.kind is FaultKind.MOTOR:
+                    eff[e.motor - 1] = min(eff[e.motor - 1], e.efficiency)
+            self._spike = (tuple(spikes["position"]), tuple(spikes["velocity"]),
+                           tuple(spikes["gyro"])) if any_spike else None
+            self._fault_efficiency = (eff[0], eff[1], eff[2], eff[3])
+            self._apply_motor_efficiency()
+        edges = [e.start_s for e in self._fault_pending] + [e.end_s for e in self._active_faults]
+        self._next_fault_s = min(edges, default=math.inf)
+
+    def _log_fault(self, phase: str, event: FaultEvent) -> None:
+        text = f"Fault {phase}: {event.describe()}"
+        self.fault_log.append(FaultLogEntry(self.t_s, phase, event, text))
+        self._note(4 if phase == "start" else 5, text)  # MAV_SEVERITY_WARNING / NOTICE
+
+    def _spiked(self, m: Measurement) -> Measurement:
+        assert self._spike is not None
+        dp, dv, dw = self._spike
+        p, v, w = m.position_m, m.velocity_m_s, m.gyro_rad_s
+        return dataclasses.replace(
+            m, position_m=(p[0] + dp[0], p[1] + dp[1], p[2] + dp[2]),
+            velocity_m_s=(v[0] + dv[0], v[1] + dv[1], v[2] + dv[2]),
+            gyro_rad_s=(w[0] + dw[0], w[1] + dw[1], w[2] + dw[2]), outlier=True)
+
+    def _apply_motor_efficiency(self) -> None:
+        """The plant's per-motor efficiency: the motor faults while armed; disarmed, 0
+        once the rotors have spun down to the plant's idle clamp.
+
+        Disarmed, the rotors are commanded 0; the plant clamps commands to
+        ``rotor_speed_min_rad_s`` (its idle, as armed PX4/ArduPilot spin), so the motor
+        model spins them down with its time constant and then would idle forever. A
+        stopped rotor makes no thrust or torque: efficiency 0 gives exactly that without
+        editing the physics (the reported rotor speed stays at the idle clamp).
+        """
+        if self.armed:
+            self._spun_down = False
+            eff = self._fault_efficiency
+        else:
+            r_idle = self.vehicle.rotor_speed_min_rad_s * SPUN_DOWN_FRACTION
+            self._spun_down = all(r <= r_idle for r in self.plant.rotor_speeds_rad_s)
+            eff = (0.0, 0.0, 0.0, 0.0) if self._spun_down else self._fault_efficiency
+        if eff != self.plant.motor_efficiency:
+            self.plant.motor_efficiency = eff
 
     def _supervise(self) -> None:
         t = self.t_s

@@ -1,7 +1,9 @@
-"""``sitl-plant``: run the bundled quadrotor as a MAVLink autopilot on UDP (like PX4 SITL).
+"""``sitl-plant``: run the bundled quadrotor as a MAVLink autopilot (like PX4/ArduPilot SITL).
 
     sitl-plant --flavor px4 --vehicle x390 --speed 1 --seed 0 \
-        [--mavlink udpin://127.0.0.1:14580] [--mavlink udpout://127.0.0.1:14540 ...]
+        [--mavlink udpin://127.0.0.1:14580] [--mavlink udpout://127.0.0.1:14540 ...] \
+        [--mavlink tcpin://127.0.0.1:5760]
+    sitl-plant --bench [--bench-seconds 10] [--json OUT]
 
 Prints where it listens and sends, then one status line every ``--status-period``
 simulated seconds; Ctrl-C (SIGINT) or SIGTERM stops it cleanly.
@@ -12,12 +14,14 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import dataclasses
 import signal
 import sys
 
 from offboard.controller_config import load_controller_config
-from sitl_plant.autopilot import Autopilot, Flavor
-from sitl_plant.mavlink_link import LinkConfig, MavlinkServer, parse_endpoints
+from offboard.mavlink import SigningConfig, TcpServerLink, UdpLink, load_signing_key
+from sitl_plant.autopilot import Autopilot, Flavor, Mode
+from sitl_plant.mavlink_link import MavlinkServer, parse_endpoints
 from sitl_plant.physics import VehicleConfigError, load_vehicle
 
 
@@ -29,12 +33,41 @@ def build_parser() -> argparse.ArgumentParser:
                    help="simulated seconds per wall second (default 1: real time)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--mavlink", action="append", default=[], metavar="URL",
-                   help="udpin://HOST:PORT to bind, udpout://HOST:PORT to add a peer "
+                   help="udpin://HOST:PORT to bind the UDP socket, udpout://HOST:PORT to "
+                        "add a peer to it, tcpin://HOST:PORT a TCP server (ArduPilot SITL: "
+                        "5760), tcp://HOST:PORT, serial:///dev/ttyX:BAUD; repeatable "
                         "(default: bind 127.0.0.1:14580, send to :14540 and :14550)")
     p.add_argument("--system-id", type=int, default=1)
+    p.add_argument("--signing-key", metavar="FILE",
+                   help="MAVLink 2 signing: a 32-byte key (raw or 64 hex digits); "
+                        "outgoing frames are signed, unsigned incoming ones refused")
+    p.add_argument("--allow-unsigned", action="store_true",
+                   help="with --signing-key: accept unsigned incoming frames too")
     p.add_argument("--status-period", type=float, default=5.0,
                    help="simulated seconds between status lines (0: none)")
+    p.add_argument("--bench", action="store_true",
+                   help="benchmark: CPU use at --speed 1 and whether --speed 5 keeps up, "
+                        "with a client taking 250 Hz telemetry")
+    p.add_argument("--bench-seconds", type=float, default=10.0,
+                   help="wall seconds measured per bench run (default 10)")
+    p.add_argument("--json", metavar="OUT", help="--bench: write the report here")
     return p
+
+
+def _endpoints_text(server: MavlinkServer) -> str:
+    parts = []
+    for transport in server.transports:
+        host, port = transport.local_address or ("", 0)
+        if isinstance(transport, UdpLink):
+            peers = ", ".join(f"{p.address[0]}:{p.address[1]}" for p in transport.peers
+                              if p.fixed)
+            parts.append(f"listening on udp {host}:{port}"
+                         + (f", sending to {peers}" if peers else ""))
+        elif isinstance(transport, TcpServerLink):
+            parts.append(f"tcp server on {host}:{port}")
+        else:
+            parts.append(f"link {transport.url}")
+    return "; ".join(parts)
 
 
 def _status_line(server: MavlinkServer) -> str:
@@ -50,22 +83,24 @@ async def _run(args: argparse.Namespace) -> int:
     try:
         vehicle = load_vehicle(args.vehicle)
         endpoints = parse_endpoints(args.mavlink)
-    except (VehicleConfigError, ValueError) as error:
+        signing = None
+        if args.signing_key:
+            allow = (lambda _msg_id: True) if args.allow_unsigned else None
+            signing = SigningConfig(load_signing_key(args.signing_key), allow_unsigned=allow)
+    except (VehicleConfigError, ValueError) as error:  # SigningKeyError is a ValueError
         print(f"sitl-plant: {error}", file=sys.stderr)
         return 2
-    config = LinkConfig(endpoints.bind, endpoints.peers, args.system_id)
+    config = dataclasses.replace(endpoints, system_id=args.system_id, signing=signing)
     ap = Autopilot(args.flavor, vehicle, load_controller_config(), args.seed)
     server = MavlinkServer(ap, config, args.speed)
     try:
-        bound = await server.start()
-    except OSError as error:
-        print(f"sitl-plant: cannot bind {config.bind[0]}:{config.bind[1]}: {error}",
-              file=sys.stderr)
+        await server.start()
+    except (OSError, ValueError) as error:  # ConnectionError is an OSError
+        print(f"sitl-plant: {error}", file=sys.stderr)
         return 2
-    peers = ", ".join(f"{h}:{p}" for h, p in config.peers)
     print(f"sitl-plant {args.flavor} {vehicle.source} seed {args.seed} speed x{args.speed:g}: "
-          f"listening on udp {bound[0]}:{bound[1]}, sending to {peers}, "
-          f"system id {args.system_id}", flush=True)
+          f"{_endpoints_text(server)}, system id {args.system_id}"
+          f"{', signed' if signing else ''}", flush=True)
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -87,12 +122,161 @@ async def _run(args: argparse.Namespace) -> int:
     return 0
 
 
+# -- benchmark --------------------------------------------------------------------------------
+
+BENCH_RATE_HZ = 250.0
+BENCH_MESSAGES = {"ATTITUDE_QUATERNION": 31, "LOCAL_POSITION_NED": 32, "HIGHRES_IMU": 105,
+                  "ODOMETRY": 331}
+BENCH_SPEEDS = (1.0, 5.0)
+
+
+def bench_client(port: int, seconds: float) -> None:
+    """The bench's ground station, a separate process so that the plant's CPU time is
+    the plant's alone: asks for the streams at 250 Hz (simulated time), counts what
+    arrives for ``seconds`` of wall time after the first 0.5 s, prints JSON."""
+    import json
+    import socket
+    import time
+
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+    from offboard.mavlink import FrameCodec
+
+    codec = FrameCodec(255, 190)
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
+    sock.bind(("127.0.0.1", 0))
+    sock.settimeout(0.1)
+    target = ("127.0.0.1", port)
+    sock.sendto(codec.pack(mavlink.MAVLink_heartbeat_message(6, 8, 0, 0, 0, 3)), target)
+    for msg_id in BENCH_MESSAGES.values():
+        sock.sendto(codec.pack(mavlink.MAVLink_command_long_message(
+            1, 1, 511, 0, msg_id, 1e6 / BENCH_RATE_HZ, 0, 0, 0, 0, 0)), target)
+    counts = dict.fromkeys(BENCH_MESSAGES, 0)
+    start = time.monotonic() + 0.5
+    end = start + seconds
+    hard_end = time.monotonic() + seconds + 10.0
+    now = time.monotonic()
+    while now < end and now < hard_end:
+        try:
+            data = sock.recv(65535)
+        except TimeoutError:
+            data = b""
+        now = time.monotonic()
+        if now >= start:
+            for m in codec.feed(data, datagram=True):
+                kind = m.get_type()
+                if kind in counts:
+                    counts[kind] += 1
+    print(json.dumps({"seconds": seconds, "counts": counts,
+                      "errors": codec.counters.errors}), flush=True)
+
+
+async def _bench_run(args: argparse.Namespace, speed: float, seconds: float) -> dict:
+    import json
+    import time
+
+    from sitl_plant.mavlink_link import LinkConfig
+
+    vehicle = load_vehicle(args.vehicle)
+    ap = Autopilot(args.flavor, vehicle, load_controller_config(), args.seed)
+    # measured flying, not parked: every loop runs (lockstep take-off to a 5 m hover first)
+    ap.run_for(1.0)
+    if ap.flavor is Flavor.ARDUPILOT:
+        ap.set_mode(Mode.OFFBOARD)  # GUIDED: ArduPilot takes off only there
+    ap.arm()
+    ap.command(22, (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 5.0))
+    ap.run_for(6.0)
+    server = MavlinkServer(ap, LinkConfig(("127.0.0.1", 0), ()), speed)
+    _, port = await server.start()
+    stop = asyncio.Event()
+    runner = asyncio.create_task(server.run(stop))
+    client = await asyncio.create_subprocess_exec(
+        sys.executable, "-c", f"from sitl_plant.cli import bench_client; "
+        f"bench_client({port}, {seconds!r})", stdout=asyncio.subprocess.PIPE)
+    try:
+        for _ in range(1500):  # <= 15 s: the client imports pymavlink, then subscribes
+            if any(all(link.interval_s.get(i) == 1.0 / BENCH_RATE_HZ
+                       for i in BENCH_MESSAGES.values()) for link in server.links.values()):
+                break
+            await asyncio.sleep(0.01)
+        else:
+            raise TimeoutError("bench client did not subscribe within 15 s")
+        await asyncio.sleep(0.5)
+        wall0, cpu0, sim0, over0 = time.monotonic(), time.process_time(), ap.t_s, \
+            server.overruns
+        await asyncio.sleep(seconds)
+        wall, cpu = time.monotonic() - wall0, time.process_time() - cpu0
+        sim, overruns = ap.t_s - sim0, server.overruns - over0
+        async with asyncio.timeout(seconds + 15.0):
+            out, _ = await client.communicate()
+    finally:
+        if client.returncode is None:
+            client.kill()
+            await client.wait()
+        stop.set()
+        await runner
+        server.close()
+    got = json.loads(out.decode().strip().splitlines()[-1])
+    ratio = sim / wall
+    return {
+        "speed": speed, "wall_s": round(wall, 3), "sim_s": round(sim, 3),
+        "sim_per_real": round(ratio, 4),
+        "keeps_up": bool(ratio >= 0.98 * speed and overruns == 0),
+        "overruns": overruns, "cpu_s": round(cpu, 3),
+        "cpu_fraction_of_one_core": round(cpu / wall, 4),
+        # wall-clock receive rates: the streams run at 250 Hz of simulated time
+        "received_hz": {k: round(v / got["seconds"], 1) for k, v in got["counts"].items()},
+        "expected_hz": round(BENCH_RATE_HZ * ratio, 1),
+        "client_errors": got["errors"],
+        "vehicle_state": f"{ap.mode.value}, {'airborne' if ap.airborne else 'landed'}",
+    }
+
+
+async def _bench(args: argparse.Namespace) -> dict:
+    runs = []
+    for speed in BENCH_SPEEDS:
+        run = await _bench_run(args, speed, args.bench_seconds)
+        runs.append(run)
+        hz = ", ".join(f"{k} {v:g}" for k, v in run["received_hz"].items())
+        print(f"bench speed x{speed:g}: cpu {100 * run['cpu_fraction_of_one_core']:.1f}% "
+              f"of one core, sim/real {run['sim_per_real']:.3f} "
+              f"({'keeps up' if run['keeps_up'] else 'FALLS BEHIND'}), overruns "
+              f"{run['overruns']}; received Hz (wall): {hz}", flush=True)
+    return {"flavor": args.flavor, "vehicle": args.vehicle,
+            "telemetry_hz": BENCH_RATE_HZ, "messages": list(BENCH_MESSAGES),
+            "bench_seconds": args.bench_seconds, "runs": runs}
+
+
+def _bench_main(args: argparse.Namespace) -> int:
+    import json
+    from pathlib import Path
+
+    if not 0.5 <= args.bench_seconds <= 600.0:
+        print("sitl-plant: --bench-seconds must be in [0.5, 600]", file=sys.stderr)
+        return 2
+    try:
+        load_vehicle(args.vehicle)
+        report = asyncio.run(_bench(args))
+    except (VehicleConfigError, OSError, TimeoutError) as error:
+        print(f"sitl-plant --bench: {error}", file=sys.stderr)
+        return 1
+    if args.json:
+        path = Path(args.json)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(report, indent=2) + "\n")
+        print(f"bench: wrote {path}", flush=True)
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if not 0.0 < args.speed <= 1000.0:
         print("sitl-plant: --speed must be in (0, 1000]", file=sys.stderr)
         return 2
     try:
+        if args.bench:
+            return _bench_main(args)
         return asyncio.run(_run(args))
     except KeyboardInterrupt:
         return 0

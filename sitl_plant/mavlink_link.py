@@ -1,16 +1,19 @@
-"""MAVLink over UDP for the emulated autopilot, like PX4 SITL: asyncio, pymavlink's codec.
+"""MAVLink endpoints of the emulated autopilot, like PX4 and ArduPilot SITL.
 
-The server binds one UDP socket (default 127.0.0.1:14580, PX4 SITL's local port for the
-offboard link), sends to the configured peers (default 127.0.0.1:14540 for the offboard
-API and 127.0.0.1:14550 for a ground station) and answers any peer that talks to it.
-Each peer is a link with its own parser and its own message intervals
-(MAV_CMD_SET_MESSAGE_INTERVAL applies to the link it arrived on).
+Transports are :mod:`offboard.mavlink` (asyncio, pymavlink's generated codec, never
+``mavutil``). By default one UDP socket is bound (127.0.0.1:14580, PX4 SITL's local port
+for the offboard link), sends to the configured peers (127.0.0.1:14540 for the offboard
+API and 127.0.0.1:14550 for a ground station) and answers any peer that talks to it. More
+links run at once from URLs: ``tcpin://127.0.0.1:5760`` is a TCP server like ArduPilot
+SITL's first serial port (every client a peer), also ``udpin``, ``udpout``, ``tcp`` and
+``serial``. Every peer is a link in the MAVLink sense, with its own parser, sequence
+numbers, message intervals (MAV_CMD_SET_MESSAGE_INTERVAL applies to the link it arrived
+on) and mission-upload state.
 
 Time: :meth:`MavlinkServer.run` steps the :class:`~sitl_plant.autopilot.Autopilot` in
 1 ms simulated steps against ``time.monotonic()`` deadlines (``speed`` simulated seconds
 per wall second); every MAVLink timestamp, telemetry interval and time-out is simulated
-time. The codec is pymavlink's generated ``MAVLink`` object (``parse_buffer``,
-``pack``), never ``mavutil``.
+time (SYSTEM_TIME's ``time_unix_usec`` is the wall clock at start plus simulated time).
 """
 
 from __future__ import annotations
@@ -21,17 +24,20 @@ import struct
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from urllib.parse import urlparse
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from offboard.control.rotation import q_rotate_inv
+from offboard.mavlink import Link as TransportLink
+from offboard.mavlink import Peer, Scheme, SigningConfig, UdpLink, open_link, parse_url
 from sitl_plant.autopilot import (
+    CMD_DO_SET_MODE,
     ESTIMATOR_INIT_S,
     HOME_ALT_AMSL_M,
     PLANT_DT_S,
     RESULT_ACCEPTED,
     RESULT_DENIED,
+    RESULT_TEMPORARILY_REJECTED,
     RESULT_UNSUPPORTED,
     Autopilot,
     Flavor,
@@ -53,9 +59,13 @@ GPS_RAW_INT = mavlink.MAVLINK_MSG_ID_GPS_RAW_INT
 HOME_POSITION = mavlink.MAVLINK_MSG_ID_HOME_POSITION
 BATTERY_STATUS = mavlink.MAVLINK_MSG_ID_BATTERY_STATUS
 VFR_HUD = mavlink.MAVLINK_MSG_ID_VFR_HUD
+SYSTEM_TIME = mavlink.MAVLINK_MSG_ID_SYSTEM_TIME
+ATTITUDE_TARGET = mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET
+POSITION_TARGET_LOCAL_NED = mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED
 STREAMABLE = (HEARTBEAT, SYS_STATUS, EXTENDED_SYS_STATE, ATTITUDE_QUATERNION,
               LOCAL_POSITION_NED, HIGHRES_IMU, ODOMETRY, ATTITUDE, GLOBAL_POSITION_INT,
-              GPS_RAW_INT, HOME_POSITION, BATTERY_STATUS, VFR_HUD)
+              GPS_RAW_INT, HOME_POSITION, BATTERY_STATUS, VFR_HUD, SYSTEM_TIME,
+              ATTITUDE_TARGET, POSITION_TARGET_LOCAL_NED)
 
 ORIGIN_LAT_DEG = 47.397742
 ORIGIN_LON_DEG = 8.545594
@@ -71,7 +81,8 @@ DEFAULT_RATES_HZ: dict[Flavor, dict[int, float]] = {
     Flavor.PX4: {HEARTBEAT: 1.0, SYS_STATUS: 1.0, EXTENDED_SYS_STATE: 5.0,
                  ATTITUDE_QUATERNION: 50.0, LOCAL_POSITION_NED: 30.0, HIGHRES_IMU: 50.0,
                  ODOMETRY: 30.0, ATTITUDE: 20.0, GLOBAL_POSITION_INT: 5.0,
-                 GPS_RAW_INT: 5.0, HOME_POSITION: 0.5, BATTERY_STATUS: 0.5, VFR_HUD: 4.0},
+                 GPS_RAW_INT: 5.0, HOME_POSITION: 0.5, BATTERY_STATUS: 0.5, VFR_HUD: 4.0,
+                 SYSTEM_TIME: 1.0},
     Flavor.ARDUPILOT: {HEARTBEAT: 1.0},
 }
 
@@ -93,41 +104,93 @@ _SENSORS = (
 
 @dataclass(frozen=True)
 class LinkConfig:
-    """Where the server listens and whom it talks to unasked; ids of this vehicle."""
+    """Where the server listens and whom it talks to unasked; ids of this vehicle.
 
-    bind: Address = ("127.0.0.1", 14580)
+    ``bind``/``peers``: the PX4-SITL-like UDP socket (``bind=None``: none). ``urls``: more
+    links (``tcpin://``, ``udpin://``, ``udpout://``, ``tcp://``, ``serial://``).
+    """
+
+    bind: Address | None = ("127.0.0.1", 14580)
     peers: tuple[Address, ...] = (("127.0.0.1", 14540), ("127.0.0.1", 14550))
     system_id: int = 1
     component_id: int = 1
+    urls: tuple[str, ...] = ()
+    signing: SigningConfig | None = None  # MAVLink 2 signing on every link
 
 
 def parse_endpoints(urls: list[str]) -> LinkConfig:
-    """``udpin://HOST:PORT`` (or ``udp://``) binds; ``udpout://HOST:PORT`` adds a peer.
+    """``--mavlink`` URLs to a :class:`LinkConfig`.
 
-    Without a ``udpout`` the PX4 SITL peers 14540 and 14550 are kept.
+    ``udpin://HOST:PORT`` (or ``udp://``) is the UDP socket's bind address,
+    ``udpout://HOST:PORT`` adds a peer to it; without a ``udpout`` the PX4 SITL peers 14540
+    and 14550 are kept. ``tcpin://``, ``tcp://`` and ``serial://`` are links of their own.
+    With no UDP URL at all (only TCP/serial) there is no UDP socket; with no URL at all
+    the PX4 SITL defaults. Raises ``ValueError`` naming a bad URL.
     """
-    bind = LinkConfig.bind
+    bind: Address | None = LinkConfig.bind
     peers: list[Address] = []
+    others: list[str] = []
+    udp_seen = not urls
     for url in urls:
-        u = urlparse(url)
-        if u.scheme not in ("udp", "udpin", "udpout") or u.port is None:
-            raise ValueError(f"--mavlink {url!r}: expected udpin://HOST:PORT or udpout://HOST:PORT")
-        addr = (u.hostname or "127.0.0.1", u.port)
-        if u.scheme == "udpout":
-            peers.append(addr)
+        u = parse_url(url)
+        if u.scheme is Scheme.UDPOUT:
+            peers.append(u.address)
+            udp_seen = True
+        elif u.scheme is Scheme.UDPIN:
+            bind = u.address
+            udp_seen = True
         else:
-            bind = addr
-    return LinkConfig(bind, tuple(peers) if peers else LinkConfig.peers)
+            others.append(url)
+    if not udp_seen:
+        return LinkConfig(None, (), urls=tuple(others))
+    return LinkConfig(bind, tuple(peers) if peers else LinkConfig.peers, urls=tuple(others))
+
+
+MISSION_TYPES = (mavlink.MAV_MISSION_TYPE_MISSION, mavlink.MAV_MISSION_TYPE_FENCE,
+                 mavlink.MAV_MISSION_TYPE_RALLY)
+MAX_MISSION_ITEMS = 500
+MISSION_RETRY_S = 0.5  # simulated time before an item is requested again
+MISSION_RETRIES = 5
+
+
+@dataclass(frozen=True, slots=True)
+class MissionItem:
+    """One stored MISSION_ITEM_INT (x, y in degE7 or local units as the frame says)."""
+
+    seq: int
+    frame: int
+    command: int
+    current: int
+    autocontinue: int
+    params: tuple[float, float, float, float]
+    x: int
+    y: int
+    z: float
+
+
+@dataclass
+class _Upload:
+    mission_type: int
+    count: int
+    items: list[MissionItem] = field(default_factory=list)
+    deadline_s: float = 0.0
+    retries: int = 0
+    target: tuple[int, int] = (0, 0)
 
 
 @dataclass
 class Link:
-    """One peer: its parser state and its telemetry schedule (simulated time)."""
+    """One peer (a link in the MAVLink sense): its telemetry schedule (simulated time)
+    and its mission upload in progress; the transport peer owns parser and packer."""
 
-    address: Address
-    parser: mavlink.MAVLink
+    peer: Peer
     interval_s: dict[int, float]
     next_due_s: dict[int, float] = field(default_factory=dict)
+    upload: _Upload | None = None
+
+    @property
+    def address(self):
+        return self.peer.address
 
     def set_rate(self, msg_id: int, interval_s: float | None, now_s: float) -> None:
         if interval_s is None:
@@ -138,17 +201,17 @@ class Link:
             self.next_due_s[msg_id] = now_s
 
 
-@dataclass
+@dataclass(frozen=True)
 class LinkStats:
     received: int = 0
     sent: int = 0
-    bad_data: int = 0  # bad CRC, garbage, unknown ids, truncated frames
+    bad_data: int = 0  # bad CRC, bad signature, garbage, unknown ids, truncated frames
     rejected: int = 0  # decoded but not usable (NaN fields, wrong target, unsupported)
     overruns: int = 0  # times the scheduler fell > 0.2 s (wall) behind and skipped ahead
 
 
-class MavlinkServer(asyncio.DatagramProtocol):
-    """The autopilot's UDP MAVLink endpoint (see the module docstring)."""
+class MavlinkServer:
+    """The autopilot's MAVLink endpoints (see the module docstring)."""
 
     def __init__(self, autopilot: Autopilot, config: LinkConfig | None = None,
                  speed: float = 1.0) -> None:
@@ -157,32 +220,57 @@ class MavlinkServer(asyncio.DatagramProtocol):
         self.ap = autopilot
         self.config = config or LinkConfig()
         self.speed = speed
-        self.stats = LinkStats()
-        self.links: dict[Address, Link] = {}
+        self.transports: list[TransportLink] = []
+        self.links: dict[Peer, Link] = {}
+        self.missions: dict[int, list[MissionItem]] = {t: [] for t in MISSION_TYPES}
+        self.rejected = 0
+        self.overruns = 0
         self._mav = mavlink.MAVLink(None, self.config.system_id, self.config.component_id)
-        self._mav.robust_parsing = True
-        self._transport: asyncio.DatagramTransport | None = None
         self._autopilot_type = (mavlink.MAV_AUTOPILOT_PX4 if autopilot.flavor is Flavor.PX4
                                 else mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA)
         self._next_due_min = 0.0
         self._after_ack: list = []
+        self._unix_at_zero_s = time.time() - autopilot.t_s  # SYSTEM_TIME's wall clock
+
+    @property
+    def stats(self) -> LinkStats:
+        """A snapshot: traffic summed over every transport, plus the server's counts."""
+        rx = tx = bad = 0
+        for t in self.transports:
+            c = t.counters
+            rx, tx, bad = rx + c.msgs_rx, tx + c.msgs_tx, bad + c.errors
+        return LinkStats(rx, tx, bad, self.rejected, self.overruns)
 
     # -- lifecycle -------------------------------------------------------------------------
 
-    async def start(self) -> Address:
-        """Bind the socket; returns the bound address (port 0 picks a free port)."""
-        loop = asyncio.get_running_loop()
-        transport, _ = await loop.create_datagram_endpoint(lambda: self,
-                                                           local_addr=self.config.bind)
-        self._transport = transport
-        for peer in self.config.peers:
-            self._link(peer)
-        return transport.get_extra_info("sockname")[:2]
+    async def start(self) -> Address | None:
+        """Open every link; returns the UDP socket's bound address (port 0 picks a free
+        port), or with no UDP socket the first link's local address."""
+        cfg = self.config
+        ids = {"system_id": cfg.system_id, "component_id": cfg.component_id,
+               "on_message": self._on_message, "on_peer": self._on_peer,
+               "on_peer_lost": self._on_peer_lost, "signing": cfg.signing}
+        try:
+            if cfg.bind is not None:
+                udp = UdpLink(f"udpin://{cfg.bind[0]}:{cfg.bind[1]}", cfg.bind, cfg.peers,
+                              **ids)
+                await udp.start()
+                self.transports.append(udp)
+            for url in cfg.urls:
+                self.transports.append(await open_link(url, **ids))
+        except BaseException:
+            self.close()
+            raise
+        return self.transports[0].local_address if self.transports else None
+
+    @property
+    def endpoints(self) -> list[tuple[str, Address | None]]:
+        """(URL, local address) of every open link, for the start-up line."""
+        return [(t.url, t.local_address) for t in self.transports]
 
     def close(self) -> None:
-        if self._transport is not None:
-            self._transport.close()
-            self._transport = None
+        for t in self.transports:
+            t.close()
 
     async def run(self, stop: asyncio.Event,
                   on_second: Callable[[MavlinkServer], None] | None = None) -> None:
@@ -195,7 +283,7 @@ class MavlinkServer(asyncio.DatagramProtocol):
         while not stop.is_set():
             due = int((time.monotonic() - t0) / wall_step)
             if due - done > max_batch:  # cannot keep up: run late rather than spiral
-                self.stats.overruns += 1
+                self.overruns += 1
                 t0 += (due - done - max_batch) * wall_step
                 due = done + max_batch
             while done < due:
@@ -204,6 +292,7 @@ class MavlinkServer(asyncio.DatagramProtocol):
                 if self.ap.t_s >= self._next_due_min:
                     self._send_telemetry()
             self._drain_status_texts()
+            self._service_uploads()
             if on_second is not None and self.ap.t_s >= next_report:
                 next_report += 1.0
                 on_second(self)
@@ -211,44 +300,28 @@ class MavlinkServer(asyncio.DatagramProtocol):
             deadline = t0 + (done + max(1, int(0.002 / wall_step))) * wall_step
             await asyncio.sleep(max(0.0, deadline - time.monotonic()))
 
+    # -- peers -------------------------------------------------------------------------------
+
+    def _on_peer(self, peer: Peer) -> None:
+        now = self.ap.t_s
+        link = Link(peer, {k: 1.0 / v for k, v in DEFAULT_RATES_HZ[self.ap.flavor].items()})
+        link.next_due_s = {k: now for k in link.interval_s}
+        self.links[peer] = link
+        self._next_due_min = now
+
+    def _on_peer_lost(self, peer: Peer) -> None:
+        self.links.pop(peer, None)
+
     # -- receive ---------------------------------------------------------------------------
 
-    def datagram_received(self, data: bytes, addr: Address) -> None:
-        link = self._link(addr[:2])
-        try:
-            msgs = link.parser.parse_buffer(data) or []
-        except Exception:  # the codec raises on some malformed frames despite robust mode
-            self.stats.bad_data += 1
-            msgs = []
-        if link.parser.buf_len():
-            # A datagram carries whole frames: a leftover is a truncated frame. Drop it so
-            # that it cannot swallow the start of the next datagram.
-            self.stats.bad_data += 1
-            link.parser.buf = bytearray()
-            link.parser.buf_index = 0
-            link.parser.expected_length = mavlink.HEADER_LEN_V1 + 2
-        for msg in msgs:
-            if msg.get_type() == "BAD_DATA":
-                self.stats.bad_data += 1
-                continue
-            self.stats.received += 1
-            try:
-                self._handle(link, msg)
-            except (ValueError, OverflowError, struct.error):
-                self.stats.rejected += 1
-
-    def _link(self, addr: Address) -> Link:
-        link = self.links.get(addr)
+    def _on_message(self, msg, peer: Peer) -> None:
+        link = self.links.get(peer)
         if link is None:
-            parser = mavlink.MAVLink(None, self.config.system_id, self.config.component_id)
-            parser.robust_parsing = True
-            now = self.ap.t_s
-            link = Link(addr, parser, {k: 1.0 / v for k, v in
-                                       DEFAULT_RATES_HZ[self.ap.flavor].items()})
-            link.next_due_s = {k: now for k in link.interval_s}
-            self.links[addr] = link
-            self._next_due_min = now
-        return link
+            return
+        try:
+            self._handle(link, msg)
+        except (ValueError, OverflowError, struct.error, TypeError):
+            self.rejected += 1
 
     def _for_us(self, msg) -> bool:
         target = getattr(msg, "target_system", 0)
@@ -259,7 +332,7 @@ class MavlinkServer(asyncio.DatagramProtocol):
         if kind == "HEARTBEAT":
             return
         if not self._for_us(msg):
-            self.stats.rejected += 1
+            self.rejected += 1
             return
         if kind in ("COMMAND_LONG", "COMMAND_INT"):
             if kind == "COMMAND_LONG":
@@ -270,24 +343,34 @@ class MavlinkServer(asyncio.DatagramProtocol):
                           float(msg.y), msg.z)
             self._after_ack.clear()
             result = self._command(link, msg.command, params)
-            self._send(link, mavlink.MAVLink_command_ack_message(
-                msg.command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()))
+            self._ack(link, msg, msg.command, result)
             for reply in self._after_ack:  # requested messages follow the ACK, as in PX4
                 self._send(link, reply)
             self._after_ack.clear()
         elif kind == "SET_MODE":
+            # PX4 turns SET_MODE into a vehicle_command DO_SET_MODE (param1 base_mode,
+            # param2/3 main/sub mode, from_external) that commander acks as such
+            # (mavlink_receiver.cpp handle_message_set_mode): COMMAND_ACK command 176
             if msg.base_mode & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
-                self.ap.set_custom_mode(msg.custom_mode)
+                result = self.ap.set_custom_mode(msg.custom_mode).result
+            else:
+                result = RESULT_UNSUPPORTED
+            self._ack(link, msg, CMD_DO_SET_MODE, result)
         elif kind == "SET_ATTITUDE_TARGET":
             rates = (msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate)
-            if not self.ap.set_attitude_target(msg.type_mask, rates, msg.thrust):
-                self.stats.rejected += 1
+            if not self.ap.set_attitude_target(msg.type_mask, rates, msg.thrust,
+                                               q=tuple(msg.q)):
+                self.rejected += 1
         elif kind == "SET_POSITION_TARGET_LOCAL_NED":
             if msg.coordinate_frame != mavlink.MAV_FRAME_LOCAL_NED or not \
                     self.ap.set_position_target(
                         msg.type_mask, (msg.x, msg.y, msg.z), (msg.vx, msg.vy, msg.vz),
                         (msg.afx, msg.afy, msg.afz), msg.yaw, msg.yaw_rate):
-                self.stats.rejected += 1
+                self.rejected += 1
+        elif kind == "TIMESYNC":
+            self._timesync(link, msg)
+        elif kind.startswith("MISSION_"):
+            self._mission(link, msg)
         elif kind == "PARAM_REQUEST_LIST":
             for index in range(len(self.ap.params)):
                 self._send_param(link, index)
@@ -298,19 +381,32 @@ class MavlinkServer(asyncio.DatagramProtocol):
             if 0 <= index < len(names):
                 self._send_param(link, index)
             else:
-                self.stats.rejected += 1
+                self.rejected += 1
         elif kind == "PARAM_SET":
             names = list(self.ap.params)
             spec = self.ap.param_spec(msg.param_id)
             if spec is None:
-                self.stats.rejected += 1
+                self.rejected += 1
                 return
             value = self._decode_param(msg.param_value, spec.is_int)
             if not self.ap.set_param(msg.param_id, value):
-                self.stats.rejected += 1
+                self.rejected += 1
             self._send_param(link, names.index(msg.param_id))
         else:
-            self.stats.rejected += 1  # understood by the codec, not by this autopilot
+            self.rejected += 1  # understood by the codec, not by this autopilot
+
+    def _ack(self, link: Link, msg, command: int, result: int) -> None:
+        self._send(link, mavlink.MAVLink_command_ack_message(
+            command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()))
+
+    def _timesync(self, link: Link, msg) -> None:
+        """MAVLink TIMESYNC: a request has tc1 = 0; answer tc1 = our time [ns] with the
+        request's ts1 echoed (PX4 ``Timesync::handle_message``, lib/timesync); a tc1 != 0
+        is an answer to a request of ours, which we never send."""
+        if msg.tc1 != 0:
+            return
+        now_ns = int(round(self.ap.t_s * 1e9))
+        self._send(link, mavlink.MAVLink_timesync_message(now_ns, msg.ts1))
 
     def _command(self, link: Link, command: int, p: tuple[float, ...]) -> int:
         needed = _REQUIRED_PARAMS.get(command, 0)
@@ -339,9 +435,107 @@ class MavlinkServer(asyncio.DatagramProtocol):
             msg_id = int(p[0])
             if msg_id not in STREAMABLE:
                 return RESULT_UNSUPPORTED
-            self._after_ack.append(self._telemetry_message(msg_id))
+            reply = self._telemetry_message(msg_id)
+            if reply is None:  # e.g. no target to echo now
+                return RESULT_TEMPORARILY_REJECTED
+            self._after_ack.append(reply)
             return RESULT_ACCEPTED
         return self.ap.command(command, p).result
+
+    # -- mission protocol (enough for clients to connect, upload and download) ------------
+
+    def _mission(self, link: Link, msg) -> None:
+        """PX4/ArduPilot mission micro-service, per mission type (mission, fence, rally):
+        list -> COUNT; COUNT -> REQUEST_INT per item -> ACK; REQUEST(_INT) -> ITEM_INT;
+        CLEAR_ALL -> ACK. Items are stored, not flown (MISSION mode holds position)."""
+        kind = msg.get_type()
+        mtype = getattr(msg, "mission_type", 0)
+        if kind == "MISSION_ACK":
+            return  # the end of a download
+        if mtype not in MISSION_TYPES and not (kind == "MISSION_CLEAR_ALL"
+                                               and mtype == mavlink.MAV_MISSION_TYPE_ALL):
+            self._mission_ack(link, msg, mtype, mavlink.MAV_MISSION_UNSUPPORTED)
+            return
+        if kind == "MISSION_REQUEST_LIST":
+            self._send(link, mavlink.MAVLink_mission_count_message(
+                msg.get_srcSystem(), msg.get_srcComponent(), len(self.missions[mtype]),
+                mtype))
+        elif kind in ("MISSION_REQUEST_INT", "MISSION_REQUEST"):
+            items = self.missions[mtype]
+            if not 0 <= msg.seq < len(items):
+                self._mission_ack(link, msg, mtype, mavlink.MAV_MISSION_INVALID_SEQUENCE)
+                return
+            it = items[msg.seq]
+            self._send(link, mavlink.MAVLink_mission_item_int_message(
+                msg.get_srcSystem(), msg.get_srcComponent(), it.seq, it.frame, it.command,
+                it.current, it.autocontinue, *it.params, it.x, it.y, it.z, mtype))
+        elif kind == "MISSION_CLEAR_ALL":
+            for t in (MISSION_TYPES if mtype == mavlink.MAV_MISSION_TYPE_ALL else (mtype,)):
+                self.missions[t] = []
+            self._mission_ack(link, msg, mtype, mavlink.MAV_MISSION_ACCEPTED)
+        elif kind == "MISSION_COUNT":
+            if msg.count > MAX_MISSION_ITEMS:
+                self._mission_ack(link, msg, mtype, mavlink.MAV_MISSION_NO_SPACE)
+                return
+            if msg.count == 0:
+                self.missions[mtype] = []
+                self._mission_ack(link, msg, mtype, mavlink.MAV_MISSION_ACCEPTED)
+                return
+            link.upload = _Upload(mtype, msg.count,
+                                  target=(msg.get_srcSystem(), msg.get_srcComponent()))
+            self._request_item(link)
+        elif kind in ("MISSION_ITEM_INT", "MISSION_ITEM"):
+            up = link.upload
+            if up is None or up.mission_type != mtype:
+                self._mission_ack(link, msg, mtype, mavlink.MAV_MISSION_DENIED)
+                return
+            if msg.seq != len(up.items):
+                self._request_item(link)  # out of sequence: ask again for the one we want
+                return
+            params = (msg.param1, msg.param2, msg.param3, msg.param4)
+            if kind == "MISSION_ITEM_INT":
+                x, y = msg.x, msg.y
+            elif msg.frame in (mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT,
+                               mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT):
+                x, y = int(round(msg.x * 1e7)), int(round(msg.y * 1e7))
+            else:  # local frames: MISSION_ITEM_INT carries metres x 1e4
+                x, y = int(round(msg.x * 1e4)), int(round(msg.y * 1e4))
+            up.items.append(MissionItem(msg.seq, msg.frame, msg.command, msg.current,
+                                        msg.autocontinue, params, x, y, msg.z))
+            if len(up.items) == up.count:
+                self.missions[mtype] = up.items
+                link.upload = None
+                self._mission_ack(link, msg, mtype, mavlink.MAV_MISSION_ACCEPTED)
+            else:
+                up.retries = 0
+                self._request_item(link)
+        else:
+            self.rejected += 1
+
+    def _request_item(self, link: Link) -> None:
+        up = link.upload
+        assert up is not None
+        up.deadline_s = self.ap.t_s + MISSION_RETRY_S
+        self._send(link, mavlink.MAVLink_mission_request_int_message(
+            *up.target, len(up.items), up.mission_type))
+
+    def _service_uploads(self) -> None:
+        now = self.ap.t_s
+        for link in list(self.links.values()):
+            up = link.upload
+            if up is None or now < up.deadline_s:
+                continue
+            if up.retries >= MISSION_RETRIES:
+                link.upload = None
+                self._send(link, mavlink.MAVLink_mission_ack_message(
+                    *up.target, mavlink.MAV_MISSION_OPERATION_CANCELLED, up.mission_type))
+            else:
+                up.retries += 1
+                self._request_item(link)
+
+    def _mission_ack(self, link: Link, msg, mtype: int, result: int) -> None:
+        self._send(link, mavlink.MAVLink_mission_ack_message(
+            msg.get_srcSystem(), msg.get_srcComponent(), result, mtype))
 
     # -- parameters --------------------------------------------------------------------------
 
@@ -369,22 +563,22 @@ class MavlinkServer(asyncio.DatagramProtocol):
     # -- send ---------------------------------------------------------------------------------
 
     def _send(self, link: Link, msg) -> None:
-        if self._transport is None:
-            return
-        self._transport.sendto(msg.pack(self._mav), link.address)
-        self.stats.sent += 1
+        link.peer.send(msg)
 
     def _send_telemetry(self) -> None:
         now = self.ap.t_s
         next_min = math.inf
         cache: dict[int, object] = {}
+        quiet = getattr(self.ap, "telemetry_suppressed", False)  # a dropout fault
         for link in self.links.values():
             for msg_id, due in link.next_due_s.items():
                 if now >= due:
-                    msg = cache.get(msg_id)
-                    if msg is None:
-                        msg = cache[msg_id] = self._telemetry_message(msg_id)
-                    self._send(link, msg)
+                    if msg_id in cache:
+                        msg = cache[msg_id]
+                    else:
+                        msg = cache[msg_id] = None if quiet else self._telemetry_message(msg_id)
+                    if msg is not None:
+                        self._send(link, msg)
                     # Deadline schedule: the next one is due one interval after this one.
                     due = max(due + link.interval_s[msg_id], now - PLANT_DT_S)
                     link.next_due_s[msg_id] = due
@@ -477,6 +671,27 @@ class MavlinkServer(asyncio.DatagramProtocol):
             return mavlink.MAVLink_battery_status_message(
                 0, mavlink.MAV_BATTERY_FUNCTION_ALL, mavlink.MAV_BATTERY_TYPE_LIPO, 2500,
                 [4000, 4000, 4000, 4000] + [65535] * 6, -1, -1, -1, 100)
+        if msg_id == SYSTEM_TIME:
+            unix_us = int((self._unix_at_zero_s + ap.t_s) * 1e6)
+            return mavlink.MAVLink_system_time_message(unix_us, t_ms)
+        if msg_id == ATTITUDE_TARGET:
+            # read-only echo of what the autopilot's attitude/rate loops follow; an
+            # autopilot without it (or with no target now) sends nothing
+            target = getattr(ap, "attitude_target", None)
+            if target is None:
+                return None
+            return mavlink.MAVLink_attitude_target_message(
+                int(target.time_s * 1000.0) & 0xFFFFFFFF, target.type_mask,
+                [float(v) for v in target.q], *(float(v) for v in target.body_rates_rad_s),
+                float(target.thrust))
+        if msg_id == POSITION_TARGET_LOCAL_NED:
+            target = getattr(ap, "position_target", None)
+            if target is None:
+                return None
+            return mavlink.MAVLink_position_target_local_ned_message(
+                int(target.time_s * 1000.0) & 0xFFFFFFFF, mavlink.MAV_FRAME_LOCAL_NED,
+                target.type_mask, *target.position_m, *target.velocity_m_s,
+                *target.acceleration_m_s2, target.yaw_rad, target.yaw_rate_rad_s)
         raise ValueError(f"message {msg_id} is not streamable")
 
     def _autopilot_version(self):

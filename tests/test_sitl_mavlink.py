@@ -263,7 +263,10 @@ def test_udp_arm_takeoff_hold_land_autodisarm():
         h.wait_for("HEARTBEAT", lambda m: m.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
         assert h.command(22, 0, 0, 0, math.nan, 0, 0, 5.0) == RESULT_ACCEPTED
         h.wait_for("HEARTBEAT", lambda m: mavutil.mode_string_v10(m) == "LOITER", 4.0)
-        pos = h.wait_for("LOCAL_POSITION_NED")
+        # the built-in controller overshoots the takeoff altitude by up to ~0.3 m for
+        # ~1.5 s after "Takeoff complete": read the hold once it has settled
+        t_hold = h.ap.t_s
+        pos = h.wait_for("LOCAL_POSITION_NED", lambda m: h.ap.t_s > t_hold + 2.5)
         assert abs(pos.z + 5.0) < 0.3
         assert h.command(21) == RESULT_ACCEPTED
         state = h.wait_for("EXTENDED_SYS_STATE", lambda m: m.landed_state == 1, 5.0)
@@ -387,7 +390,7 @@ def test_parse_endpoints_and_cli_rejects_bad_url(capsys):
     cfg = parse_endpoints(["udpin://127.0.0.1:0", "udpout://127.0.0.1:14999"])
     assert cfg.bind == ("127.0.0.1", 0) and cfg.peers == (("127.0.0.1", 14999),)
     assert parse_endpoints([]).peers == (("127.0.0.1", 14540), ("127.0.0.1", 14550))
-    assert cli_main(["--mavlink", "tcp://x:1"]) == 2
+    assert cli_main(["--mavlink", "tcpx://x:1"]) == 2  # tcp:// and tcpin:// are links now
     assert "udpin" in capsys.readouterr().err
 
 

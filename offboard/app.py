@@ -1,0 +1,184 @@
+"""``offboard fly`` and ``offboard demo``: the companion application end to end.
+
+``fly`` opens the link, runs the flight manager on a mission profile and writes the logs
+(``<log-dir>/flight-<stamp>.tlog`` with all MAVLink traffic and ``.csv`` with the
+controller trace); Ctrl-C once returns to hover and lands, twice hands over to the
+autopilot's hold at once. ``demo`` starts the bundled plant (``sitl-plant``) as a
+separate process on loopback and flies a profile through the real MAVLink path.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import signal
+import socket
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from offboard.control.cascade import make_position_controller
+from offboard.controller_config import load_controller_config
+from offboard.flight import TRACE_COLUMNS, FlightError, FlightManager, FlightOptions, Phase
+from offboard.mavlink import load_signing_key, open_link
+from offboard.mavlink.codec import SigningConfig
+from offboard.profile import Profile, load_profile
+from offboard.tlog import TlogWriter, TraceWriter
+from offboard.vehicle import MAV_COMP_ID_ONBOARD_COMPUTER, VehicleSession
+
+
+@dataclass
+class FlyArgs:
+    connect: str
+    profile: str
+    controller: str = "proposed"
+    mass_kg: float | None = None
+    rate_hz: float = 250.0
+    log_dir: str = "logs"
+    configure: bool = False
+    land_on_failsafe: bool = True
+    system_id: int = 1
+    signing_key: str | None = None
+    prime_s: float = 1.2
+
+
+def vehicle_mass_kg(profile: Profile) -> float:
+    """The preset's mass: CLI wiring may read the plant's vehicle file (DESIGN.md)."""
+    from sitl_plant.physics import load_vehicle
+
+    return load_vehicle(profile.vehicle).mass_kg
+
+
+async def fly(args: FlyArgs, log=print) -> dict[str, Any]:
+    """Fly ``args.profile`` over ``args.connect``; returns the summary.
+
+    ``summary["result"]`` is the final phase ("done" on success); a flight that could not
+    start or had to stop has ``summary["error"]`` saying why. Logs are closed in every case.
+    """
+    profile = load_profile(args.profile)
+    cfg = load_controller_config(profile.controller, str(profile.path))
+    mass = args.mass_kg or vehicle_mass_kg(profile)
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    log_dir = Path(args.log_dir)
+    tlog = TlogWriter(log_dir / f"flight-{stamp}.tlog")
+    trace = TraceWriter(log_dir / f"flight-{stamp}.csv", TRACE_COLUMNS)
+    signing = None
+    if args.signing_key:
+        signing = SigningConfig(load_signing_key(args.signing_key))
+    session: VehicleSession | None = None
+    link = None
+    summary: dict[str, Any] = {"profile": profile.name, "tlog": str(tlog.path),
+                               "trace": str(trace.path)}
+    manager: FlightManager | None = None
+    try:
+        holder: dict[str, VehicleSession] = {}
+        link = await open_link(args.connect, system_id=args.system_id,
+                               component_id=MAV_COMP_ID_ONBOARD_COMPUTER, signing=signing,
+                               on_message=lambda msg, peer: holder["s"].handle(msg))
+        session = VehicleSession(link.send, tlog=tlog)
+        holder["s"] = session
+        session.start_heartbeat()
+        manager = FlightManager(
+            session, profile.trajectory,
+            lambda tm: make_position_controller(args.controller, cfg, mass, tm), mass,
+            FlightOptions(rate_hz=args.rate_hz, configure=args.configure,
+                          land_on_failsafe=args.land_on_failsafe, prime_s=args.prime_s),
+            trace=trace, log=log)
+        loop = asyncio.get_running_loop()
+        interrupts = 0
+        tasks: set[asyncio.Task] = set()
+
+        def on_sigint() -> None:
+            nonlocal interrupts
+            interrupts += 1
+            if interrupts == 1:
+                log("Ctrl-C: returning to hover and landing (again: autopilot hold now)")
+                manager.request_land()
+            else:
+                log("Ctrl-C again: handing over to the autopilot's hold")
+                task = loop.create_task(manager.request_hold())
+                tasks.add(task)
+                task.add_done_callback(tasks.discard)
+
+        with contextlib.suppress(NotImplementedError, RuntimeError):
+            loop.add_signal_handler(signal.SIGINT, on_sigint)
+        phase = await manager.run()
+        summary["result"] = phase.value
+    except (FlightError, OSError, ConnectionError) as exc:
+        summary["result"] = Phase.FAILED.value
+        summary["error"] = str(exc)
+    finally:
+        with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
+            asyncio.get_running_loop().remove_signal_handler(signal.SIGINT)
+        if manager is not None:
+            summary["transitions"] = [(round(t, 3), p.value, why)
+                                      for t, p, why in manager.transitions]
+            summary.update(manager.tracking_summary(profile.score.response_tolerance_m,
+                                                    profile.score.response_hold_s))
+            summary.update(manager.stats.summary())
+            summary["requested_rate_hz"] = args.rate_hz
+        if session is not None:
+            session.close()
+            summary["link"] = dict(vars(link.counters)) if link is not None else {}
+        if link is not None:
+            link.close()
+        tlog.close()
+        trace.close()
+    return summary
+
+
+def write_summary(summary: dict[str, Any], path: str) -> None:
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    Path(path).write_text(json.dumps(summary, indent=2, default=str) + "\n")
+
+
+def format_summary(s: dict[str, Any]) -> str:
+    rows = [f"result: {s.get('result')}  ({s.get('profile')})"]
+    if "rmse_m" in s:
+        rows.append(f"{'':8s}{'MD [m]':>10s}{'RMSE [m]':>10s}{'resp [s]':>10s}")
+        for ax in "xyz":
+            rt = s["response_time_s"].get(ax)
+            rows.append(f"{ax:8s}{s['md_m'][ax]:10.3f}{s['rmse_m'][ax]:10.4f}"
+                        f"{'' if rt is None else f'{rt:10.2f}'}")
+    if "setpoint_rate_hz" in s:
+        rows.append(f"setpoints: {s['updates']} at {s['setpoint_rate_hz']:.1f} Hz (requested "
+                    f"{s['requested_rate_hz']:.0f}); e2e latency p50 "
+                    f"{s['e2e_latency_us_p50']:.0f} us, p99 {s['e2e_latency_us_p99']:.0f} us")
+    rows.append(f"logs: {s.get('tlog')}, {s.get('trace')}")
+    return "\n".join(rows)
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+async def demo(profile: str, flavor: str = "px4", controller: str = "proposed",
+               log_dir: str = "logs", seed: int = 0, log=print) -> dict[str, Any]:
+    """Start the bundled plant as a process on loopback and fly ``profile`` against it."""
+    plant_port, companion_port = free_udp_port(), free_udp_port()
+    cmd = [sys.executable, "-m", "sitl_plant.cli", "--flavor", flavor, "--seed", str(seed),
+           "--mavlink", f"udpin://127.0.0.1:{plant_port}",
+           "--mavlink", f"udpout://127.0.0.1:{companion_port}"]
+    log(f"starting the plant: {' '.join(cmd[1:])}")
+    plant = await asyncio.create_subprocess_exec(*cmd, stdout=asyncio.subprocess.DEVNULL,
+                                                 stderr=asyncio.subprocess.PIPE)
+    try:
+        await asyncio.sleep(0.5)
+        if plant.returncode is not None:
+            err = (await plant.stderr.read()).decode()
+            raise RuntimeError(f"sitl-plant exited at start: {err}")
+        return await fly(FlyArgs(f"udpin://127.0.0.1:{companion_port}", profile, controller,
+                                 log_dir=log_dir, configure=True), log=log)
+    finally:
+        if plant.returncode is None:
+            plant.send_signal(signal.SIGINT)
+            try:
+                await asyncio.wait_for(plant.wait(), 5.0)
+            except TimeoutError:
+                plant.kill()
+                await plant.wait()

@@ -1,0 +1,433 @@
+"""Flight manager: the companion's state machine, control loop and watchdog.
+
+Phases, each transition logged (``FlightManager.transitions``):
+
+    CONNECT -> CHECKS -> PRIME -> ARM -> OFFBOARD -> TAKEOFF -> TRACK -> HOVER -> LAND -> DONE
+
+and the exits ``FAILSAFE`` (stale telemetry, a stalled loop or a geofence breach: stop
+streaming, command the autopilot's hold, then land if configured), ``YIELDED`` (someone
+else changed the mode: stop streaming at once, do nothing else) and ``FAILED`` (a check
+or command refused; nothing was armed, or the vehicle is handed to the autopilot's hold).
+
+Control loop: each new pose/attitude sample (``VehicleSession.on_state``, called in the
+receive path) triggers one controller update, capped at ``rate_hz``; ``dt`` comes from
+the samples' own timestamps, clamped like PX4's position controller clamps it. Setpoints
+are only ever sent from a fresh update: nothing re-sends an old one. On the ground (PRIME,
+ARM) the law is "idle": zero rates, zero thrust, the controller held in reset.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from enum import StrEnum
+from pathlib import Path
+
+import numpy as np
+
+from offboard import metrics
+from offboard.control.cascade import PositionController
+from offboard.control.thrust_model import ThrustModel
+from offboard.dialect import Flavor, Mode, thrust_parameters
+from offboard.geofence import Geofence
+from offboard.tlog import TraceWriter
+from offboard.trajectory import Hover, Trajectory
+from offboard.trajectory.transfer import Chain, Transfer
+from offboard.types import VehicleState
+from offboard.vehicle import CommandError, VehicleSession
+
+MSG_LOCAL_POSITION_NED = 32
+MSG_ATTITUDE_QUATERNION = 31
+MSG_HIGHRES_IMU = 105
+MSG_EXTENDED_SYS_STATE = 245
+GUID_OPTIONS_THRUST = 8  # ArduPilot GUID_OPTIONS bit 3: SET_ATTITUDE_TARGET thrust is thrust
+
+
+class Phase(StrEnum):
+    CONNECT = "connect"
+    CHECKS = "checks"
+    PRIME = "prime"
+    ARM = "arm"
+    OFFBOARD = "offboard"
+    TAKEOFF = "takeoff"
+    TRACK = "track"
+    HOVER = "hover"
+    LAND = "land"
+    DONE = "done"
+    FAILSAFE = "failsafe"
+    YIELDED = "yielded"
+    FAILED = "failed"
+
+
+FLYING = (Phase.OFFBOARD, Phase.TAKEOFF, Phase.TRACK, Phase.HOVER)
+TRACE_COLUMNS = (
+    "t_s", "phase",
+    "ref_x_m", "ref_y_m", "ref_z_m", "ref_vx_m_s", "ref_vy_m_s", "ref_vz_m_s",
+    "ref_ax_m_s2", "ref_ay_m_s2", "ref_az_m_s2",
+    "x_m", "y_m", "z_m", "vx_m_s", "vy_m_s", "vz_m_s", "ax_m_s2", "ay_m_s2", "az_m_s2",
+    "qw", "qx", "qy", "qz",
+    "d_fx_n", "d_fy_n", "d_fz_n", "rate_x_rad_s", "rate_y_rad_s", "rate_z_rad_s", "thrust",
+)
+
+
+class FlightError(RuntimeError):
+    """A flight that could not start or had to stop; ``phase`` says where."""
+
+    def __init__(self, phase: Phase, message: str) -> None:
+        super().__init__(f"{phase.value}: {message}")
+        self.phase = phase
+
+
+@dataclass
+class FlightOptions:
+    rate_hz: float = 250.0
+    stale_s: float = 0.1
+    min_telemetry_hz: float = 100.0
+    land_on_failsafe: bool = True
+    configure: bool = False
+    prime_s: float = 1.2
+    takeoff_speed_m_s: float = 5.0
+    takeoff_accel_m_s2: float = 4.0
+    hover_s: float = 2.0
+    connect_timeout_s: float = 10.0
+    land_timeout_s: float = 60.0
+    geofence: Geofence | None = None
+
+
+@dataclass
+class LoopStats:
+    updates: int = 0
+    skipped_rate_cap: int = 0
+    latency_us: list[float] = field(default_factory=list)
+    send_times_s: list[float] = field(default_factory=list)
+
+    def summary(self) -> dict[str, float]:
+        lat = np.asarray(self.latency_us) if self.latency_us else np.zeros(1)
+        st = np.asarray(self.send_times_s)
+        rate = float((len(st) - 1) / (st[-1] - st[0])) if len(st) > 2 else 0.0
+        return {"updates": self.updates, "setpoint_rate_hz": rate,
+                "e2e_latency_us_p50": float(np.percentile(lat, 50)),
+                "e2e_latency_us_p99": float(np.percentile(lat, 99))}
+
+
+class FlightManager:
+    def __init__(
+        self,
+        session: VehicleSession,
+        trajectory: Trajectory,
+        make_controller: Callable[[ThrustModel], PositionController],
+        mass_kg: float,
+        options: FlightOptions | None = None,
+        trace: TraceWriter | None = None,
+        clock: Callable[[], float] = time.monotonic,
+        log: Callable[[str], None] = print,
+    ) -> None:
+        self.session = session
+        self.trajectory = trajectory
+        self.make_controller = make_controller
+        self.mass_kg = mass_kg
+        self.opt = options or FlightOptions()
+        self.trace = trace
+        self.clock = clock
+        self.log = log
+        self.phase = Phase.CONNECT
+        self.transitions: list[tuple[float, Phase, str]] = []
+        self.stats = LoopStats()
+        self.controller: PositionController | None = None
+        self.thrust_model: ThrustModel | None = None
+        self._streaming = False
+        self._ref: Trajectory | None = None
+        self._ref_t0 = 0.0
+        self._last_update_s = -math.inf
+        self._credit = 1.0
+        self._last_sample_t = None
+        self._last_send_s = -math.inf
+        self._stop_reason: str | None = None
+        self._land_requested = False
+        self._track_rows: list[tuple[float, tuple, tuple]] = []
+        session.on_state = self._on_state
+
+    # -- phases ----------------------------------------------------------------------------
+
+    def _enter(self, phase: Phase, why: str = "") -> None:
+        self.phase = phase
+        t = self.clock()
+        self.transitions.append((t, phase, why))
+        self.log(f"[{t:10.3f}] phase {phase.value}{': ' + why if why else ''}")
+
+    def request_land(self) -> None:
+        """First Ctrl-C: finish by returning to hover and landing."""
+        self._land_requested = True
+
+    async def request_hold(self) -> None:
+        """Second Ctrl-C: stop streaming and hand over to the autopilot's hold now."""
+        await self._failsafe("operator asked for hold", land=False)
+
+    async def run(self) -> Phase:
+        """Fly; return the final phase (DONE on success)."""
+        s = self.session
+        try:
+            st = await s.wait_heartbeat(self.opt.connect_timeout_s)
+        except TimeoutError:
+            raise FlightError(Phase.CONNECT, "no autopilot HEARTBEAT within "
+                              f"{self.opt.connect_timeout_s:.0f} s") from None
+        self._enter(Phase.CHECKS, f"{st.flavor.value} system {st.system_id}, mode "
+                    f"{st.mode.value if st.mode else st.custom_mode}")
+        await self._checks()
+        self._enter(Phase.PRIME, f"streaming setpoints for {self.opt.prime_s:.1f} s")
+        self._streaming = True
+        await asyncio.sleep(self.opt.prime_s)
+        self._check_stream_alive(Phase.PRIME)
+        if st.flavor is Flavor.ARDUPILOT:
+            await self._enter_offboard()
+            self._enter(Phase.ARM)
+            await self._cmd(Phase.ARM, s.arm(True))
+        else:
+            self._enter(Phase.ARM)
+            await self._cmd(Phase.ARM, s.arm(True))
+            self._enter(Phase.OFFBOARD)
+            await self._enter_offboard()
+        state = s.intake.state()
+        start = self.trajectory.sample(0.0)
+        climb = (state.position_m[0], state.position_m[1], start.position_m[2])
+        takeoff = Chain([
+            Transfer(state.position_m, climb, self.opt.takeoff_speed_m_s,
+                     self.opt.takeoff_accel_m_s2, start.yaw_rad),
+            Transfer(climb, start.position_m, self.opt.takeoff_speed_m_s,
+                     self.opt.takeoff_accel_m_s2, start.yaw_rad),
+            Hover(start.position_m, 1.0, start.yaw_rad),
+        ])
+        for phase, ref in ((Phase.TAKEOFF, takeoff), (Phase.TRACK, self.trajectory)):
+            if self._land_requested and phase is Phase.TRACK:
+                break
+            self._fly(phase, ref)
+            if not await self._wait_reference_done(ref.duration_s):
+                return self.phase
+        end = self.trajectory.sample(self.trajectory.duration_s + 1.0)
+        self._fly(Phase.HOVER, Hover(end.position_m, self.opt.hover_s, end.yaw_rad))
+        if not await self._wait_reference_done(self.opt.hover_s):
+            return self.phase
+        self._streaming = False
+        self._enter(Phase.LAND, "autopilot LAND")
+        await self._cmd(Phase.LAND, s.set_mode(Mode.LAND))
+        await self._wait_landed()
+        self._enter(Phase.DONE)
+        return self.phase
+
+    async def _cmd(self, phase: Phase, coro) -> None:
+        try:
+            await coro
+        except CommandError as exc:
+            self._streaming = False
+            self._enter(Phase.FAILED, str(exc))
+            if self.session.status.armed:
+                await self._safe_hold()
+            raise FlightError(phase, str(exc)) from None
+
+    async def _enter_offboard(self, tries: int = 4, wait_s: float = 0.6) -> None:
+        """OFFBOARD (PX4) / GUIDED (ArduPilot), retried while setpoints keep streaming:
+        PX4 refuses until the stream has run > 1 s (proof of life), so a refusal is
+        usually cured by streaming a little longer."""
+        for attempt in range(1, tries + 1):
+            try:
+                await self.session.set_mode(Mode.OFFBOARD)
+                break
+            except CommandError as exc:
+                if attempt == tries:
+                    await self._cmd(Phase.OFFBOARD, self._raise(exc))
+                self.log(f"offboard refused ({exc}); streaming {wait_s:.1f} s more, "
+                         f"try {attempt + 1}/{tries}")
+                await asyncio.sleep(wait_s)
+        await self._expect_mode(Mode.OFFBOARD)
+
+    @staticmethod
+    async def _raise(exc: Exception) -> None:
+        raise exc
+
+    async def _expect_mode(self, mode: Mode, timeout_s: float = 3.0) -> None:
+        """Until a HEARTBEAT shows ``mode`` (the ACK can come before the next heartbeat)."""
+        deadline = self.clock() + timeout_s
+        while self.session.status.mode is not mode:
+            if self.clock() > deadline:
+                self._streaming = False
+                self._enter(Phase.FAILED, f"mode {mode.value} accepted but not shown")
+                await self._safe_hold()
+                raise FlightError(self.phase, f"HEARTBEAT never showed {mode.value}")
+            await asyncio.sleep(0.02)
+
+    async def _checks(self) -> None:
+        s = self.session
+        o = self.opt
+        for msg_id in (MSG_LOCAL_POSITION_NED, MSG_ATTITUDE_QUATERNION, MSG_HIGHRES_IMU):
+            await self._cmd(Phase.CHECKS, s.set_message_interval(msg_id, o.rate_hz))
+        await self._cmd(Phase.CHECKS, s.set_message_interval(MSG_EXTENDED_SYS_STATE, 5.0))
+        await asyncio.sleep(1.0)
+        for name in ("LOCAL_POSITION_NED", "ATTITUDE_QUATERNION", "HIGHRES_IMU"):
+            rate = s.intake.rate_hz(name)
+            if rate < o.min_telemetry_hz:
+                raise FlightError(Phase.CHECKS, f"{name} arrives at {rate:.0f} Hz, needs >= "
+                                  f"{o.min_telemetry_hz:.0f} Hz")
+        if s.intake.state() is None or s.intake.age_s(self.clock()) > o.stale_s:
+            raise FlightError(Phase.CHECKS, "no fresh position/attitude estimate")
+        hover_name, fac_name = thrust_parameters(s.status.flavor)
+        try:
+            hover = await s.read_param(hover_name)
+            fac = await s.read_param(fac_name)
+        except TimeoutError as exc:
+            raise FlightError(Phase.CHECKS, str(exc)) from None
+        try:
+            self.thrust_model = ThrustModel(self.mass_kg, hover, fac)
+        except ValueError as exc:
+            raise FlightError(Phase.CHECKS, f"{hover_name}/{fac_name}: {exc}") from None
+        self.log(f"thrust model: {hover_name} = {hover:.3f}, {fac_name} = {fac:.3f}")
+        if s.status.flavor is Flavor.ARDUPILOT:
+            opts = int(await s.read_param("GUID_OPTIONS"))
+            if not opts & GUID_OPTIONS_THRUST:
+                if not o.configure:
+                    raise FlightError(Phase.CHECKS, f"GUID_OPTIONS = {opts}: bit 3 (8) must be "
+                                      "set so SET_ATTITUDE_TARGET thrust is thrust, not climb "
+                                      "rate; set it or pass --configure")
+                new = await s.write_param("GUID_OPTIONS", opts | GUID_OPTIONS_THRUST, True)
+                self.log(f"GUID_OPTIONS {opts} -> {int(new)} (--configure)")
+        if o.geofence is not None:
+            breach = o.geofence.check_trajectory(self.trajectory)
+            if breach is not None:
+                raise FlightError(Phase.CHECKS, f"trajectory leaves the geofence at "
+                                  f"t = {breach.t_s:.2f} s: {breach.reason}")
+        self.controller = self.make_controller(self.thrust_model)
+
+    def _fly(self, phase: Phase, ref: Trajectory) -> None:
+        if phase is Phase.TAKEOFF:
+            self.controller.reset()
+        self._ref = ref
+        self._ref_t0 = self.clock()
+        self._enter(phase, f"{ref.duration_s:.1f} s")
+
+    async def _wait_reference_done(self, duration_s: float) -> bool:
+        """Until the reference has played out; False if a failsafe/yield ended the flight."""
+        deadline = self._ref_t0 + duration_s
+        while self.clock() < deadline:
+            if self.phase not in FLYING:
+                return False
+            if self._land_requested and self.phase is Phase.TRACK:
+                return True
+            await self._watchdog_tick()
+            await asyncio.sleep(0.01)
+        return self.phase in FLYING
+
+    async def _watchdog_tick(self) -> None:
+        s = self.session
+        now = self.clock()
+        if self.phase in FLYING:
+            mode = s.status.mode
+            if mode is not Mode.OFFBOARD and self.phase is not Phase.OFFBOARD:
+                self._streaming = False
+                self._enter(Phase.YIELDED, f"mode changed to "
+                            f"{mode.value if mode else s.status.custom_mode} by someone else")
+                return
+        age = s.intake.age_s(now)
+        if age > self.opt.stale_s:
+            await self._failsafe(f"telemetry stale ({age * 1e3:.0f} ms)")
+        elif now - self._last_send_s > self.opt.stale_s and self._streaming:
+            await self._failsafe(f"control loop stalled ({(now - self._last_send_s) * 1e3:.0f} ms)")
+
+    def _check_stream_alive(self, phase: Phase) -> None:
+        if self.clock() - self._last_send_s > self.opt.stale_s:
+            self._streaming = False
+            raise FlightError(phase, "no setpoints streamed: telemetry not arriving")
+
+    async def _failsafe(self, why: str, land: bool | None = None) -> None:
+        if self.phase in (Phase.FAILSAFE, Phase.YIELDED, Phase.DONE):
+            return
+        self._streaming = False
+        self._enter(Phase.FAILSAFE, why)
+        await self._safe_hold(self.opt.land_on_failsafe if land is None else land)
+
+    async def _safe_hold(self, land: bool = False) -> None:
+        s = self.session
+        try:
+            await s.set_mode(Mode.HOLD)
+            self.log("autopilot hold commanded")
+            if land:
+                await s.set_mode(Mode.LAND)
+                self.log("autopilot land commanded")
+        except CommandError as exc:
+            self.log(f"hold/land command failed: {exc}")
+
+    async def _wait_landed(self) -> None:
+        deadline = self.clock() + self.opt.land_timeout_s
+        while self.clock() < deadline:
+            if not self.session.status.armed:
+                return
+            await asyncio.sleep(0.05)
+        raise FlightError(Phase.LAND, f"still armed {self.opt.land_timeout_s:.0f} s after LAND")
+
+    # -- the control loop, in the receive path ------------------------------------------------
+
+    def _on_state(self, state: VehicleState, rx_s: float) -> None:
+        if not self._streaming:
+            return
+        # Rate cap as a token bucket: credit accrues at rate_hz (at most 1.5 updates'
+        # worth), so samples that arrive together (position and attitude of one tick) run
+        # one update, while jittered arrivals still average the full rate.
+        period = 1.0 / self.opt.rate_hz
+        credit = min(1.5, self._credit + (rx_s - self._last_update_s) * self.opt.rate_hz)
+        if credit < 1.0:
+            self.stats.skipped_rate_cap += 1
+            return
+        self._credit = credit - 1.0
+        dt = period if self._last_sample_t is None else state.t_s - self._last_sample_t
+        dt = min(max(dt, 0.5 * period), 0.05)  # PX4 mc_pos_control clamps dt likewise
+        self._last_sample_t = state.t_s
+        self._last_update_s = rx_s
+        s = self.session
+        if self.phase in (Phase.PRIME, Phase.ARM) or self._ref is None:
+            rates, thrust, ref, d_f = (0.0, 0.0, 0.0), 0.0, None, None
+        else:
+            ref = self._ref.sample(self.clock() - self._ref_t0)
+            fence = self.opt.geofence
+            if fence is not None and fence.violation(state.position_m) is not None:
+                self._streaming = False
+                asyncio.get_running_loop().create_task(
+                    self._failsafe(f"geofence: {fence.violation(state.position_m)}"))
+                return
+            sp = self.controller.update(state, ref, dt)
+            rates, thrust, d_f = sp.body_rates_rad_s, sp.thrust_normalized, sp.disturbance_force_n
+        s.send_rates_thrust(int(state.t_s * 1e3), rates, thrust)
+        sent = self.clock()
+        self._last_send_s = sent
+        st = self.stats
+        st.updates += 1
+        st.send_times_s.append(sent)
+        st.latency_us.append((sent - rx_s) * 1e6)
+        if ref is not None:
+            if self.phase is Phase.TRACK:
+                self._track_rows.append((ref.t_s, ref.position_m, state.position_m))
+            if self.trace is not None:
+                d = d_f or (math.nan, math.nan, math.nan)
+                self.trace.write((state.t_s, self.phase.value, *ref.position_m, *ref.velocity_m_s,
+                                  *ref.acceleration_m_s2, *state.position_m, *state.velocity_m_s,
+                                  *state.acceleration_m_s2, *state.attitude_q, *d, *rates, thrust))
+
+    # -- summary ------------------------------------------------------------------------------
+
+    def tracking_summary(self, tolerance_m: float, hold_s: float) -> dict:
+        """MD, RMSE and response time over the TRACK phase (companion's estimate)."""
+        if len(self._track_rows) < 2:
+            return {}
+        t = np.array([r[0] for r in self._track_rows])
+        ref = np.array([r[1] for r in self._track_rows])
+        pos = np.array([r[2] for r in self._track_rows])
+        sc = metrics.tracking_score(t, ref, pos, tolerance_m, hold_s)
+        return {"md_m": dict(zip("xyz", sc.md_m, strict=True)),
+                "rmse_m": dict(zip("xyz", sc.rmse_m, strict=True)),
+                "response_time_s": {"x": sc.response_time_s[0], "y": sc.response_time_s[1]},
+                "max_error_m": float(np.max(np.linalg.norm(pos - ref, axis=1)))}
+
+
+def trace_path(log_dir: str | Path, stamp: str) -> tuple[Path, Path]:
+    d = Path(log_dir)
+    return d / f"flight-{stamp}.tlog", d / f"flight-{stamp}.csv"

@@ -1,0 +1,443 @@
+"""asyncio transports carrying raw MAVLink bytes, one small interface for all of them.
+
+    link = await open_link("udpin://0.0.0.0:14540")
+    item = await link.recv(timeout_s=1.0)       # Received(msg, peer)
+    link.send(msg)                              # to every peer (or send(msg, peer))
+    link.counters                               # bytes, messages, parse errors, bad CRC
+    link.close()
+
+A *peer* is one remote end: a UDP source address (``udpin`` learns them from what
+arrives; ``udpout`` starts with its target), a TCP connection (``tcpin`` serves several),
+or the serial device. Each peer has its own parser and packer (:class:`FrameCodec`),
+so a partial frame from one cannot corrupt another's and each link has its own sequence
+numbers, as PX4 keeps per link. Messages go either to ``on_message(msg, peer)`` (called
+in the event loop, no queue) or, without it, to a bounded queue read by :meth:`Link.recv`.
+Malformed input never raises out of the transport: it is counted.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import socket
+import time
+from collections.abc import Callable, Sequence
+from typing import Any, NamedTuple
+
+from offboard.mavlink.codec import FrameCodec, LinkCounters, SigningConfig
+from offboard.mavlink.url import LinkUrl, LinkUrlError, Scheme, parse_url
+
+Address = tuple[str, int]
+MessageHandler = Callable[[Any, "Peer"], None]
+PeerHandler = Callable[["Peer"], None]
+
+DEFAULT_SYSTEM_ID = 255  # a ground station / companion until told otherwise
+DEFAULT_COMPONENT_ID = 191  # MAV_COMP_ID_ONBOARD_COMPUTER
+MAX_WRITE_BUFFER_B = 1 << 20  # a stream peer that does not read loses messages, not memory
+MAX_UDP_PEERS = 32  # udpin: the least recently heard learnt peer is forgotten beyond this
+CONNECT_TIMEOUT_S = 5.0
+log = logging.getLogger(__name__)
+
+
+class LinkClosedError(ConnectionError):
+    """The link was closed (by us, or the TCP/serial peer went away)."""
+
+
+class Received(NamedTuple):
+    msg: Any  # a pymavlink MAVLink_message
+    peer: Peer
+
+
+class Peer:
+    """One remote end of a link, with its own codec and counters."""
+
+    def __init__(self, link: Link, address: Any, codec: FrameCodec, fixed: bool = False,
+                 transport: asyncio.BaseTransport | None = None) -> None:
+        self.link = link
+        self.address = address
+        self.codec = codec
+        self.fixed = fixed  # udpout target: never forgotten
+        self.transport = transport
+        self.last_rx_monotonic_s: float | None = None
+        self.connected = True
+
+    @property
+    def counters(self) -> LinkCounters:
+        return self.codec.counters
+
+    def send(self, msg) -> bool:
+        """Encode and send ``msg`` to this peer; False when it could not be written."""
+        if not self.link._write(self, self.codec.pack(msg)):
+            return False
+        self.codec.counters.msgs_tx += 1
+        return True
+
+    def send_bytes(self, data: bytes) -> bool:
+        return self.link._write(self, data)
+
+    def __repr__(self) -> str:
+        return f"Peer({self.link.url}, {self.address})"
+
+
+class Link:
+    """Base of every transport; see the module docstring."""
+
+    def __init__(self, url: str, *, system_id: int = DEFAULT_SYSTEM_ID,
+                 component_id: int = DEFAULT_COMPONENT_ID,
+                 signing: SigningConfig | None = None,
+                 on_message: MessageHandler | None = None,
+                 on_peer: PeerHandler | None = None,
+                 on_peer_lost: PeerHandler | None = None,
+                 queue_size: int = 4096) -> None:
+        self.url = url
+        self.system_id = system_id
+        self.component_id = component_id
+        self.signing = signing
+        self.on_message = on_message
+        self.on_peer = on_peer
+        self.on_peer_lost = on_peer_lost
+        self.local_address: Address | None = None
+        self.peers: list[Peer] = []
+        self._retired = LinkCounters()  # counters of peers that are gone
+        self._queue: asyncio.Queue[Received | None] = asyncio.Queue()
+        self._queue_size = queue_size
+        self._closed = False
+
+    # -- public ------------------------------------------------------------------------
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    @property
+    def counters(self) -> LinkCounters:
+        total = LinkCounters()
+        total.add(self._retired)
+        for peer in self.peers:
+            total.add(peer.counters)
+        return total
+
+    async def start(self) -> None:
+        raise NotImplementedError
+
+    async def recv(self, timeout_s: float | None = None) -> Received:
+        """The next message; raises ``TimeoutError`` or :class:`LinkClosedError`."""
+        if self._closed and self._queue.empty():
+            raise LinkClosedError(f"{self.url}: closed")
+        async with asyncio.timeout(timeout_s):
+            item = await self._queue.get()
+        if item is None:
+            self._queue.put_nowait(None)  # wake any other reader too
+            raise LinkClosedError(f"{self.url}: closed")
+        return item
+
+    def send(self, msg, peer: Peer | None = None) -> int:
+        """Send ``msg`` to ``peer``, or to every peer; returns how many took it."""
+        targets = (peer,) if peer is not None else tuple(self.peers)
+        return sum(1 for p in targets if p.send(msg))
+
+    def send_bytes(self, data: bytes, peer: Peer | None = None) -> int:
+        targets = (peer,) if peer is not None else tuple(self.peers)
+        return sum(1 for p in targets if p.send_bytes(data))
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        for peer in list(self.peers):
+            if peer.transport is not None and peer.transport is not self._main_transport():
+                peer.transport.close()
+        self._close_transport()
+        self._queue.put_nowait(None)
+
+    # -- for the transports -------------------------------------------------------------
+
+    def _new_peer(self, address: Any, fixed: bool = False,
+                  transport: asyncio.BaseTransport | None = None) -> Peer:
+        codec = FrameCodec(self.system_id, self.component_id, self.signing)
+        peer = Peer(self, address, codec, fixed, transport)
+        self.peers.append(peer)
+        if self.on_peer is not None:
+            self._call(self.on_peer, peer)
+        return peer
+
+    def _drop_peer(self, peer: Peer) -> None:
+        if peer not in self.peers:
+            return
+        peer.connected = False
+        self.peers.remove(peer)
+        self._retired.add(peer.counters)
+        if self.on_peer_lost is not None:
+            self._call(self.on_peer_lost, peer)
+
+    def _deliver(self, peer: Peer, data: bytes, datagram: bool) -> None:
+        peer.last_rx_monotonic_s = time.monotonic()
+        for msg in peer.codec.feed(data, datagram):
+            if self.on_message is not None:
+                if not self._call(self.on_message, msg, peer):
+                    peer.counters.handler_errors += 1
+            else:
+                if self._queue.qsize() >= self._queue_size:
+                    self._queue.get_nowait()  # drop the oldest: fresh data matters more
+                    peer.counters.dropped_rx += 1
+                self._queue.put_nowait(Received(msg, peer))
+
+    def _call(self, callback: Callable[..., None], *args: Any) -> bool:
+        """Run a user callback; an exception in it must not close a TCP/serial stream
+        (asyncio treats one from data_received as fatal) nor escape the transport."""
+        try:
+            callback(*args)
+        except Exception:
+            log.exception("%s: callback %r failed", self.url, callback)
+            return False
+        return True
+
+    def _write(self, peer: Peer, data: bytes) -> bool:
+        raise NotImplementedError
+
+    def _write_stream(self, peer: Peer, data: bytes) -> bool:
+        t = peer.transport
+        if t is None or not peer.connected or t.is_closing():
+            return False
+        if t.get_write_buffer_size() > MAX_WRITE_BUFFER_B:
+            peer.counters.dropped_tx += 1
+            return False
+        t.write(data)
+        peer.counters.bytes_tx += len(data)
+        return True
+
+    def _main_transport(self) -> asyncio.BaseTransport | None:
+        return None
+
+    def _stream_lost(self, proto: _StreamProtocol) -> None:
+        pass
+
+    def _close_transport(self) -> None:
+        pass
+
+
+class _StreamProtocol(asyncio.Protocol):
+    """One TCP connection or serial port: a peer whose bytes form one stream."""
+
+    def __init__(self, link: Link, address: Any = None) -> None:
+        self.link = link
+        self.address = address
+        self.peer: Peer | None = None
+
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:
+        address = self.address
+        if address is None:
+            name = transport.get_extra_info("peername")
+            address = tuple(name[:2]) if name else None
+        self.peer = self.link._new_peer(address, transport=transport)
+
+    def data_received(self, data: bytes) -> None:
+        if self.peer is not None:
+            self.link._deliver(self.peer, data, datagram=False)
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        if self.peer is not None:
+            self.link._drop_peer(self.peer)
+        self.link._stream_lost(self)
+
+
+class _DatagramProtocol(asyncio.DatagramProtocol):
+    def __init__(self, link: UdpLink) -> None:
+        self.link = link
+
+    def datagram_received(self, data: bytes, addr: Any) -> None:
+        self.link._datagram(data, (addr[0], addr[1]))
+
+    def error_received(self, exc: Exception) -> None:
+        pass  # ICMP port unreachable from a peer that is not (yet) listening
+
+
+class UdpLink(Link):
+    """One UDP socket bound to ``local``; sends to ``remotes`` (fixed peers) and to every
+    address that has sent to it (learnt peers), so ``udpin`` answers whoever talks to it
+    and ``udpout`` is a socket with one fixed peer. Parser reset per datagram."""
+
+    def __init__(self, url: str, local: Address, remotes: Sequence[Address] = (),
+                 max_peers: int = MAX_UDP_PEERS, **kwargs: Any) -> None:
+        super().__init__(url, **kwargs)
+        self._local = local
+        self._remotes = tuple(remotes)
+        self._max_peers = max_peers
+        self._transport: asyncio.DatagramTransport | None = None
+        self._by_address: dict[Address, Peer] = {}
+
+    async def start(self) -> None:
+        loop = asyncio.get_running_loop()
+        remotes = [await _resolve(loop, self.url, a) for a in self._remotes]
+        try:
+            transport, _ = await loop.create_datagram_endpoint(
+                lambda: _DatagramProtocol(self), local_addr=self._local,
+                family=socket.AF_INET)
+        except OSError as error:
+            raise OSError(error.errno, f"{self.url}: cannot bind {self._local[0]}:"
+                          f"{self._local[1]}: {error.strerror}") from None
+        self._transport = transport
+        sock = transport.get_extra_info("socket")
+        with contextlib.suppress(OSError):  # bursts of 250 Hz telemetry: a deep buffer
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 21)
+        self.local_address = tuple(transport.get_extra_info("sockname")[:2])
+        for address in remotes:
+            if address not in self._by_address:
+                self._by_address[address] = self._new_peer(address, fixed=True)
+
+    def _datagram(self, data: bytes, address: Address) -> None:
+        peer = self._by_address.get(address)
+        if peer is None:
+            learnt = [p for p in self.peers if not p.fixed]
+            if len(learnt) >= self._max_peers:
+                oldest = min(learnt, key=lambda p: p.last_rx_monotonic_s or 0.0)
+                self._by_address.pop(oldest.address, None)
+                self._drop_peer(oldest)
+            peer = self._by_address[address] = self._new_peer(address)
+        self._deliver(peer, data, datagram=True)
+
+    def _write(self, peer: Peer, data: bytes) -> bool:
+        if self._transport is None or self._transport.is_closing():
+            return False
+        self._transport.sendto(data, peer.address)
+        peer.counters.bytes_tx += len(data)
+        return True
+
+    def _main_transport(self) -> asyncio.BaseTransport | None:
+        return self._transport
+
+    def _close_transport(self) -> None:
+        if self._transport is not None:
+            self._transport.close()
+
+
+class TcpClientLink(Link):
+    """``tcp://HOST:PORT``: one connection; closed when the server goes away."""
+
+    def __init__(self, url: str, remote: Address, **kwargs: Any) -> None:
+        super().__init__(url, **kwargs)
+        self._remote = remote
+        self._transport: asyncio.BaseTransport | None = None
+
+    async def start(self) -> None:
+        loop = asyncio.get_running_loop()
+        try:
+            async with asyncio.timeout(CONNECT_TIMEOUT_S):
+                self._transport, _ = await loop.create_connection(
+                    lambda: _StreamProtocol(self), *self._remote)
+        except (OSError, TimeoutError) as error:
+            raise ConnectionError(f"{self.url}: cannot connect: {error}") from None
+        self.local_address = tuple(self._transport.get_extra_info("sockname")[:2])
+
+    def _write(self, peer: Peer, data: bytes) -> bool:
+        return self._write_stream(peer, data)
+
+    def _stream_lost(self, proto: _StreamProtocol) -> None:
+        if not self._closed:
+            self._closed = True
+            self._queue.put_nowait(None)
+
+    def _close_transport(self) -> None:
+        if self._transport is not None:
+            self._transport.close()
+
+
+class TcpServerLink(Link):
+    """``tcpin://HOST:PORT``: a TCP server; every client connection is a peer."""
+
+    def __init__(self, url: str, local: Address, **kwargs: Any) -> None:
+        super().__init__(url, **kwargs)
+        self._local = local
+        self._server: asyncio.Server | None = None
+
+    async def start(self) -> None:
+        loop = asyncio.get_running_loop()
+        try:
+            self._server = await loop.create_server(
+                lambda: _StreamProtocol(self), *self._local, family=socket.AF_INET,
+                reuse_address=True)
+        except OSError as error:
+            raise OSError(error.errno, f"{self.url}: cannot listen on {self._local[0]}:"
+                          f"{self._local[1]}: {error.strerror}") from None
+        self.local_address = tuple(self._server.sockets[0].getsockname()[:2])
+
+    def _write(self, peer: Peer, data: bytes) -> bool:
+        return self._write_stream(peer, data)
+
+    def _stream_lost(self, proto: _StreamProtocol) -> None:
+        pass  # one client gone; the server goes on
+
+    def _close_transport(self) -> None:
+        if self._server is not None:
+            self._server.close()
+
+
+class SerialLink(Link):
+    """``serial:///dev/ttyX:BAUD`` through pyserial-asyncio."""
+
+    def __init__(self, url: str, device: str, baud: int, **kwargs: Any) -> None:
+        super().__init__(url, **kwargs)
+        self._device = device
+        self._baud = baud
+        self._transport: asyncio.BaseTransport | None = None
+
+    async def start(self) -> None:
+        import serial  # pyserial, with pyserial-asyncio
+        import serial_asyncio
+
+        loop = asyncio.get_running_loop()
+        try:
+            self._transport, _ = await serial_asyncio.create_serial_connection(
+                loop, lambda: _StreamProtocol(self, self._device), self._device,
+                baudrate=self._baud)
+        except (OSError, serial.SerialException) as error:
+            raise ConnectionError(f"{self.url}: cannot open {self._device}: {error}") from None
+
+    def _write(self, peer: Peer, data: bytes) -> bool:
+        return self._write_stream(peer, data)
+
+    def _stream_lost(self, proto: _StreamProtocol) -> None:
+        if not self._closed:
+            self._closed = True
+            self._queue.put_nowait(None)
+
+    def _close_transport(self) -> None:
+        if self._transport is not None:
+            self._transport.close()
+
+
+async def _resolve(loop: asyncio.AbstractEventLoop, url: str, address: Address) -> Address:
+    """A numeric IPv4 address, so that replies match the peer they came from."""
+    try:
+        infos = await loop.getaddrinfo(address[0], address[1], family=socket.AF_INET,
+                                       type=socket.SOCK_DGRAM)
+    except OSError as error:
+        raise LinkUrlError(f"{url!r}: cannot resolve {address[0]!r}: {error}") from None
+    return infos[0][4][0], infos[0][4][1]
+
+
+def make_link(url: str | LinkUrl, **kwargs: Any) -> Link:
+    """The :class:`Link` for ``url`` (not started); ``kwargs`` as :class:`Link` takes."""
+    u = url if isinstance(url, LinkUrl) else parse_url(url)
+    text = str(url)
+    if u.scheme is Scheme.UDPIN:
+        return UdpLink(text, u.address, (), **kwargs)
+    if u.scheme is Scheme.UDPOUT:
+        return UdpLink(text, ("0.0.0.0", 0), (u.address,), **kwargs)
+    if u.scheme is Scheme.TCP:
+        return TcpClientLink(text, u.address, **kwargs)
+    if u.scheme is Scheme.TCPIN:
+        return TcpServerLink(text, u.address, **kwargs)
+    return SerialLink(text, u.device, u.baud, **kwargs)
+
+
+async def open_link(url: str | LinkUrl, **kwargs: Any) -> Link:
+    """Parse ``url``, open the link (bind, listen, connect or open the port) and return it.
+
+    Raises :class:`LinkUrlError` (a ``ValueError``) for a bad URL and ``OSError`` /
+    ``ConnectionError`` naming the URL when the link cannot be opened.
+    """
+    link = make_link(url, **kwargs)
+    await link.start()
+    return link

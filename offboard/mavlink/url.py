@@ -1,0 +1,86 @@
+"""MAVSDK-style connection URLs, parsed into a typed :class:`LinkUrl`.
+
+``udpin://HOST:PORT`` listen (replies go to whoever sent), ``udpout://HOST:PORT`` send
+to, ``tcp://HOST:PORT`` connect, ``tcpin://HOST:PORT`` serve several clients,
+``serial:///dev/ttyX:BAUD`` a serial port. ``udp://`` is MAVSDK's legacy spelling of
+``udpin://``. Every error names the URL.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import StrEnum
+
+
+class Scheme(StrEnum):
+    UDPIN = "udpin"
+    UDPOUT = "udpout"
+    TCP = "tcp"
+    TCPIN = "tcpin"
+    SERIAL = "serial"
+
+
+_ALIASES = {"udp": Scheme.UDPIN}
+DEFAULT_BAUD = 57600  # MAVSDK's and MAVProxy's default serial rate
+_SERVERS = (Scheme.UDPIN, Scheme.TCPIN)  # port 0 (ephemeral) only makes sense here
+
+
+class LinkUrlError(ValueError):
+    """A connection URL that cannot be used; the message names the URL."""
+
+
+@dataclass(frozen=True, slots=True)
+class LinkUrl:
+    scheme: Scheme
+    host: str = ""  # IP or name for udp/tcp
+    port: int = 0
+    device: str = ""  # serial device path
+    baud: int = 0
+
+    @property
+    def address(self) -> tuple[str, int]:
+        return self.host, self.port
+
+    def __str__(self) -> str:
+        if self.scheme is Scheme.SERIAL:
+            return f"serial://{self.device}:{self.baud}"
+        return f"{self.scheme.value}://{self.host}:{self.port}"
+
+
+def parse_url(url: str) -> LinkUrl:
+    """Parse one connection URL; raises :class:`LinkUrlError` naming ``url``."""
+    if not isinstance(url, str) or "://" not in url:
+        raise LinkUrlError(f"{url!r}: expected SCHEME://..., schemes: "
+                           + ", ".join(s.value for s in Scheme))
+    name, rest = url.split("://", 1)
+    name = name.lower()
+    try:
+        scheme = _ALIASES.get(name) or Scheme(name)
+    except ValueError:
+        raise LinkUrlError(f"{url!r}: unknown scheme {name!r}, expected one of "
+                           + ", ".join(s.value for s in Scheme)) from None
+    if scheme is Scheme.SERIAL:
+        device, sep, baud_text = rest.rpartition(":")
+        if not sep:
+            device, baud_text = rest, str(DEFAULT_BAUD)
+        if not device:
+            raise LinkUrlError(f"{url!r}: missing serial device, e.g. serial:///dev/ttyUSB0:57600")
+        try:
+            baud = int(baud_text)
+        except ValueError:
+            raise LinkUrlError(f"{url!r}: baud rate {baud_text!r} is not a number") from None
+        if not 50 <= baud <= 20_000_000:
+            raise LinkUrlError(f"{url!r}: baud rate {baud} out of range (50 .. 20000000)")
+        return LinkUrl(scheme, device=device, baud=baud)
+    host, sep, port_text = rest.rstrip("/").rpartition(":")
+    if not sep or not host:
+        raise LinkUrlError(f"{url!r}: expected {scheme.value}://HOST:PORT")
+    host = host.strip("[]")
+    try:
+        port = int(port_text)
+    except ValueError:
+        raise LinkUrlError(f"{url!r}: port {port_text!r} is not a number") from None
+    low = 0 if scheme in _SERVERS else 1
+    if not low <= port <= 65535:
+        raise LinkUrlError(f"{url!r}: port {port} out of range ({low} .. 65535)")
+    return LinkUrl(scheme, host=host, port=port)

@@ -1,0 +1,257 @@
+"""One MAVLink session with an autopilot (PX4 or ArduPilot), transport-agnostic.
+
+The transport (``offboard.mavlink.open_link``: UDP, TCP or serial) decodes frames with
+its per-peer codec and calls :meth:`VehicleSession.handle` with each message; the session
+sends message objects through the ``send_msg`` callable it was given (the link packs
+them). So the same session runs over any transport and in tests. Everything that crosses
+the link, both ways, goes to the ``.tlog`` when one is attached.
+
+The session identifies the autopilot from its HEARTBEAT (the first one from component
+1, MAV_COMP_ID_AUTOPILOT1), decodes its mode for that flavour, tracks armed and landed
+state, answers with its own HEARTBEAT as MAV_COMP_ID_ONBOARD_COMPUTER (191) at 1 Hz, and
+offers awaitable commands (COMMAND_LONG with retries until COMMAND_ACK), parameter
+reads/writes and message-interval requests. New vehicle states go to ``on_state``
+synchronously from ``on_bytes``: the control loop runs in the receive path, so a
+setpoint leaves within microseconds of the telemetry that produced it.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import struct
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from offboard.dialect import (
+    MAV_MODE_FLAG_SAFETY_ARMED,
+    Flavor,
+    Mode,
+    decode_mode,
+    set_mode_params,
+)
+from offboard.telemetry import TelemetryIntake
+from offboard.tlog import TlogWriter
+from offboard.types import Vec3, VehicleState
+
+MAV_COMP_ID_AUTOPILOT1 = 1
+MAV_COMP_ID_ONBOARD_COMPUTER = 191
+MAV_TYPE_ONBOARD_CONTROLLER = 18
+MAV_AUTOPILOT_INVALID = 8
+MAV_STATE_ACTIVE = 4
+MAV_RESULT_ACCEPTED = 0
+MAV_RESULT_IN_PROGRESS = 5
+MAV_CMD_COMPONENT_ARM_DISARM = 400
+MAV_CMD_DO_SET_MODE = 176
+MAV_CMD_SET_MESSAGE_INTERVAL = 511
+MAV_PARAM_TYPE_INT32 = 6
+MAV_PARAM_TYPE_REAL32 = 9
+MAV_LANDED_STATE_ON_GROUND = 1
+# SET_ATTITUDE_TARGET type_mask: attitude ignored, body rates and thrust used (PX4
+# mavlink_receiver.cpp: rates when neither roll- nor pitch-rate ignore bit is set).
+ATTITUDE_IGNORE = 128
+
+MAV_RESULT_NAMES = {0: "ACCEPTED", 1: "TEMPORARILY_REJECTED", 2: "DENIED", 3: "UNSUPPORTED",
+                    4: "FAILED", 5: "IN_PROGRESS", 6: "CANCELLED"}
+
+
+class CommandError(RuntimeError):
+    """A command the autopilot refused or never acknowledged; carries the result code."""
+
+    def __init__(self, command: int, result: int | None, detail: str = "") -> None:
+        what = "no COMMAND_ACK" if result is None else MAV_RESULT_NAMES.get(result, str(result))
+        super().__init__(f"command {command} {what}{': ' + detail if detail else ''}")
+        self.command = command
+        self.result = result
+
+
+@dataclass
+class AutopilotStatus:
+    """What the latest HEARTBEAT and EXTENDED_SYS_STATE said."""
+
+    flavor: Flavor | None = None
+    system_id: int = 0
+    custom_mode: int = 0
+    mode: Mode | None = None
+    armed: bool = False
+    landed_state: int = 0
+    last_heartbeat_s: float = -math.inf
+
+
+class VehicleSession:
+    def __init__(
+        self,
+        send_msg: Callable[[object], int],
+        tlog: TlogWriter | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self._send_msg = send_msg
+        self.mav = mavlink.MAVLink(None, 0, 0)  # message constructors; the link packs
+        self.tlog = tlog
+        self.clock = clock
+        self.intake = TelemetryIntake()
+        self.status = AutopilotStatus()
+        self.on_state: Callable[[VehicleState, float], None] | None = None
+        self.status_texts: list[str] = []
+        self._waiters: list[tuple[Callable[[object], bool], asyncio.Future]] = []
+        self._hb_task: asyncio.Task | None = None
+
+    # -- receive ---------------------------------------------------------------------------
+
+    def handle(self, msg, rx_s: float | None = None) -> None:
+        """One decoded message from the autopilot (``rx_s``: receive time, local clock)."""
+        if rx_s is None:
+            rx_s = self.clock()
+        if self.tlog is not None:
+            self.tlog.write(msg.get_msgbuf())
+        kind = msg.get_type()
+        src_comp = msg.get_srcComponent()
+        st = self.status
+        if kind == "HEARTBEAT":
+            if src_comp == MAV_COMP_ID_AUTOPILOT1 and msg.type != MAV_TYPE_ONBOARD_CONTROLLER:
+                flavor = Flavor.from_heartbeat(msg.autopilot)
+                if flavor is not None:
+                    st.flavor = flavor
+                    st.system_id = msg.get_srcSystem()
+                    st.custom_mode = msg.custom_mode
+                    st.mode = decode_mode(flavor, msg.custom_mode)
+                    st.armed = bool(msg.base_mode & MAV_MODE_FLAG_SAFETY_ARMED)
+                    st.last_heartbeat_s = rx_s
+        elif kind == "EXTENDED_SYS_STATE":
+            st.landed_state = msg.landed_state
+        elif kind == "STATUSTEXT":
+            text = msg.text if isinstance(msg.text, str) else msg.text.decode(errors="replace")
+            self.status_texts.append(text.rstrip("\x00"))
+        else:
+            state = self.intake.handle(msg, rx_s)
+            if state is not None and self.on_state is not None:
+                self.on_state(state, rx_s)
+        if self._waiters:
+            for pred, fut in list(self._waiters):
+                if not fut.done() and pred(msg):
+                    fut.set_result(msg)
+
+    async def wait_for(self, pred: Callable[[object], bool], timeout_s: float):
+        """The next message for which ``pred`` is true, or TimeoutError."""
+        fut: asyncio.Future = asyncio.get_running_loop().create_future()
+        entry = (pred, fut)
+        self._waiters.append(entry)
+        try:
+            return await asyncio.wait_for(fut, timeout_s)
+        finally:
+            self._waiters.remove(entry)
+
+    async def wait_heartbeat(self, timeout_s: float) -> AutopilotStatus:
+        """Until an autopilot's HEARTBEAT identifies PX4 or ArduPilot."""
+        if self.status.flavor is None:
+            await self.wait_for(lambda m: m.get_type() == "HEARTBEAT"
+                                and self.status.flavor is not None, timeout_s)
+        return self.status
+
+    # -- send ------------------------------------------------------------------------------
+
+    def send(self, msg) -> None:
+        self._send_msg(msg)
+        if self.tlog is not None and msg.get_msgbuf():
+            self.tlog.write(msg.get_msgbuf())
+
+    def start_heartbeat(self) -> None:
+        """Our own HEARTBEAT at 1 Hz as an onboard computer (until ``close``)."""
+        async def beat() -> None:
+            while True:
+                self.send(self.mav.heartbeat_encode(MAV_TYPE_ONBOARD_CONTROLLER,
+                                                    MAV_AUTOPILOT_INVALID, 0, 0,
+                                                    MAV_STATE_ACTIVE))
+                await asyncio.sleep(1.0)
+
+        self._hb_task = asyncio.get_running_loop().create_task(beat())
+
+    def close(self) -> None:
+        if self._hb_task is not None:
+            self._hb_task.cancel()
+            self._hb_task = None
+
+    @property
+    def target(self) -> tuple[int, int]:
+        return self.status.system_id or 1, MAV_COMP_ID_AUTOPILOT1
+
+    async def command(self, command: int, params: tuple[float, ...] = (), timeout_s: float = 1.0,
+                      retries: int = 3) -> int:
+        """COMMAND_LONG until its COMMAND_ACK; raises CommandError unless ACCEPTED."""
+        p = tuple(params) + (0.0,) * (7 - len(params))
+        sys_id, comp_id = self.target
+        for attempt in range(retries):
+            self.send(self.mav.command_long_encode(sys_id, comp_id, command, attempt, *p))
+            try:
+                ack = await self.wait_for(lambda m: m.get_type() == "COMMAND_ACK"
+                                          and m.command == command, timeout_s)
+            except TimeoutError:
+                continue
+            if ack.result == MAV_RESULT_IN_PROGRESS:
+                continue
+            if ack.result != MAV_RESULT_ACCEPTED:
+                detail = self.status_texts[-1] if self.status_texts else ""
+                raise CommandError(command, ack.result, detail)
+            return ack.result
+        raise CommandError(command, None, f"after {retries} tries")
+
+    async def arm(self, arm: bool = True) -> None:
+        await self.command(MAV_CMD_COMPONENT_ARM_DISARM, (1.0 if arm else 0.0,))
+
+    async def set_mode(self, mode: Mode) -> None:
+        if self.status.flavor is None:
+            raise CommandError(MAV_CMD_DO_SET_MODE, None, "autopilot not identified")
+        await self.command(MAV_CMD_DO_SET_MODE, set_mode_params(self.status.flavor, mode))
+
+    async def set_message_interval(self, msg_id: int, rate_hz: float) -> None:
+        await self.command(MAV_CMD_SET_MESSAGE_INTERVAL, (float(msg_id), 1e6 / rate_hz))
+
+    async def read_param(self, name: str, timeout_s: float = 1.0, retries: int = 3) -> float:
+        sys_id, comp_id = self.target
+        for _ in range(retries):
+            self.send(self.mav.param_request_read_encode(sys_id, comp_id, name.encode(), -1))
+            try:
+                msg = await self.wait_for(lambda m: m.get_type() == "PARAM_VALUE"
+                                          and _param_id(m) == name, timeout_s)
+            except TimeoutError:
+                continue
+            return self._decode_param(msg.param_value, msg.param_type)
+        raise TimeoutError(f"parameter {name}: no PARAM_VALUE after {retries} requests")
+
+    async def write_param(self, name: str, value: float, integer: bool,
+                          timeout_s: float = 1.0) -> float:
+        ptype = MAV_PARAM_TYPE_INT32 if integer else MAV_PARAM_TYPE_REAL32
+        wire = self._encode_param(value, ptype)
+        sys_id, comp_id = self.target
+        self.send(self.mav.param_set_encode(sys_id, comp_id, name.encode(), wire, ptype))
+        msg = await self.wait_for(lambda m: m.get_type() == "PARAM_VALUE"
+                                  and _param_id(m) == name, timeout_s)
+        return self._decode_param(msg.param_value, msg.param_type)
+
+    def _decode_param(self, value: float, ptype: int) -> float:
+        # PX4 sends integers byte-wise in the float field; ArduPilot casts them.
+        if ptype == MAV_PARAM_TYPE_INT32 and self.status.flavor is Flavor.PX4:
+            return float(struct.unpack("<i", struct.pack("<f", value))[0])
+        return float(value)
+
+    def _encode_param(self, value: float, ptype: int) -> float:
+        if ptype == MAV_PARAM_TYPE_INT32 and self.status.flavor is Flavor.PX4:
+            return struct.unpack("<f", struct.pack("<i", int(round(value))))[0]
+        return float(value)
+
+    def send_rates_thrust(self, time_boot_ms: int, rates_rad_s: Vec3, thrust: float) -> None:
+        """SET_ATTITUDE_TARGET with body rates + collective thrust, attitude ignored."""
+        sys_id, comp_id = self.target
+        self.send(self.mav.set_attitude_target_encode(
+            time_boot_ms & 0xFFFFFFFF, sys_id, comp_id, ATTITUDE_IGNORE, [1.0, 0.0, 0.0, 0.0],
+            rates_rad_s[0], rates_rad_s[1], rates_rad_s[2], thrust))
+
+
+def _param_id(msg) -> str:
+    pid = msg.param_id
+    if isinstance(pid, bytes):
+        pid = pid.decode(errors="replace")
+    return pid.rstrip("\x00")

@@ -1,0 +1,352 @@
+"""offboard.mavlink: URLs, the codec's robustness and signing, and every transport over
+loopback (ephemeral ports, a pty pair for serial); every wait bounded."""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import random
+import tty
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from offboard.mavlink import (
+    FrameCodec,
+    LinkClosedError,
+    LinkUrlError,
+    Scheme,
+    SigningConfig,
+    SigningKeyError,
+    load_signing_key,
+    open_link,
+    parse_url,
+)
+
+WAIT_S = 3.0
+KEY = bytes(range(32))
+
+
+def _hb():
+    return mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_GCS,
+                                             mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0, 3)
+
+
+def _cmd(command: int = 400):
+    return mavlink.MAVLink_command_long_message(1, 1, command, 0, 1, 0, 0, 0, 0, 0, 0)
+
+
+def run(coro, timeout_s: float = 10.0):
+    return asyncio.run(asyncio.wait_for(coro, timeout_s))
+
+
+# -- URLs ----------------------------------------------------------------------------------
+
+@pytest.mark.parametrize(("url", "scheme", "where"), [
+    ("udpin://0.0.0.0:14540", Scheme.UDPIN, ("0.0.0.0", 14540)),
+    ("udp://127.0.0.1:0", Scheme.UDPIN, ("127.0.0.1", 0)),  # MAVSDK's legacy spelling
+    ("udpout://127.0.0.1:14550", Scheme.UDPOUT, ("127.0.0.1", 14550)),
+    ("tcp://localhost:5760", Scheme.TCP, ("localhost", 5760)),
+    ("tcpin://127.0.0.1:5760", Scheme.TCPIN, ("127.0.0.1", 5760)),
+    ("serial:///dev/ttyAMA0:921600", Scheme.SERIAL, ("/dev/ttyAMA0", 921600)),
+    ("serial:///dev/ttyUSB0", Scheme.SERIAL, ("/dev/ttyUSB0", 57600)),
+])
+def test_parse_url_schemes(url, scheme, where):
+    u = parse_url(url)
+    assert u.scheme is scheme
+    assert ((u.device, u.baud) if scheme is Scheme.SERIAL else u.address) == where
+
+
+@pytest.mark.parametrize(("url", "why"), [
+    ("127.0.0.1:14540", "SCHEME://"),
+    ("udpx://127.0.0.1:1", "unknown scheme"),
+    ("udpin://127.0.0.1", "HOST:PORT"),
+    ("udpin://127.0.0.1:port", "not a number"),
+    ("udpout://127.0.0.1:0", "out of range"),  # a target needs a real port
+    ("tcp://127.0.0.1:70000", "out of range"),
+    ("serial://:57600", "missing serial device"),
+    ("serial:///dev/ttyS0:fast", "not a number"),
+])
+def test_parse_url_errors_name_the_url(url, why):
+    with pytest.raises(LinkUrlError) as info:
+        parse_url(url)
+    assert repr(url) in str(info.value) and why in str(info.value)
+
+
+# -- codec ---------------------------------------------------------------------------------
+
+def test_codec_counts_garbage_bad_crc_truncated_and_recovers():
+    # GIVEN a datagram codec and frames from a sender
+    tx, rx = FrameCodec(255, 190), FrameCodec(1, 1)
+    good = tx.pack(_cmd())
+    bad_crc = bytearray(tx.pack(_cmd()))
+    bad_crc[-1] ^= 0xFF
+    # WHEN a bad CRC, a truncated frame and garbage arrive as datagrams
+    assert rx.feed(bytes(bad_crc), datagram=True) == []
+    assert rx.feed(good[: len(good) // 2], datagram=True) == []
+    assert rx.feed(b"\x00\x01garbage", datagram=True) == []
+    # THEN each is counted, and the next good frame decodes
+    c = rx.counters
+    assert c.bad_crc == 1 and c.parse_errors >= 2 and c.msgs_rx == 0
+    (msg,) = rx.feed(good, datagram=True)
+    assert msg.get_type() == "COMMAND_LONG" and msg.command == 400
+    assert c.msgs_rx == 1 and c.bytes_rx == len(bad_crc) + len(good) // 2 + 9 + len(good)
+
+
+def test_codec_stream_keeps_partial_frame_between_reads():
+    tx, rx = FrameCodec(255, 190), FrameCodec(1, 1)
+    data = tx.pack(_hb()) + tx.pack(_cmd())
+    msgs = []
+    for i in range(0, len(data), 7):  # a stream delivers arbitrary chunks
+        msgs += rx.feed(data[i:i + 7])
+    assert [m.get_type() for m in msgs] == ["HEARTBEAT", "COMMAND_LONG"]
+    assert rx.counters.errors == 0
+
+
+def test_codec_pack_advances_sequence():
+    tx, rx = FrameCodec(255, 190), FrameCodec(1, 1)
+    seqs = [rx.feed(tx.pack(_hb()), True)[0].get_seq() for _ in range(3)]
+    assert seqs == [0, 1, 2]
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.binary(max_size=600), st.booleans())
+def test_codec_never_raises_on_random_bytes(data, datagram):
+    rx = FrameCodec(1, 1)
+    rx.feed(data, datagram)
+    # and good frames after the noise still decode: a datagram resets the parser; on a
+    # stream a partial frame from the noise waits for at most 280 bytes, then the parser
+    # rescans what it took and resynchronises, losing no good frame (8 x 45 bytes here)
+    tx = FrameCodec(255, 190)
+    got = []
+    for _ in range(8):
+        got += rx.feed(tx.pack(_cmd()), datagram)
+    assert len([m for m in got if m.get_type() == "COMMAND_LONG"]) >= (8 if datagram else 7)
+
+
+def test_signing_accepts_signed_rejects_bad_and_unsigned():
+    # GIVEN a receiver with a key that refuses unsigned frames except HEARTBEAT
+    signer = FrameCodec(255, 190, SigningConfig(KEY, link_id=3))
+    wrong = FrameCodec(255, 191, SigningConfig(bytes(32)))
+    plain = FrameCodec(255, 192)
+    rx = FrameCodec(1, 1, SigningConfig(
+        KEY, allow_unsigned=lambda msg_id: msg_id == mavlink.MAVLINK_MSG_ID_HEARTBEAT))
+    # WHEN a signed, a wrongly signed, an unsigned command and an unsigned heartbeat arrive
+    frame = signer.pack(_cmd())
+    assert frame[2] & mavlink.MAVLINK_IFLAG_SIGNED
+    assert [m.command for m in rx.feed(frame, True)] == [400]
+    assert rx.feed(wrong.pack(_cmd()), True) == []
+    assert rx.feed(plain.pack(_cmd()), True) == []
+    assert [m.get_type() for m in rx.feed(plain.pack(_hb()), True)] == ["HEARTBEAT"]
+    # THEN only the good signature and the allowed unsigned message pass
+    assert rx.counters.bad_signature == 2 and rx.counters.msgs_rx == 2
+
+
+def test_load_signing_key_raw_hex_and_errors(tmp_path):
+    raw, hexed, bad = tmp_path / "raw.key", tmp_path / "hex.key", tmp_path / "bad.key"
+    raw.write_bytes(KEY)
+    hexed.write_text(KEY.hex() + "\n")
+    bad.write_bytes(b"short")
+    assert load_signing_key(raw) == KEY == load_signing_key(hexed)
+    with pytest.raises(SigningKeyError, match="bad.key"):
+        load_signing_key(bad)
+    with pytest.raises(SigningKeyError, match="missing.key"):
+        load_signing_key(tmp_path / "missing.key")
+
+
+# -- transports over loopback -----------------------------------------------------------------
+
+def test_udpin_learns_peers_and_udpout_sends_to_target():
+    async def scenario():
+        server = await open_link("udpin://127.0.0.1:0", system_id=1, component_id=1)
+        host, port = server.local_address
+        a = await open_link(f"udpout://{host}:{port}")
+        b = await open_link(f"udpout://{host}:{port}", system_id=254)
+        try:
+            # WHEN two clients send; THEN the server sees two peers and answers each alone
+            a.send(_hb())
+            b.send(_cmd(31000))
+            got = [await server.recv(WAIT_S), await server.recv(WAIT_S)]
+            assert {r.msg.get_type() for r in got} == {"HEARTBEAT", "COMMAND_LONG"}
+            assert len(server.peers) == 2
+            from_b = next(r for r in got if r.msg.get_type() == "COMMAND_LONG")
+            assert from_b.msg.get_srcSystem() == 254
+            server.send(_cmd(42), from_b.peer)
+            reply = await b.recv(WAIT_S)
+            assert reply.msg.command == 42 and reply.msg.get_srcSystem() == 1
+            with pytest.raises(TimeoutError):
+                await a.recv(0.2)
+            # broadcast reaches both; garbage is counted, not raised
+            assert server.send(_hb()) == 2
+            assert (await a.recv(WAIT_S)).msg.get_type() == "HEARTBEAT"
+            a.send_bytes(os.urandom(50))
+            a.send(_hb())
+            await server.recv(WAIT_S)
+            c = server.counters
+            assert c.msgs_rx == 3 and c.errors >= 1 and c.msgs_tx == 3
+            assert a.counters.msgs_tx == 2 and a.counters.bytes_tx > 50
+        finally:
+            for link in (server, a, b):
+                link.close()
+        with pytest.raises(LinkClosedError):
+            await server.recv(WAIT_S)
+
+    run(scenario())
+
+
+def test_tcpin_serves_several_clients_and_tcp_client_sees_close():
+    async def scenario():
+        lost = asyncio.Event()
+        server = await open_link("tcpin://127.0.0.1:0", system_id=1, component_id=1,
+                                 on_peer_lost=lambda peer: lost.set())
+        host, port = server.local_address
+        c1 = await open_link(f"tcp://{host}:{port}")
+        c2 = await open_link(f"tcp://{host}:{port}", system_id=200)
+        try:
+            c1.send(_hb())
+            c2.send(_cmd(7))
+            got = [await server.recv(WAIT_S), await server.recv(WAIT_S)]
+            assert len(server.peers) == 2
+            # a frame split across writes and garbage on one stream
+            frame = c2.peers[0].codec.pack(_cmd(8))
+            c2.send_bytes(b"\xff\x00junk" + frame[:5])
+            await asyncio.sleep(0.05)
+            c2.send_bytes(frame[5:])
+            r = await server.recv(WAIT_S)
+            assert r.msg.command == 8 and server.counters.parse_errors >= 1
+            # replies go to the right client
+            peer2 = next(g.peer for g in got if g.msg.get_type() == "COMMAND_LONG")
+            server.send(_cmd(9), peer2)
+            assert (await c2.recv(WAIT_S)).msg.command == 9
+            with pytest.raises(TimeoutError):
+                await c1.recv(0.2)
+            # a client leaves: the server loses that peer only
+            c1.close()
+            await asyncio.wait_for(lost.wait(), WAIT_S)
+            assert len(server.peers) == 1
+            # the server closes: the client link closes
+            server.close()
+            with pytest.raises(LinkClosedError):
+                while True:
+                    await c2.recv(WAIT_S)
+        finally:
+            for link in (server, c1, c2):
+                link.close()
+
+    run(scenario())
+
+
+def test_tcp_connect_refused_names_url():
+    async def scenario():
+        probe = await open_link("tcpin://127.0.0.1:0")
+        port = probe.local_address[1]
+        probe.close()
+        await asyncio.sleep(0.05)
+        with pytest.raises(ConnectionError, match=f"tcp://127.0.0.1:{port}"):
+            await open_link(f"tcp://127.0.0.1:{port}")
+
+    run(scenario())
+
+
+def test_udpin_bind_conflict_names_url():
+    async def scenario():
+        first = await open_link("udpin://127.0.0.1:0")
+        url = f"udpin://127.0.0.1:{first.local_address[1]}"
+        try:
+            with pytest.raises(OSError, match=url):
+                await open_link(url)
+        finally:
+            first.close()
+
+    run(scenario())
+
+
+def test_serial_over_pty_pair_with_callback():
+    master, slave = os.openpty()
+    tty.setraw(master)
+    name = os.ttyname(slave)
+
+    async def scenario():
+        got = []
+        arrived = asyncio.Event()
+
+        def on_message(msg, peer):
+            got.append(msg)
+            arrived.set()
+
+        link = await open_link(f"serial://{name}:115200", system_id=1, component_id=1,
+                               on_message=on_message)
+        try:
+            sender = FrameCodec(255, 190)
+            noise = bytes(random.Random(1).getrandbits(8) for _ in range(40))
+            os.write(master, noise.replace(b"\xfd", b"\x00").replace(b"\xfe", b"\x00")
+                     + sender.pack(_cmd(11)))
+            await asyncio.wait_for(arrived.wait(), WAIT_S)
+            assert got[0].command == 11 and link.counters.parse_errors >= 1
+            assert link.send(_hb()) == 1
+            loop = asyncio.get_running_loop()
+            rx = FrameCodec(255, 190)
+            msgs: list = []
+            async with asyncio.timeout(WAIT_S):
+                while not msgs:
+                    msgs += rx.feed(await loop.run_in_executor(None, os.read, master, 512))
+            assert msgs[0].get_type() == "HEARTBEAT" and msgs[0].get_srcSystem() == 1
+        finally:
+            link.close()
+
+    try:
+        run(scenario())
+    finally:
+        os.close(master)
+        os.close(slave)
+
+
+def test_signed_link_end_to_end_over_udp():
+    async def scenario():
+        cfg = SigningConfig(KEY)
+        server = await open_link("udpin://127.0.0.1:0", signing=cfg)
+        port = server.local_address[1]
+        good = await open_link(f"udpout://127.0.0.1:{port}", signing=SigningConfig(KEY, 1))
+        plain = await open_link(f"udpout://127.0.0.1:{port}")
+        try:
+            plain.send(_cmd(5))
+            good.send(_cmd(6))
+            r = await server.recv(WAIT_S)
+            assert r.msg.command == 6
+            assert server.counters.bad_signature == 1
+        finally:
+            for link in (server, good, plain):
+                link.close()
+
+    run(scenario())
+
+
+def test_failing_callback_is_counted_and_keeps_tcp_stream_open():
+    # asyncio closes a stream whose protocol raises in data_received: the transport
+    # must contain a handler's exception
+    async def scenario():
+        got = []
+        second = asyncio.Event()
+
+        def on_message(msg, peer):
+            got.append(msg)
+            if len(got) == 1:
+                raise RuntimeError("handler bug")
+            second.set()
+
+        server = await open_link("tcpin://127.0.0.1:0", on_message=on_message)
+        client = await open_link(f"tcp://127.0.0.1:{server.local_address[1]}")
+        try:
+            client.send(_hb())
+            await asyncio.sleep(0.1)
+            client.send(_hb())
+            await asyncio.wait_for(second.wait(), WAIT_S)
+            assert len(got) == 2 and server.counters.handler_errors == 1
+            assert len(server.peers) == 1 and not client.closed
+        finally:
+            client.close()
+            server.close()
+
+    run(scenario())

@@ -1,0 +1,190 @@
+"""End to end: `offboard fly` against the bundled plant running as a separate process,
+over real UDP on 127.0.0.1, both flavours. Each flight is a short hover profile."""
+
+from __future__ import annotations
+
+import asyncio
+import csv
+import os
+import random
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import pytest
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import common as mavlink
+
+from offboard.app import FlyArgs, fly, free_udp_port
+
+PROFILE = """
+[profile]
+name = "short_hover"
+description = "3 s hover at 5 m for end-to-end tests"
+[trajectory]
+type = "hover"
+position_m = [0.0, 0.0, -5.0]
+duration_s = 3.0
+[wind]
+mean_m_s = [1.0, 0.0, 0.0]
+[sensors]
+outlier_probability = 0.0
+"""
+
+
+class Plant:
+    def __init__(self, flavor: str, tmp_path) -> None:
+        self.plant_port, self.companion_port = free_udp_port(), free_udp_port()
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "sitl_plant.cli", "--flavor", flavor, "--mavlink",
+             f"udpin://127.0.0.1:{self.plant_port}", "--mavlink",
+             f"udpout://127.0.0.1:{self.companion_port}"],
+            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        time.sleep(0.5)
+        assert self.proc.poll() is None, self.proc.stderr.read().decode()
+        self.profile = tmp_path / "short_hover.toml"
+        self.profile.write_text(PROFILE)
+        self.log_dir = tmp_path / "logs"
+        self.lines: list[str] = []
+
+    def args(self, **kw) -> FlyArgs:
+        return FlyArgs(f"udpin://127.0.0.1:{self.companion_port}", str(self.profile),
+                       log_dir=str(self.log_dir), configure=True, **kw)
+
+    def log(self, line: str) -> None:
+        self.lines.append(line)
+
+    def saw(self, text: str) -> bool:
+        return any(text in line for line in self.lines)
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
+            try:
+                self.proc.wait(5)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+
+
+@pytest.fixture(params=["px4", "ardupilot"])
+def plant(request, tmp_path):
+    p = Plant(request.param, tmp_path)
+    yield p
+    p.stop()
+
+
+@pytest.fixture
+def px4_plant(tmp_path):
+    p = Plant("px4", tmp_path)
+    yield p
+    p.stop()
+
+
+def _run(coro, timeout_s: float = 90.0):
+    return asyncio.run(asyncio.wait_for(coro, timeout_s))
+
+
+async def _when(plant: Plant, text: str, timeout_s: float = 40.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not plant.saw(text):
+        assert time.monotonic() < deadline, f"never saw {text!r}: {plant.lines[-5:]}"
+        await asyncio.sleep(0.05)
+
+
+def _send_to_plant(plant: Plant, msg) -> None:
+    mav = mavlink.MAVLink(None, 250, 190)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        sock.sendto(msg.pack(mav), ("127.0.0.1", plant.plant_port))
+
+
+def test_full_flight(plant):
+    # GIVEN the plant (PX4 or ArduPilot flavour) on loopback
+    # WHEN the companion flies the short hover profile
+    # THEN it goes through every phase to DONE, lands and disarms, tracks within a few cm,
+    #      streams at >= 99 % of 250 Hz... (rate reported, asserted loosely here: the
+    #      benchmark measures it), and leaves a tlog pymavlink reads and a trace.
+    s = _run(fly(plant.args(), log=plant.log))
+    assert s["result"] == "done", s
+    phases = [p for _, p, _ in s["transitions"]]
+    assert phases == ["checks", "prime", "arm", "offboard", "takeoff", "track", "hover",
+                      "land", "done"] or phases == ["checks", "prime", "arm", "takeoff",
+                                                    "track", "hover", "land", "done"]
+    assert max(s["rmse_m"].values()) < 0.1
+    assert s["setpoint_rate_hz"] > 150.0
+    conn = mavutil.mavlink_connection(s["tlog"])
+    kinds = set()
+    while (m := conn.recv_match(blocking=False)) is not None:
+        kinds.add(m.get_type())
+    assert {"HEARTBEAT", "SET_ATTITUDE_TARGET", "LOCAL_POSITION_NED", "COMMAND_ACK"} <= kinds
+    with open(s["trace"]) as f:
+        rows = list(csv.DictReader(f))
+    assert {r["phase"] for r in rows} >= {"takeoff", "track", "hover"}
+
+
+def test_offboard_refused_then_recovered(px4_plant):
+    # GIVEN a companion that asks for OFFBOARD after only 0.3 s of setpoints
+    # WHEN PX4 refuses (stream must run > 1 s)
+    # THEN the companion keeps streaming, retries, and the flight completes.
+    s = _run(fly(px4_plant.args(prime_s=0.3), log=px4_plant.log))
+    assert px4_plant.saw("offboard refused")
+    assert s["result"] == "done", s
+
+
+def test_pilot_mode_change_yields(px4_plant):
+    # GIVEN a flight in TRACK
+    # WHEN someone else (a ground station) switches the vehicle to POSCTL
+    # THEN the companion stops streaming at once and ends YIELDED (exit non-zero).
+    async def scenario():
+        task = asyncio.create_task(fly(px4_plant.args(), log=px4_plant.log))
+        await _when(px4_plant, "phase track")
+        _send_to_plant(px4_plant, mavlink.MAVLink_command_long_message(
+            1, 1, 176, 0, 1, 3, 0, 0, 0, 0, 0))
+        return await task
+
+    s = _run(scenario())
+    assert s["result"] == "yielded", s
+    assert "posctl" in s["transitions"][-1][2]
+
+
+def test_plant_killed_mid_flight(px4_plant):
+    # GIVEN a flight in TRACK
+    # WHEN the plant process dies
+    # THEN the watchdog trips on stale telemetry, the hold command goes unanswered, the
+    #      result is not "done" with a reason, and the logs are complete and readable.
+    async def scenario():
+        task = asyncio.create_task(fly(px4_plant.args(), log=px4_plant.log))
+        await _when(px4_plant, "phase track")
+        px4_plant.proc.kill()
+        return await task
+
+    s = _run(scenario())
+    assert s["result"] == "failsafe", s
+    assert "telemetry stale" in s["transitions"][-1][2]
+    assert px4_plant.saw("hold/land command failed")
+    assert os.path.getsize(s["tlog"]) > 10_000
+    with open(s["trace"]) as f:
+        assert sum(1 for _ in f) > 100
+
+
+def test_random_bytes_on_the_link_are_counted_and_ignored(px4_plant):
+    # GIVEN a flight
+    # WHEN 200 datagrams of random bytes arrive at the companion's port during it
+    # THEN the flight completes and the link counted the garbage.
+    async def scenario():
+        task = asyncio.create_task(fly(px4_plant.args(), log=px4_plant.log))
+        await _when(px4_plant, "phase takeoff")
+        rng = random.Random(0)
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+            for _ in range(200):
+                data = bytes(rng.randrange(256) for _ in range(rng.randrange(1, 300)))
+                sock.sendto(b"\xfd" + data, ("127.0.0.1", px4_plant.companion_port))
+                await asyncio.sleep(0.005)
+        return await task
+
+    s = _run(scenario())
+    assert s["result"] == "done", s
+    link = s["link"]
+    assert link["parse_errors"] + link["bad_crc"] + link["unknown"] > 0
