@@ -43,6 +43,7 @@ class FlyArgs:
     system_id: int = 1
     signing_key: str | None = None
     prime_s: float = 1.2
+    backend: str = "pymavlink"
 
 
 def vehicle_mass_kg(profile: Profile) -> float:
@@ -74,12 +75,20 @@ async def fly(args: FlyArgs, log=print) -> dict[str, Any]:
                                "trace": str(trace.path)}
     manager: FlightManager | None = None
     try:
-        holder: dict[str, VehicleSession] = {}
-        link = await open_link(args.connect, system_id=args.system_id,
-                               component_id=MAV_COMP_ID_ONBOARD_COMPUTER, signing=signing,
-                               on_message=lambda msg, peer: holder["s"].handle(msg))
-        session = VehicleSession(link.send, tlog=tlog)
-        holder["s"] = session
+        if args.backend == "mavsdk":
+            from offboard.mavsdk_backend import open_mavsdk_session
+
+            if signing is not None:
+                raise FlightError(Phase.CONNECT, "--signing-key is not supported with "
+                                  "--backend mavsdk")
+            session = await open_mavsdk_session(args.connect, system_id=args.system_id)
+        else:
+            holder: dict[str, VehicleSession] = {}
+            link = await open_link(args.connect, system_id=args.system_id,
+                                   component_id=MAV_COMP_ID_ONBOARD_COMPUTER, signing=signing,
+                                   on_message=lambda msg, peer: holder["s"].handle(msg))
+            session = VehicleSession(link.send, tlog=tlog)
+            holder["s"] = session
         session.start_heartbeat()
         manager = FlightManager(
             session, profile.trajectory,
@@ -122,6 +131,7 @@ async def fly(args: FlyArgs, log=print) -> dict[str, Any]:
             summary["requested_rate_hz"] = args.rate_hz
         if session is not None:
             session.close()
+            summary["backend"] = args.backend
             summary["link"] = dict(vars(link.counters)) if link is not None else {}
         if link is not None:
             link.close()
@@ -158,7 +168,8 @@ def free_udp_port() -> int:
 
 
 async def demo(profile: str, flavor: str = "px4", controller: str = "proposed",
-               log_dir: str = "logs", seed: int = 0, log=print) -> dict[str, Any]:
+               log_dir: str = "logs", seed: int = 0, backend: str = "pymavlink",
+               log=print) -> dict[str, Any]:
     """Start the bundled plant as a process on loopback and fly ``profile`` against it."""
     plant_port, companion_port = free_udp_port(), free_udp_port()
     cmd = [sys.executable, "-m", "sitl_plant.cli", "--flavor", flavor, "--seed", str(seed),
@@ -173,7 +184,7 @@ async def demo(profile: str, flavor: str = "px4", controller: str = "proposed",
             err = (await plant.stderr.read()).decode()
             raise RuntimeError(f"sitl-plant exited at start: {err}")
         return await fly(FlyArgs(f"udpin://127.0.0.1:{companion_port}", profile, controller,
-                                 log_dir=log_dir, configure=True), log=log)
+                                 log_dir=log_dir, configure=True, backend=backend), log=log)
     finally:
         if plant.returncode is None:
             plant.send_signal(signal.SIGINT)

@@ -11,6 +11,12 @@ realistic inputs (states sampled from a closed-loop run of the aggressive circle
 - ``plant_step_us``: one 1 kHz RK4 plant step with wind and sensor recording.
 - ``sim_real_time_factor``: simulated seconds per wall second of the evaluate loop
   (``proposed`` on the aggressive circle). Target >= 10.
+
+With ``--mavlink`` (``run_mavlink_bench``): one real flight per backend (``pymavlink``,
+``mavsdk``) of ``offboard demo`` on the hover profile, in the same run, reporting the
+achieved setpoint rate against the requested 250 Hz and the end-to-end latency
+(telemetry datagram received -> setpoint sent) p50/p99. Targets: p50 <= 300 us,
+p99 <= 2 ms, rate >= 99 % of requested.
 """
 
 from __future__ import annotations
@@ -141,4 +147,40 @@ def format_bench(r: dict[str, Any]) -> str:
         s = r[key]
         rows.append(f"{key:22s} median {s['median']:7.2f} us   p99 {s['p99']:7.2f} us")
     rows.append(f"{'sim_real_time_factor':22s} {r['sim_real_time_factor']:.1f} x")
+    return "\n".join(rows)
+
+
+def run_mavlink_bench(profile: str | Path = PROFILE.parent / "hover.toml",
+                      log_dir: str = "logs/bench") -> dict[str, Any]:
+    """Fly ``profile`` once per backend through the bundled plant; side-by-side figures."""
+    import asyncio
+
+    from offboard.app import demo
+
+    out: dict[str, Any] = {"profile": str(profile), "backends": {}}
+    for backend in ("pymavlink", "mavsdk"):
+        s = asyncio.run(demo(str(profile), backend=backend, log_dir=log_dir,
+                             log=lambda _line: None))
+        out["backends"][backend] = {
+            "result": s.get("result"),
+            "setpoint_rate_hz": s.get("setpoint_rate_hz"),
+            "requested_rate_hz": s.get("requested_rate_hz"),
+            "setpoint_rate_fraction": (s.get("setpoint_rate_hz", 0.0)
+                                       / s.get("requested_rate_hz", 250.0)),
+            "e2e_latency_us": {"p50": s.get("e2e_latency_us_p50"),
+                               "p99": s.get("e2e_latency_us_p99")},
+            "rmse_m": s.get("rmse_m"),
+        }
+    out["targets"] = {"e2e_latency_us_p50": 300.0, "e2e_latency_us_p99": 2000.0,
+                      "setpoint_rate_fraction": 0.99}
+    return out
+
+
+def format_mavlink_bench(r: dict[str, Any]) -> str:
+    rows = [f"{'backend':10s}{'result':>8s}{'rate Hz':>9s}{'of req':>8s}{'p50 us':>8s}"
+            f"{'p99 us':>8s}"]
+    for name, b in r["backends"].items():
+        rows.append(f"{name:10s}{b['result']:>8s}{b['setpoint_rate_hz'] or 0:9.1f}"
+                    f"{100 * b['setpoint_rate_fraction']:7.1f}%"
+                    f"{b['e2e_latency_us']['p50'] or 0:8.0f}{b['e2e_latency_us']['p99'] or 0:8.0f}")
     return "\n".join(rows)

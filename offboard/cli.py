@@ -67,6 +67,8 @@ def build_parser() -> argparse.ArgumentParser:
     fl.add_argument("--system-id", type=int, default=1, help="our MAVLink system id")
     fl.add_argument("--signing-key", help="MAVLink 2 signing key file (32 bytes or 64 hex)")
     fl.add_argument("--json", metavar="OUT", help="write the flight summary here")
+    fl.add_argument("--backend", choices=("pymavlink", "mavsdk"), default="pymavlink",
+                    help="MAVLink stack: this project's (default) or MAVSDK's offboard plugin")
 
     de = sub.add_parser("demo", help="fly a profile on the bundled plant over real MAVLink")
     de.add_argument("--profile", default="mission_profiles/aggressive_circle.toml")
@@ -75,6 +77,7 @@ def build_parser() -> argparse.ArgumentParser:
     de.add_argument("--log-dir", default="logs")
     de.add_argument("--seed", type=int, default=0)
     de.add_argument("--json", metavar="OUT", help="write the flight summary here")
+    de.add_argument("--backend", choices=("pymavlink", "mavsdk"), default="pymavlink")
 
     pl = sub.add_parser("plot", help="draw the evaluate figures from a flight's trace")
     pl.add_argument("log", help="a flight trace, logs/flight-*.csv")
@@ -86,6 +89,9 @@ def build_parser() -> argparse.ArgumentParser:
     be.add_argument("--repeat", type=int, default=2000, help="samples per micro-benchmark")
     be.add_argument("--sim-seconds", type=float, default=5.0,
                     help="simulated seconds for the real-time-factor measurement")
+    be.add_argument("--mavlink", action="store_true",
+                    help="also fly the hover profile over MAVLink once per backend "
+                    "(pymavlink, mavsdk) and report setpoint rate and e2e latency")
     return parser
 
 
@@ -120,6 +126,11 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         return 2
     result = run_bench(repeat=args.repeat, sim_seconds=args.sim_seconds)
     print(format_bench(result))
+    if args.mavlink:
+        from offboard.bench import format_mavlink_bench, run_mavlink_bench
+
+        result["mavlink"] = run_mavlink_bench()
+        print(format_mavlink_bench(result["mavlink"]))
     if args.json:
         write_json(result, args.json)
         print(f"wrote {args.json}")
@@ -148,7 +159,8 @@ def _cmd_fly(args: argparse.Namespace) -> int:
 
     summary = asyncio.run(fly(FlyArgs(
         args.connect, args.profile, args.controller, args.mass_kg, args.rate_hz, args.log_dir,
-        args.configure, not args.no_land_on_failsafe, args.system_id, args.signing_key)))
+        args.configure, not args.no_land_on_failsafe, args.system_id, args.signing_key,
+        backend=args.backend)))
     return _finish_flight(summary, args.json)
 
 
@@ -158,7 +170,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     from offboard.app import demo
 
     summary = asyncio.run(demo(args.profile, args.flavor, args.controller, args.log_dir,
-                               args.seed))
+                               args.seed, args.backend))
     return _finish_flight(summary, args.json)
 
 

@@ -324,7 +324,7 @@ class FlightManager:
         if self.phase in FLYING:
             mode = s.status.mode
             if mode is not Mode.OFFBOARD and self.phase is not Phase.OFFBOARD:
-                self._streaming = False
+                self._stop_streaming()
                 self._enter(Phase.YIELDED, f"mode changed to "
                             f"{mode.value if mode else s.status.custom_mode} by someone else")
                 return
@@ -339,10 +339,17 @@ class FlightManager:
             self._streaming = False
             raise FlightError(phase, "no setpoints streamed: telemetry not arriving")
 
+    def _stop_streaming(self) -> None:
+        """No more setpoints; a backend that re-sends old ones (MAVSDK) stops that too."""
+        self._streaming = False
+        drop = getattr(self.session, "drop_setpoint_resend", None)
+        if drop is not None:
+            drop()
+
     async def _failsafe(self, why: str, land: bool | None = None) -> None:
         if self.phase in (Phase.FAILSAFE, Phase.YIELDED, Phase.DONE):
             return
-        self._streaming = False
+        self._stop_streaming()
         self._enter(Phase.FAILSAFE, why)
         await self._safe_hold(self.opt.land_on_failsafe if land is None else land)
 
