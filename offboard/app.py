@@ -44,6 +44,13 @@ class FlyArgs:
     signing_key: str | None = None
     prime_s: float = 1.2
     backend: str = "pymavlink"
+    await_upload: bool = False  # fly the mission a ground station uploads, not the profile's
+    start_on_upload: bool = False  # fly it at once (else on MAV_CMD_MISSION_START)
+    gcs_connect: str | None = None  # a separate link for ground stations (else the vehicle's)
+    gcs_systems: tuple[int, ...] = (255,)  # system ids allowed to upload
+    allow_upload_in_flight: bool = False
+    upload_timeout_s: float | None = None  # None: wait for ever
+    default_speed_m_s: float = 5.0  # mission segments without DO_CHANGE_SPEED
 
 
 def vehicle_mass_kg(profile: Profile) -> float:
@@ -71,6 +78,8 @@ async def fly(args: FlyArgs, log=print) -> dict[str, Any]:
         signing = SigningConfig(load_signing_key(args.signing_key))
     session: VehicleSession | None = None
     link = None
+    gcs_link = None
+    server = None
     summary: dict[str, Any] = {"profile": profile.name, "tlog": str(tlog.path),
                                "trace": str(trace.path)}
     manager: FlightManager | None = None
@@ -83,18 +92,44 @@ async def fly(args: FlyArgs, log=print) -> dict[str, Any]:
                                   "--backend mavsdk")
             session = await open_mavsdk_session(args.connect, system_id=args.system_id)
         else:
-            holder: dict[str, VehicleSession] = {}
+            holder: dict[str, Any] = {}
+
+            def on_message(msg, peer) -> None:
+                if "m" in holder and args.gcs_connect is None:
+                    holder["m"].handle(msg, peer)  # missions arrive through the autopilot
+                holder["s"].handle(msg)
+
             link = await open_link(args.connect, system_id=args.system_id,
                                    component_id=MAV_COMP_ID_ONBOARD_COMPUTER, signing=signing,
-                                   on_message=lambda msg, peer: holder["s"].handle(msg))
+                                   on_message=on_message)
             session = VehicleSession(link.send, tlog=tlog)
             holder["s"] = session
         session.start_heartbeat()
+        trajectory = profile.trajectory
+        if args.await_upload:
+            server, gcs_link, check = await _open_mission_server(args, profile, signing, link)
+            if link is not None and gcs_link is None:
+                holder["m"] = server
+            starts = server.start_count
+            how = "flying it at once" if args.start_on_upload else "then MAV_CMD_MISSION_START"
+            log(f"waiting for a mission upload ({how})")
+            try:
+                items = await server.wait_accepted(args.upload_timeout_s, since=0)
+                log(f"mission of {len(items)} items accepted")
+                if not args.start_on_upload:
+                    await server.wait_start(args.upload_timeout_s, since=starts)
+            except TimeoutError:
+                raise FlightError(Phase.CONNECT, "no mission uploaded and started within "
+                                  f"{args.upload_timeout_s} s") from None
+            trajectory = check.trajectory
+            summary["mission_items"] = len(server.mission)
+            server.flying = True
         manager = FlightManager(
-            session, profile.trajectory,
+            session, trajectory,
             lambda tm: make_position_controller(args.controller, cfg, mass, tm), mass,
             FlightOptions(rate_hz=args.rate_hz, configure=args.configure,
-                          land_on_failsafe=args.land_on_failsafe, prime_s=args.prime_s),
+                          land_on_failsafe=args.land_on_failsafe, prime_s=args.prime_s,
+                          geofence=profile.geofence),
             trace=trace, log=log)
         loop = asyncio.get_running_loop()
         interrupts = 0
@@ -133,11 +168,41 @@ async def fly(args: FlyArgs, log=print) -> dict[str, Any]:
             session.close()
             summary["backend"] = args.backend
             summary["link"] = dict(vars(link.counters)) if link is not None else {}
+        if server is not None:
+            server.close()
+        if gcs_link is not None:
+            gcs_link.close()
         if link is not None:
             link.close()
         tlog.close()
         trace.close()
     return summary
+
+
+async def _open_mission_server(args: FlyArgs, profile: Profile,
+                               signing: SigningConfig | None, link):
+    """The mission server (on ``args.gcs_connect``, else on the vehicle link ``link``) and
+    its validator: the uploaded mission must make a trajectory feasible under the
+    profile's limits, inside its geofence (if it has one)."""
+    from offboard.mission_server import FlightCheck, MissionServer, MissionServerConfig
+
+    check = FlightCheck(profile.limits, profile.geofence, args.default_speed_m_s)
+    config = MissionServerConfig(system_id=args.system_id,
+                                 allowed_systems=frozenset(args.gcs_systems),
+                                 require_signed=signing is not None,
+                                 allow_upload_in_flight=args.allow_upload_in_flight)
+    if args.gcs_connect is not None:
+        holder: dict[str, MissionServer] = {}
+        gcs_link = await open_link(args.gcs_connect, system_id=args.system_id,
+                                   component_id=MAV_COMP_ID_ONBOARD_COMPUTER, signing=signing,
+                                   on_message=lambda msg, peer: holder["m"].handle(msg, peer))
+        server = MissionServer(gcs_link.send, config, validate=check)
+        holder["m"] = server
+        return server, gcs_link, check
+    if link is None:
+        raise FlightError(Phase.CONNECT, "--await-upload with --backend mavsdk needs "
+                          "--gcs-connect")
+    return MissionServer(link.send, config, validate=check), None, check
 
 
 def write_summary(summary: dict[str, Any], path: str) -> None:

@@ -69,6 +69,29 @@ def build_parser() -> argparse.ArgumentParser:
     fl.add_argument("--json", metavar="OUT", help="write the flight summary here")
     fl.add_argument("--backend", choices=("pymavlink", "mavsdk"), default="pymavlink",
                     help="MAVLink stack: this project's (default) or MAVSDK's offboard plugin")
+    fl.add_argument("--await-upload", action="store_true",
+                    help="wait for a ground station to upload a mission (MAVLink mission "
+                    "protocol, component 191) and fly it on MAV_CMD_MISSION_START")
+    fl.add_argument("--start-on-upload", action="store_true",
+                    help="with --await-upload: fly the mission as soon as it is accepted")
+    fl.add_argument("--gcs-connect", metavar="URL",
+                    help="serve uploads on this link (e.g. udpin://0.0.0.0:14551) instead "
+                    "of the vehicle link")
+    fl.add_argument("--gcs-system-id", type=int, action="append", metavar="N",
+                    help="ground-station system id allowed to upload (repeat; default 255)")
+    fl.add_argument("--allow-upload-in-flight", action="store_true")
+    fl.add_argument("--upload-timeout-s", type=float, help="give up waiting (default never)")
+
+    up = sub.add_parser("upload", help="upload a .plan or .waypoints mission to the companion")
+    up.add_argument("--connect", required=True,
+                    help="how to reach the companion, e.g. udpout://10.0.0.2:14551")
+    up.add_argument("file", help="QGroundControl .plan or QGC WPL 110 .waypoints")
+    up.add_argument("--target-system", type=int, default=1)
+    up.add_argument("--target-component", type=int, default=191)
+    up.add_argument("--system-id", type=int, default=255, help="our (ground station) id")
+    up.add_argument("--signing-key", help="MAVLink 2 signing key file (32 bytes or 64 hex)")
+    up.add_argument("--timeout-s", type=float, default=1.5, help="re-send after this")
+    up.add_argument("--retries", type=int, default=5)
 
     de = sub.add_parser("demo", help="fly a profile on the bundled plant over real MAVLink")
     de.add_argument("--profile", default="mission_profiles/aggressive_circle.toml")
@@ -160,8 +183,43 @@ def _cmd_fly(args: argparse.Namespace) -> int:
     summary = asyncio.run(fly(FlyArgs(
         args.connect, args.profile, args.controller, args.mass_kg, args.rate_hz, args.log_dir,
         args.configure, not args.no_land_on_failsafe, args.system_id, args.signing_key,
-        backend=args.backend)))
+        backend=args.backend, await_upload=args.await_upload or args.start_on_upload,
+        start_on_upload=args.start_on_upload, gcs_connect=args.gcs_connect,
+        gcs_systems=tuple(args.gcs_system_id or (255,)),
+        allow_upload_in_flight=args.allow_upload_in_flight,
+        upload_timeout_s=args.upload_timeout_s)))
     return _finish_flight(summary, args.json)
+
+
+def _cmd_upload(args: argparse.Namespace) -> int:
+    import asyncio
+
+    from offboard.mavlink import LinkUrlError, SigningConfig, SigningKeyError, load_signing_key
+    from offboard.mission_upload import MissionError, format_result, upload_file
+
+    try:
+        signing = (SigningConfig(load_signing_key(args.signing_key)) if args.signing_key
+                   else None)
+    except SigningKeyError as exc:
+        print(f"offboard upload: {exc}", file=sys.stderr)
+        return 2
+
+    def progress(sent: int, total: int) -> None:
+        print(f"\ritem {sent}/{total}", end="\n" if sent == total else "", flush=True)
+
+    try:
+        result = asyncio.run(upload_file(
+            args.connect, args.file, progress, target_system=args.target_system,
+            target_component=args.target_component, system_id=args.system_id,
+            signing=signing, timeout_s=args.timeout_s, retries=args.retries))
+    except LinkUrlError as exc:
+        print(f"offboard upload: {exc}", file=sys.stderr)
+        return 2
+    except (MissionError, OSError) as exc:
+        print(f"offboard upload: {exc}", file=sys.stderr)
+        return 1
+    print(format_result(result))
+    return 0 if result.ok else 1
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
@@ -203,6 +261,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _cmd_evaluate(args)
         if args.command == "bench":
             return _cmd_bench(args)
+        if args.command == "upload":
+            return _cmd_upload(args)
     except ConfigError as exc:
         print(f"offboard {args.command}: {exc}", file=sys.stderr)
         return 2

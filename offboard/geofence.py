@@ -84,6 +84,8 @@ def geofence_from_table(table: Any, file: str, where: str = "geofence") -> Geofe
     """Build a fence from a profile's ``[geofence]`` table; ConfigError on bad input."""
     v = read_table(table, GEOFENCE_FIELDS, where, file)
     for i, axis in enumerate("ned"):
+        if v["kind"] == "cylinder" and i < 2:
+            continue  # a cylinder's horizontal extent is centre and radius
         if v["min_m"][i] >= v["max_m"][i]:
             raise ConfigError(file, f"{where}.min_m[{i}] ({axis}) = {v['min_m'][i]} must be "
                               f"below {where}.max_m[{i}] = {v['max_m'][i]}", f"{where}.min_m")

@@ -220,7 +220,7 @@ class MavsdkSession:
         self.status = AutopilotStatus()
         self.on_state: Callable[[VehicleState, float], None] | None = None
         self.status_texts: list[str] = []
-        self.stale_resends_dropped = 0  # times the guard dropped MAVSDK's re-send timer
+        self.stale_resends_dropped = 0  # times MAVSDK's re-send timer was dropped
         self.system = None
         self._raw = None  # mavsdk.system.System (the plugins' constructor argument)
         self._tel = self._action = self._param = None
@@ -423,6 +423,7 @@ class MavsdkSession:
             off, self._off = self._off, None
         if off is not None:
             off.destroy()
+            self.stale_resends_dropped += 1
 
     def _guard_loop(self) -> None:
         period = min(0.01, self.resend_guard_s / 3)

@@ -10,7 +10,8 @@ key ends in ``_deg``. Vectors are NED ``[north, east, down]`` (altitude 20 m is
     ``name``         str, default: the file name without ``.toml``
     ``description``  str, default ""
 
-``[trajectory]``     ``type`` = "hover" | "circle" | "step" (required), then per type
+``[trajectory]``     ``type`` = "hover" | "circle" | "step" | "figure8" | "helix" |
+                     "polyline" | "waypoints" (required), then per type
     hover:  ``position_m``      [m] NED, each component -10000 .. 10000 (required)
             ``duration_s``      [s] 0.1 .. 3600 (required)
             ``yaw_deg``         [deg] -360 .. 360, default 0 (0 = facing north)
@@ -26,12 +27,70 @@ key ends in ``_deg``. Vectors are NED ``[north, east, down]`` (altitude 20 m is
             ``direction``       "ccw" | "cw" seen from above, default "ccw"
             ``yaw_deg``         [deg] fixed heading, -360 .. 360, default 0
             ``settle_s``        [s] at rest before and after, 0 .. 60, default 1
+            ``yaw_mode``, ``yaw_target_m``: see "heading keys" below
+    figure8: Gerono lemniscate, starting at its crossing point (``offboard.trajectory.shapes``)
+            ``center_m``        [m] NED crossing point, -10000 .. 10000 (required)
+            ``half_length_m``   [m] reach of each lobe along the axis, 0.5 .. 500 (required)
+            ``half_width_m``    [m] half-width of each lobe, 0.5 .. 500 (required)
+            ``speed_m_s``       [m/s] peak speed at cruise (at the crossing), 0.1 .. 40
+                                (required)
+            ``ramp_s``          [s] each phase-rate ramp, 0.1 .. 120 (required)
+            ``cruise_s``        [s] time at the cruise rate, 0 .. 3600 (required)
+            ``axis_deg``        [deg] long axis from north towards east, -360 .. 360,
+                                default 0
+            ``settle_s``        [s] at rest before and after, 0 .. 60, default 1
+            ``yaw_deg``, ``yaw_mode``, ``yaw_target_m``: heading keys
+    helix:  a circle climbing at a constant rate at cruise
+            ``center_m``        [m] NED centre at the start altitude (required)
+            ``radius_m``        [m] 0.5 .. 500 (required)
+            ``speed_m_s``       [m/s] 3-D speed at cruise, 0.1 .. 40, > |climb_m_s|
+                                (required)
+            ``climb_m_s``       [m/s] climb rate at cruise, positive up, -20 .. 20
+                                (required)
+            ``ramp_s``, ``cruise_s``, ``start_angle_deg``, ``direction``, ``settle_s``:
+                                as circle
+            ``yaw_deg``, ``yaw_mode``, ``yaw_target_m``: heading keys
+    polyline: straight legs at constant speed, corners blended without stopping
+            ``waypoints_m``     list of >= 2 NED vertices [m], each component
+                                -10000 .. 10000 (required)
+            ``speed_m_s``       [m/s] speed on the legs, 0.1 .. 40 (required)
+            ``ramp_s``          [s] start and stop ramps, 0.1 .. 120 (required)
+            ``corner_accel_m_s2`` [m/s^2] peak acceleration in a corner, 0.1 .. 100,
+                                default min(limits.max_accel_m_s2, g tan(max_tilt))
+            ``settle_s``        [s] at rest before and after, 0 .. 60, default 1
+            ``yaw_deg``, ``yaw_mode``, ``yaw_target_m``: heading keys
+    waypoints: minimum-snap path from rest to rest through every point, its segment
+            times stretched until the ``[limits]`` hold (``offboard.trajectory.polynomial``)
+            ``waypoints_m``     list of >= 2 NED points [m], each component
+                                -10000 .. 10000, no two consecutive equal (required)
+            ``speeds_m_s``      [m/s] mean speed of each segment before the limits
+                                stretch it: a number, or a list with one per segment,
+                                each 0.1 .. 40 (required)
+            ``yaw_deg``, ``yaw_mode``, ``yaw_target_m``: heading keys
+    heading keys (circle, figure8, helix, polyline, waypoints):
+            ``yaw_mode``        "fixed" | "velocity" | "point", default "fixed": a fixed
+                                heading, along the horizontal velocity, or facing a point
+            ``yaw_deg``         [deg] the fixed heading; the fallback heading of the other
+                                modes while the vehicle stands still, -360 .. 360, default 0
+            ``yaw_target_m``    [m] NED point to face, each -10000 .. 10000; required with
+                                yaw_mode = "point", refused otherwise
     step:   ``start_m``         [m] NED, -10000 .. 10000 (required)
             ``offset_m``        [m] NED jump at the step, each component -100 .. 100
                                 (required)
             ``step_time_s``     [s] 0 .. 3600 and <= duration_s (required)
             ``duration_s``      [s] 0.1 .. 3600 (required)
             ``yaw_deg``         [deg] -360 .. 360, default 0
+
+``[geofence]``       optional box or cylinder (``offboard.geofence``): ``kind`` = "box" |
+                     "cylinder", ``min_m`` / ``max_m`` [m] NED corners (for a cylinder
+                     only their down components: the floor and ceiling), ``center_m``,
+                     ``radius_m`` [m], ``margin_m`` [m] clearance the whole trajectory
+                     must keep before flight (default 1); breached in flight -> hold
+``[limits]``         kinematic limits (``offboard.trajectory.Limits``): bound the time
+                     allocation of "waypoints" and are what the feasibility check tests
+    ``max_speed_m_s``   [m/s] peak speed, 0.1 .. 50, default 15
+    ``max_accel_m_s2``  [m/s^2] peak acceleration, 0.1 .. 100, default 20
+    ``max_tilt_deg``    [deg] peak tilt of the thrust from vertical, 1 .. 89, default 65
 
 ``[vehicle]``
     ``preset``       str, vehicle preset name, default "x390" (the paper's platform)
@@ -90,7 +149,15 @@ from types import MappingProxyType
 from typing import Any
 
 from offboard.config import VEC3, ConfigError, Field, dotted, load_toml, read_table
-from offboard.trajectory import BUILDERS, DIRECTIONS, Trajectory, build_trajectory
+from offboard.geofence import Geofence, geofence_from_table
+from offboard.trajectory import (
+    BUILDERS,
+    DIRECTIONS,
+    YAW_MODES,
+    Limits,
+    Trajectory,
+    build_trajectory,
+)
 from sitl_plant.physics.sensors import SensorConfig
 from sitl_plant.physics.wind import GustEvent, WindConfig
 
@@ -144,6 +211,10 @@ class Profile:
     controller: Mapping[str, Any]
     """The raw ``[controller]`` table, validated by the controller's loader."""
     score: Score
+    limits: Limits = Limits()
+    """Kinematic limits of the ``[limits]`` table."""
+    geofence: Geofence | None = None
+    """The ``[geofence]`` table (``offboard.geofence``), or None without one."""
 
 
 def _position(key: str, doc: str) -> Field:
@@ -158,6 +229,34 @@ def _duration() -> Field:
     return Field("duration_s", float, min=0.1, max=3600.0, unit="s", doc="total length")
 
 
+def _heading_fields() -> tuple[Field, ...]:
+    return (
+        _yaw(),
+        Field("yaw_mode", str, "fixed", choices=YAW_MODES, doc="fixed, velocity or point"),
+        Field(
+            "yaw_target_m", VEC3, None, -POSITION_LIMIT_M, POSITION_LIMIT_M, "m",
+            doc="NED point faced with yaw_mode = 'point'",
+        ),
+    )
+
+
+def _ramp() -> Field:
+    return Field("ramp_s", float, min=0.1, max=120.0, unit="s", doc="each speed ramp")
+
+
+def _settle() -> Field:
+    return Field("settle_s", float, 1.0, 0.0, 60.0, "s", doc="rest before and after")
+
+
+def _speed(key: str = "speed_m_s", doc: str = "cruise speed") -> Field:
+    return Field(key, float, min=0.1, max=40.0, unit="m/s", doc=doc)
+
+
+WAYPOINT_ITEM = _position("waypoints_m", "one NED waypoint")
+"""Each item of a ``waypoints_m`` list."""
+SPEED_ITEM = _speed("speeds_m_s", "mean speed of a segment")
+"""``speeds_m_s`` as one number, or each item of its list."""
+
 TRAJECTORY_TYPE = Field("type", str, choices=tuple(BUILDERS), doc="trajectory kind")
 TRAJECTORY_FIELDS: Mapping[str, tuple[Field, ...]] = {
     "hover": (_position("position_m", "hover position"), _duration(), _yaw()),
@@ -169,8 +268,44 @@ TRAJECTORY_FIELDS: Mapping[str, tuple[Field, ...]] = {
         Field("cruise_s", float, min=0.0, max=3600.0, unit="s", doc="time at cruise"),
         Field("start_angle_deg", float, 0.0, -360.0, 360.0, "deg", doc="start azimuth"),
         Field("direction", str, "ccw", choices=DIRECTIONS, doc="seen from above"),
-        _yaw(),
+        *_heading_fields(),
         Field("settle_s", float, 1.0, 0.0, 60.0, "s", doc="rest before and after"),
+    ),
+    "figure8": (
+        _position("center_m", "crossing point; down component = altitude"),
+        Field("half_length_m", float, min=0.5, max=500.0, unit="m", doc="lobe reach"),
+        Field("half_width_m", float, min=0.5, max=500.0, unit="m", doc="lobe half-width"),
+        _speed(doc="peak speed at cruise"),
+        _ramp(),
+        Field("cruise_s", float, min=0.0, max=3600.0, unit="s", doc="time at cruise"),
+        Field("axis_deg", float, 0.0, -360.0, 360.0, "deg", doc="long axis from north"),
+        _settle(),
+        *_heading_fields(),
+    ),
+    "helix": (
+        _position("center_m", "centre at the start altitude"),
+        Field("radius_m", float, min=0.5, max=500.0, unit="m", doc="helix radius"),
+        _speed(doc="3-D speed at cruise"),
+        Field("climb_m_s", float, min=-20.0, max=20.0, unit="m/s", doc="climb rate, up"),
+        _ramp(),
+        Field("cruise_s", float, min=0.0, max=3600.0, unit="s", doc="time at cruise"),
+        Field("start_angle_deg", float, 0.0, -360.0, 360.0, "deg", doc="start azimuth"),
+        Field("direction", str, "ccw", choices=DIRECTIONS, doc="seen from above"),
+        _settle(),
+        *_heading_fields(),
+    ),
+    "polyline": (
+        Field("waypoints_m", list, doc="NED vertices [m]"),
+        _speed(doc="speed on the legs"),
+        _ramp(),
+        Field("corner_accel_m_s2", float, None, 0.1, 100.0, "m/s^2", doc="corner accel"),
+        _settle(),
+        *_heading_fields(),
+    ),
+    "waypoints": (
+        Field("waypoints_m", list, doc="NED waypoints [m]"),
+        Field("speeds_m_s", list, doc="segment speeds: a number or one per segment"),
+        *_heading_fields(),
     ),
     "step": (
         _position("start_m", "position before the step"),
@@ -228,6 +363,11 @@ SENSOR_FIELDS = tuple(
     Field(key, float, _SENSOR_DEFAULTS[key], low, high, unit, doc=doc)
     for key, (low, high, unit, doc) in _SENSOR_RANGES.items()
 )
+LIMIT_FIELDS = (
+    Field("max_speed_m_s", float, 15.0, 0.1, 50.0, "m/s", doc="peak speed"),
+    Field("max_accel_m_s2", float, 20.0, 0.1, 100.0, "m/s^2", doc="peak acceleration"),
+    Field("max_tilt_deg", float, 65.0, 1.0, 89.0, "deg", doc="peak tilt from vertical"),
+)
 SCORE_FIELDS = (
     Field("response_tolerance_m", float, 0.1, 0.001, 10.0, "m", doc="response band"),
     Field("response_hold_s", float, 1.0, 0.0, 60.0, "s", doc="time the band must hold"),
@@ -238,6 +378,8 @@ SCORE_FIELDS = (
 SECTIONS = (
     Field("profile", dict, {}),
     Field("trajectory", dict),
+    Field("limits", dict, {}),
+    Field("geofence", dict, {}),
     Field("vehicle", dict, {}),
     Field("rates", dict, {}),
     Field("wind", dict, {}),
@@ -258,8 +400,9 @@ def load_profile(path: str | Path) -> Profile:
     doc = read_table(load_toml(path), SECTIONS, "", file)
     header = read_table(doc["profile"], PROFILE_FIELDS, "profile", file)
     spec = _read_trajectory(doc["trajectory"], file)
+    limits = Limits(**read_table(doc["limits"], LIMIT_FIELDS, "limits", file))
     try:
-        trajectory = build_trajectory(spec, "trajectory")
+        trajectory = build_trajectory(spec, "trajectory", limits)
     except ValueError as exc:
         raise ConfigError(file, str(exc), "trajectory") from exc
     return Profile(
@@ -275,6 +418,8 @@ def load_profile(path: str | Path) -> Profile:
         sensors=SensorConfig(**read_table(doc["sensors"], SENSOR_FIELDS, "sensors", file)),
         controller=MappingProxyType(dict(doc["controller"])),
         score=Score(**read_table(doc["score"], SCORE_FIELDS, "score", file)),
+        limits=limits,
+        geofence=geofence_from_table(doc["geofence"], file) if doc["geofence"] else None,
     )
 
 
@@ -282,7 +427,31 @@ def _read_trajectory(table: Mapping[str, Any], file: str) -> dict[str, Any]:
     # The type decides which keys are allowed, so read it on its own first.
     only_type = {key: value for key, value in table.items() if key == "type"}
     kind = read_table(only_type, (TRAJECTORY_TYPE,), "trajectory", file)["type"]
-    return read_table(table, (TRAJECTORY_TYPE, *TRAJECTORY_FIELDS[kind]), "trajectory", file)
+    speeds = table.get("speeds_m_s") if kind == "waypoints" else None
+    one_speed = isinstance(speeds, int | float) and not isinstance(speeds, bool)
+    if one_speed:  # a number is allowed as well as a list
+        table = {**table, "speeds_m_s": [speeds]}
+    spec = read_table(table, (TRAJECTORY_TYPE, *TRAJECTORY_FIELDS[kind]), "trajectory", file)
+    if "waypoints_m" in spec:
+        spec["waypoints_m"] = _read_items(spec["waypoints_m"], WAYPOINT_ITEM, file)
+    if "speeds_m_s" in spec:
+        if one_speed:
+            spec["speeds_m_s"] = read_table(
+                {"speeds_m_s": speeds}, (SPEED_ITEM,), "trajectory", file
+            )["speeds_m_s"]
+        else:
+            spec["speeds_m_s"] = _read_items(spec["speeds_m_s"], SPEED_ITEM, file)
+    return spec
+
+
+def _read_items(items: tuple[Any, ...], field: Field, file: str) -> tuple[Any, ...]:
+    """Each item of the list ``trajectory.<field.key>`` checked against ``field``,
+    reported as ``trajectory.<key>[i]``."""
+    out = []
+    for i, item in enumerate(items):
+        indexed = dataclasses.replace(field, key=f"{field.key}[{i}]")
+        out.append(read_table({indexed.key: item}, (indexed,), "trajectory", file)[indexed.key])
+    return tuple(out)
 
 
 def _read_rates(table: Mapping[str, Any], file: str) -> Rates:

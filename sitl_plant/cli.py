@@ -21,6 +21,7 @@ import sys
 from offboard.controller_config import load_controller_config
 from offboard.mavlink import SigningConfig, TcpServerLink, UdpLink, load_signing_key
 from sitl_plant.autopilot import Autopilot, Flavor, Mode
+from sitl_plant.faults import FAULT_SPEC_FORMS, parse_fault
 from sitl_plant.mavlink_link import MavlinkServer, parse_endpoints
 from sitl_plant.physics import VehicleConfigError, load_vehicle
 
@@ -43,6 +44,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "outgoing frames are signed, unsigned incoming ones refused")
     p.add_argument("--allow-unsigned", action="store_true",
                    help="with --signing-key: accept unsigned incoming frames too")
+    p.add_argument("--fault", action="append", default=[], metavar="SPEC",
+                   help="inject a fault (repeatable): " + "; ".join(FAULT_SPEC_FORMS))
     p.add_argument("--status-period", type=float, default=5.0,
                    help="simulated seconds between status lines (0: none)")
     p.add_argument("--bench", action="store_true",
@@ -87,11 +90,15 @@ async def _run(args: argparse.Namespace) -> int:
         if args.signing_key:
             allow = (lambda _msg_id: True) if args.allow_unsigned else None
             signing = SigningConfig(load_signing_key(args.signing_key), allow_unsigned=allow)
+        faults = [parse_fault(spec) for spec in args.fault]
     except (VehicleConfigError, ValueError) as error:  # SigningKeyError is a ValueError
         print(f"sitl-plant: {error}", file=sys.stderr)
         return 2
     config = dataclasses.replace(endpoints, system_id=args.system_id, signing=signing)
     ap = Autopilot(args.flavor, vehicle, load_controller_config(), args.seed)
+    for fault in faults:
+        ap.schedule_fault(fault)
+        print(f"sitl-plant: fault scheduled: {fault.describe()}", flush=True)
     server = MavlinkServer(ap, config, args.speed)
     try:
         await server.start()
@@ -109,7 +116,12 @@ async def _run(args: argparse.Namespace) -> int:
     period = args.status_period
     next_status = [period]
 
+    logged_faults = [0]
+
     def on_second(s: MavlinkServer) -> None:
+        for entry in s.ap.fault_log[logged_faults[0]:]:
+            print(f"sitl-plant: t={entry.time_s:7.2f}s {entry.text}", flush=True)
+        logged_faults[0] = len(s.ap.fault_log)
         if period > 0 and s.ap.t_s >= next_status[0]:
             next_status[0] += period
             print(_status_line(s), flush=True)

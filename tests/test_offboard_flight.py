@@ -35,12 +35,12 @@ outlier_probability = 0.0
 
 
 class Plant:
-    def __init__(self, flavor: str, tmp_path) -> None:
+    def __init__(self, flavor: str, tmp_path, extra: tuple[str, ...] = ()) -> None:
         self.plant_port, self.companion_port = free_udp_port(), free_udp_port()
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "sitl_plant.cli", "--flavor", flavor, "--mavlink",
              f"udpin://127.0.0.1:{self.plant_port}", "--mavlink",
-             f"udpout://127.0.0.1:{self.companion_port}"],
+             f"udpout://127.0.0.1:{self.companion_port}", *extra],
             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
         time.sleep(0.5)
         assert self.proc.poll() is None, self.proc.stderr.read().decode()
@@ -188,3 +188,19 @@ def test_random_bytes_on_the_link_are_counted_and_ignored(px4_plant):
     assert s["result"] == "done", s
     link = s["link"]
     assert link["parse_errors"] + link["bad_crc"] + link["unknown"] > 0
+
+
+def test_telemetry_dropout_triggers_hold_then_land(tmp_path):
+    # GIVEN a plant that stops sending telemetry for 0.5 s at t = 11 s (plant time), which
+    #       falls in the tracking or hover phase of the short profile
+    # WHEN the companion flies
+    # THEN its watchdog sees telemetry older than 100 ms, stops streaming, commands the
+    #      autopilot's hold then land, and the flight ends in FAILSAFE (not "done").
+    plant = Plant("px4", tmp_path, ("--fault", "dropout@11+0.5"))
+    try:
+        s = _run(fly(plant.args(), log=plant.log))
+    finally:
+        plant.stop()
+    assert s["result"] == "failsafe", s
+    assert "telemetry stale" in s["transitions"][-1][2]
+    assert plant.saw("autopilot hold commanded") and plant.saw("autopilot land commanded")

@@ -356,13 +356,19 @@ def test_udp_ardupilot_guided_timeout_levels_and_holds():
                                  lambda m: m.time_boot_ms >= 1000 * t_stop).z
         assert z_stop < -1.0 and plant.ap.airborne
         # THEN after GUID_TIMEOUT (1 s sim) it levels, zero climb rate, still GUIDED
-        first = client.wait_for("LOCAL_POSITION_NED",
-                                lambda m: m.time_boot_ms > 1000 * (t_stop + 3.0))
-        # mean of 10 samples (0.2 s): the measured state is noisy, with outliers
-        samples = [first] + [client.wait_for("LOCAL_POSITION_NED") for _ in range(9)]
-        vz = sum(m.vz for m in samples) / len(samples)
-        z = sum(m.z for m in samples) / len(samples)
-        assert abs(vz) < 0.3 and abs(z - z_stop) < 1.5, (vz, z, z_stop)
+        def mean_state(after_s: float) -> tuple[float, float]:
+            # mean of 10 samples (0.2 s): the measured state is noisy, with outliers
+            first = client.wait_for("LOCAL_POSITION_NED",
+                                    lambda m: m.time_boot_ms > 1000 * (t_stop + after_s))
+            samples = [first] + [client.wait_for("LOCAL_POSITION_NED") for _ in range(9)]
+            return (sum(m.z for m in samples) / 10.0, sum(m.vz for m in samples) / 10.0)
+
+        # it climbs on at 1.25 m/s until the time-out (1 s), then holds its height:
+        # z_a - z_stop ~ -1.25 - braking; from 2.5 s to 3.5 s after the stop no drift
+        z_a, _ = mean_state(2.5)
+        z_b, vz_b = mean_state(3.5)
+        assert -2.2 < z_a - z_stop < 0.0, (z_a, z_stop)
+        assert abs(z_b - z_a) < 0.3 and abs(vz_b) < 0.3, (z_a, z_b, vz_b)
         q = plant.ap.plant.attitude_q
         assert math.hypot(q[1], q[2]) < 0.05
         hb = client.wait_for("HEARTBEAT")
