@@ -129,7 +129,7 @@ async def fly(args: FlyArgs, log=print) -> dict[str, Any]:
             lambda tm: make_position_controller(args.controller, cfg, mass, tm), mass,
             FlightOptions(rate_hz=args.rate_hz, configure=args.configure,
                           land_on_failsafe=args.land_on_failsafe, prime_s=args.prime_s,
-                          geofence=profile.geofence),
+                          geofence=profile.geofence, limits=profile.limits),
             trace=trace, log=log)
         loop = asyncio.get_running_loop()
         interrupts = 0

@@ -34,7 +34,7 @@ from offboard.control.thrust_model import ThrustModel
 from offboard.dialect import Flavor, Mode, thrust_parameters
 from offboard.geofence import Geofence
 from offboard.tlog import TraceWriter
-from offboard.trajectory import Hover, Trajectory
+from offboard.trajectory import Hover, Limits, Trajectory, check_feasibility
 from offboard.trajectory.transfer import Chain, Transfer
 from offboard.types import VehicleState
 from offboard.vehicle import CommandError, VehicleSession
@@ -95,6 +95,8 @@ class FlightOptions:
     connect_timeout_s: float = 10.0
     land_timeout_s: float = 60.0
     geofence: Geofence | None = None
+    limits: Limits | None = None  # checked on the whole trajectory before flight
+    status_period_s: float = 1.0
 
 
 @dataclass
@@ -292,6 +294,12 @@ class FlightManager:
                                       "rate; set it or pass --configure")
                 new = await s.write_param("GUID_OPTIONS", opts | GUID_OPTIONS_THRUST, True)
                 self.log(f"GUID_OPTIONS {opts} -> {int(new)} (--configure)")
+        if o.limits is not None:
+            problems = check_feasibility(self.trajectory, o.limits,
+                                         self.thrust_model.max_thrust_n, self.mass_kg)
+            if problems:
+                raise FlightError(Phase.CHECKS, "trajectory not feasible: "
+                                  + "; ".join(problems))
         if o.geofence is not None:
             breach = o.geofence.check_trajectory(self.trajectory)
             if breach is not None:
@@ -309,14 +317,32 @@ class FlightManager:
     async def _wait_reference_done(self, duration_s: float) -> bool:
         """Until the reference has played out; False if a failsafe/yield ended the flight."""
         deadline = self._ref_t0 + duration_s
+        next_status = self.clock() + self.opt.status_period_s
+        updates_at_status = self.stats.updates
         while self.clock() < deadline:
             if self.phase not in FLYING:
                 return False
             if self._land_requested and self.phase is Phase.TRACK:
                 return True
             await self._watchdog_tick()
+            now = self.clock()
+            if self.opt.status_period_s > 0 and now >= next_status:
+                rate = (self.stats.updates - updates_at_status) / self.opt.status_period_s
+                updates_at_status = self.stats.updates
+                next_status += self.opt.status_period_s
+                self.log(self.status_line(rate))
             await asyncio.sleep(0.01)
         return self.phase in FLYING
+
+    def status_line(self, loop_rate_hz: float) -> str:
+        """Phase, tracking error and achieved loop rate, for the operator."""
+        state = self.session.intake.state()
+        err = math.nan
+        if state is not None and self._ref is not None:
+            ref = self._ref.sample(self.clock() - self._ref_t0)
+            err = math.dist(ref.position_m, state.position_m)
+        return (f"{self.phase.value:8s} t={self.clock() - self._ref_t0:6.1f} s  "
+                f"error {err:5.2f} m  loop {loop_rate_hz:5.1f} Hz")
 
     async def _watchdog_tick(self) -> None:
         s = self.session

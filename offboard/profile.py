@@ -81,6 +81,10 @@ key ends in ``_deg``. Vectors are NED ``[north, east, down]`` (altitude 20 m is
             ``duration_s``      [s] 0.1 .. 3600 (required)
             ``yaw_deg``         [deg] -360 .. 360, default 0
 
+``[[faults]]``       faults the bundled plant injects (``sitl-plant --profile``;
+                     ``sitl_plant.faults``): ``kind`` = "telemetry_dropout" | "sensor_spike"
+                     | "motor" | "gust", ``start_s``, ``duration_s`` [s], and per kind
+                     ``sensor`` + ``size``, ``motor`` + ``efficiency``, ``peak_m_s``
 ``[geofence]``       optional box or cylinder (``offboard.geofence``): ``kind`` = "box" |
                      "cylinder", ``min_m`` / ``max_m`` [m] NED corners (for a cylinder
                      only their down components: the floor and ceiling), ``center_m``,
@@ -158,6 +162,7 @@ from offboard.trajectory import (
     Trajectory,
     build_trajectory,
 )
+from sitl_plant.faults import FaultEvent, faults_from_table
 from sitl_plant.physics.sensors import SensorConfig
 from sitl_plant.physics.wind import GustEvent, WindConfig
 
@@ -215,6 +220,8 @@ class Profile:
     """Kinematic limits of the ``[limits]`` table."""
     geofence: Geofence | None = None
     """The ``[geofence]`` table (``offboard.geofence``), or None without one."""
+    faults: tuple[FaultEvent, ...] = ()
+    """``[[faults]]`` the bundled plant injects (``sitl-plant --profile``)."""
 
 
 def _position(key: str, doc: str) -> Field:
@@ -380,6 +387,7 @@ SECTIONS = (
     Field("trajectory", dict),
     Field("limits", dict, {}),
     Field("geofence", dict, {}),
+    Field("faults", list, []),
     Field("vehicle", dict, {}),
     Field("rates", dict, {}),
     Field("wind", dict, {}),
@@ -420,6 +428,7 @@ def load_profile(path: str | Path) -> Profile:
         score=Score(**read_table(doc["score"], SCORE_FIELDS, "score", file)),
         limits=limits,
         geofence=geofence_from_table(doc["geofence"], file) if doc["geofence"] else None,
+        faults=faults_from_table(list(doc["faults"]), file),
     )
 
 

@@ -44,6 +44,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "outgoing frames are signed, unsigned incoming ones refused")
     p.add_argument("--allow-unsigned", action="store_true",
                    help="with --signing-key: accept unsigned incoming frames too")
+    p.add_argument("--profile", metavar="TOML",
+                   help="a mission profile: its [wind], [sensors] and [[faults]] apply")
     p.add_argument("--fault", action="append", default=[], metavar="SPEC",
                    help="inject a fault (repeatable): " + "; ".join(FAULT_SPEC_FORMS))
     p.add_argument("--status-period", type=float, default=5.0,
@@ -91,11 +93,19 @@ async def _run(args: argparse.Namespace) -> int:
             allow = (lambda _msg_id: True) if args.allow_unsigned else None
             signing = SigningConfig(load_signing_key(args.signing_key), allow_unsigned=allow)
         faults = [parse_fault(spec) for spec in args.fault]
-    except (VehicleConfigError, ValueError) as error:  # SigningKeyError is a ValueError
+        profile = None
+        if args.profile:
+            from offboard.profile import load_profile
+
+            profile = load_profile(args.profile)
+            faults = [*profile.faults, *faults]
+    except (VehicleConfigError, ValueError) as error:  # ConfigError, SigningKeyError too
         print(f"sitl-plant: {error}", file=sys.stderr)
         return 2
     config = dataclasses.replace(endpoints, system_id=args.system_id, signing=signing)
-    ap = Autopilot(args.flavor, vehicle, load_controller_config(), args.seed)
+    ap = Autopilot(args.flavor, vehicle, load_controller_config(), args.seed,
+                   sensors=profile.sensors if profile else None,
+                   wind=profile.wind if profile else None)
     for fault in faults:
         ap.schedule_fault(fault)
         print(f"sitl-plant: fault scheduled: {fault.describe()}", flush=True)
