@@ -34,7 +34,6 @@ import dataclasses
 import math
 from collections import deque
 from dataclasses import dataclass
-from enum import Enum, StrEnum
 from functools import cache
 from typing import Any, NamedTuple
 
@@ -44,6 +43,7 @@ from offboard.control.pid import PidPositionController, px4_attitude_rates
 from offboard.control.rotation import q_body_z, q_normalize
 from offboard.control.thrust_model import G_M_S2, ThrustModel
 from offboard.controller_config import load_controller_config
+from offboard.dialect import APM_MODES, PX4_MODES, Flavor, Mode, px4_custom_mode
 from offboard.types import ZERO3, Quat, Reference, Vec3
 from sitl_plant.faults import FaultEvent, FaultKind, FaultLogEntry
 from sitl_plant.lockstep import measured_state, rotor_geometry
@@ -136,51 +136,10 @@ def builtin_controller_config() -> ControllerConfig:
     return load_controller_config(BUILTIN_PID_OVERRIDES, "<autopilot>")
 
 
-class Flavor(StrEnum):
-    PX4 = "px4"
-    ARDUPILOT = "ardupilot"
-
-
-class Mode(Enum):
-    """Flight modes as the emulation runs them; each flavour names and numbers them."""
-
-    MANUAL = "manual"  # no RC in SITL: behaves as position hold once airborne
-    ALTCTL = "altctl"  # likewise
-    POSCTL = "posctl"
-    TAKEOFF = "takeoff"
-    HOLD = "hold"  # PX4 AUTO.LOITER, ArduPilot LOITER
-    MISSION = "mission"  # no mission protocol yet: holds position
-    RTL = "rtl"
-    LAND = "land"
-    OFFBOARD = "offboard"  # PX4 OFFBOARD, ArduPilot GUIDED
-
-
-def px4_custom_mode(main_mode: int, sub_mode: int = 0) -> int:
-    """PX4's custom_mode union {u16 reserved; u8 main_mode; u8 sub_mode}."""
-    return (main_mode << 16) | (sub_mode << 24)
-
-
-_PX4_MODES: dict[Mode, int] = {
-    Mode.MANUAL: px4_custom_mode(1),
-    Mode.ALTCTL: px4_custom_mode(2),
-    Mode.POSCTL: px4_custom_mode(3),
-    Mode.TAKEOFF: px4_custom_mode(4, 2),
-    Mode.HOLD: px4_custom_mode(4, 3),
-    Mode.MISSION: px4_custom_mode(4, 4),
-    Mode.RTL: px4_custom_mode(4, 5),
-    Mode.LAND: px4_custom_mode(4, 6),
-    Mode.OFFBOARD: px4_custom_mode(6),
-}
-# ArduPilot Copter (ArduCopter/mode.h): TAKEOFF is GUIDED with a takeoff target.
-_APM_MODES: dict[Mode, int] = {
-    Mode.MANUAL: 0,  # STABILIZE
-    Mode.ALTCTL: 2,  # ALT_HOLD
-    Mode.MISSION: 3,  # AUTO
-    Mode.OFFBOARD: 4,  # GUIDED
-    Mode.HOLD: 5,  # LOITER
-    Mode.RTL: 6,
-    Mode.LAND: 9,
-}
+# Modes and their encodings are the companion's (offboard/dialect.py): one definition of
+# what PX4's custom_mode union and ArduPilot's mode numbers mean, used on both ends.
+_PX4_MODES: dict[Mode, int] = {m: px4_custom_mode(*ms) for m, ms in PX4_MODES.items()}
+_APM_MODES: dict[Mode, int] = dict(APM_MODES)
 _APM_BY_NUMBER = {v: k for k, v in _APM_MODES.items()}
 _PX4_BY_NUMBER = {v: k for k, v in _PX4_MODES.items()}
 _PX4_MAIN_ONLY = {1: Mode.MANUAL, 2: Mode.ALTCTL, 3: Mode.POSCTL, 6: Mode.OFFBOARD}

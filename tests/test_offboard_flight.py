@@ -204,3 +204,21 @@ def test_telemetry_dropout_triggers_hold_then_land(tmp_path):
     assert s["result"] == "failsafe", s
     assert "telemetry stale" in s["transitions"][-1][2]
     assert plant.saw("autopilot hold commanded") and plant.saw("autopilot land commanded")
+
+
+def test_ctrl_c_returns_to_hover_and_lands(px4_plant):
+    # GIVEN a flight in TRACK
+    # WHEN the operator presses Ctrl-C once (SIGINT to this process)
+    # THEN the companion cuts the track short, hovers, lands with the autopilot and ends
+    #      DONE; the second-Ctrl-C path (hold at once) is the failsafe path tested above.
+    async def scenario():
+        task = asyncio.create_task(fly(px4_plant.args(), log=px4_plant.log))
+        await _when(px4_plant, "phase track")
+        os.kill(os.getpid(), signal.SIGINT)
+        return await task
+
+    s = _run(scenario())
+    assert px4_plant.saw("Ctrl-C: returning to hover and landing")
+    assert s["result"] == "done", s
+    phases = [p for _, p, _ in s["transitions"]]
+    assert phases[-3:] == ["hover", "land", "done"]
