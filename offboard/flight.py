@@ -145,6 +145,7 @@ class FlightManager:
         self._ref_t0 = 0.0
         self._last_update_s = -math.inf
         self._credit = 1.0
+        self._tasks: set[asyncio.Task] = set()
         self._last_sample_t = None
         self._last_send_s = -math.inf
         self._stop_reason: str | None = None
@@ -223,11 +224,15 @@ class FlightManager:
         try:
             await coro
         except CommandError as exc:
-            self._streaming = False
-            self._enter(Phase.FAILED, str(exc))
-            if self.session.status.armed:
-                await self._safe_hold()
-            raise FlightError(phase, str(exc)) from None
+            await self._fail(phase, exc)
+
+    async def _fail(self, phase: Phase, exc: CommandError) -> None:
+        """A refused command ends the flight: stop streaming, hold if armed, raise."""
+        self._stop_streaming()
+        self._enter(Phase.FAILED, str(exc))
+        if self.session.status.armed:
+            await self._safe_hold()
+        raise FlightError(phase, str(exc)) from None
 
     async def _enter_offboard(self, tries: int = 4, wait_s: float = 0.6) -> None:
         """OFFBOARD (PX4) / GUIDED (ArduPilot), retried while setpoints keep streaming:
@@ -239,15 +244,11 @@ class FlightManager:
                 break
             except CommandError as exc:
                 if attempt == tries:
-                    await self._cmd(Phase.OFFBOARD, self._raise(exc))
+                    await self._fail(Phase.OFFBOARD, exc)
                 self.log(f"offboard refused ({exc}); streaming {wait_s:.1f} s more, "
                          f"try {attempt + 1}/{tries}")
                 await asyncio.sleep(wait_s)
         await self._expect_mode(Mode.OFFBOARD)
-
-    @staticmethod
-    async def _raise(exc: Exception) -> None:
-        raise exc
 
     async def _expect_mode(self, mode: Mode, timeout_s: float = 3.0) -> None:
         """Until a HEARTBEAT shows ``mode`` (the ACK can come before the next heartbeat)."""
@@ -424,8 +425,10 @@ class FlightManager:
             fence = self.opt.geofence
             if fence is not None and fence.violation(state.position_m) is not None:
                 self._streaming = False
-                asyncio.get_running_loop().create_task(
+                task = asyncio.get_running_loop().create_task(
                     self._failsafe(f"geofence: {fence.violation(state.position_m)}"))
+                self._tasks.add(task)  # keep a reference until it is done
+                task.add_done_callback(self._tasks.discard)
                 return
             sp = self.controller.update(state, ref, dt)
             rates, thrust, d_f = sp.body_rates_rad_s, sp.thrust_normalized, sp.disturbance_force_n

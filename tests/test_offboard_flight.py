@@ -191,12 +191,13 @@ def test_random_bytes_on_the_link_are_counted_and_ignored(px4_plant):
 
 
 def test_telemetry_dropout_triggers_hold_then_land(tmp_path):
-    # GIVEN a plant that stops sending telemetry for 0.5 s at t = 11 s (plant time), which
-    #       falls in the tracking or hover phase of the short profile
+    # GIVEN an 8 s hover and a plant that stops sending telemetry for 0.5 s at t = 12 s
+    #       (plant time; the track phase runs from about 9 s to 17 s)
     # WHEN the companion flies
     # THEN its watchdog sees telemetry older than 100 ms, stops streaming, commands the
     #      autopilot's hold then land, and the flight ends in FAILSAFE (not "done").
-    plant = Plant("px4", tmp_path, ("--fault", "dropout@11+0.5"))
+    plant = Plant("px4", tmp_path, ("--fault", "dropout@12+0.5"))
+    plant.profile.write_text(PROFILE.replace("duration_s = 3.0", "duration_s = 8.0"))
     try:
         s = _run(fly(plant.args(), log=plant.log))
     finally:
@@ -222,3 +223,25 @@ def test_ctrl_c_returns_to_hover_and_lands(px4_plant):
     assert s["result"] == "done", s
     phases = [p for _, p, _ in s["transitions"]]
     assert phases[-3:] == ["hover", "land", "done"]
+
+
+def test_geofence_breach_in_flight_holds(tmp_path):
+    # GIVEN a 10 m box fence around an 8 s hover, and a plant whose position estimate
+    #       jumps 8 m north at t = 12 s for 0.2 s (sensor spike: what the companion sees;
+    #       the track phase runs from about 9 s to 17 s of plant time)
+    # WHEN the companion flies
+    # THEN it sees the estimate leave the fence, stops streaming and commands hold, then land.
+    plant = Plant("px4", tmp_path, ("--fault", "spike:position:8,0,0@12+0.2"))
+    plant.profile.write_text(PROFILE.replace("duration_s = 3.0", "duration_s = 8.0") + """
+[geofence]
+kind = "box"
+min_m = [-5.0, -5.0, -10.0]
+max_m = [5.0, 5.0, 1.0]
+""")
+    try:
+        s = _run(fly(plant.args(), log=plant.log))
+    finally:
+        plant.stop()
+    assert s["result"] == "failsafe", s
+    assert "geofence" in s["transitions"][-1][2]
+    assert plant.saw("autopilot hold commanded")
