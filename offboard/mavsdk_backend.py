@@ -79,11 +79,10 @@ import threading
 import time
 from collections.abc import Callable
 
-from offboard.control.rotation import q_normalize, q_rotate
-from offboard.control.thrust_model import G_M_S2
+from offboard.control.rotation import q_normalize
 from offboard.dialect import Flavor, Mode
-from offboard.telemetry import ClockMap, StreamStats
-from offboard.types import ZERO3, Quat, Vec3, VehicleState
+from offboard.telemetry import StreamStats, TelemetryIntake
+from offboard.types import Vec3, VehicleState
 from offboard.vehicle import (
     MAV_CMD_COMPONENT_ARM_DISARM,
     MAV_CMD_DO_SET_MODE,
@@ -113,21 +112,10 @@ def _command_error(command: int, exc: Exception) -> CommandError:
     return CommandError(command, _RESULT_CODES.get(name, 4), f"MAVSDK {name}")
 
 
-class MavsdkIntake:
-    """Latest MAVSDK telemetry as ``VehicleState``s; the ``TelemetryIntake`` interface
-    FlightManager reads (``state()``, ``age_s(now)``, ``rate_hz(name)``, ``streams``)."""
-
-    def __init__(self, clock: ClockMap | None = None) -> None:
-        self.clock = clock or ClockMap()
-        self.streams: dict[str, StreamStats] = {}
-        self.rejected = 0
-        self._p: Vec3 | None = None
-        self._v: Vec3 | None = None
-        self._q: Quat | None = None
-        self._w: Vec3 = ZERO3
-        self._f_body: Vec3 | None = None
-        self._t_pose = -math.inf
-        self._t_att = -math.inf
+class MavsdkIntake(TelemetryIntake):
+    """Latest MAVSDK telemetry as ``VehicleState``s. The picture, ``state()``, ``age_s(now)``
+    and ``rate_hz(name)`` are ``TelemetryIntake``'s; only the inputs (MAVSDK's types
+    instead of MAVLink messages) differ."""
 
     def _seen(self, name: str, local_s: float, sample_s: float) -> None:
         self.streams.setdefault(name, StreamStats()).seen(local_s, sample_s)
@@ -180,24 +168,6 @@ class MavsdkIntake:
             return
         self._seen(IMU, local_s, self._mapped(imu.timestamp_us, local_s))
         self._f_body = vals
-
-    def state(self) -> VehicleState | None:
-        if self._p is None or self._v is None or self._q is None:
-            return None
-        if self._f_body is None:
-            a = ZERO3
-        else:
-            r = q_rotate(self._q, self._f_body)
-            a = (r[0], r[1], r[2] + G_M_S2)
-        return VehicleState(max(self._t_pose, self._t_att), self._p, self._v, a, self._q,
-                            self._w)
-
-    def age_s(self, now_s: float) -> float:
-        return now_s - min(self._t_pose, self._t_att)
-
-    def rate_hz(self, name: str) -> float:
-        s = self.streams.get(name)
-        return s.rate_hz if s else 0.0
 
 
 def _mode_from_flight_mode(fm) -> Mode | None:

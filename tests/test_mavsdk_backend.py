@@ -7,10 +7,7 @@ from __future__ import annotations
 
 import asyncio
 import json
-import signal
 import socket
-import subprocess
-import sys
 import time
 
 import pytest
@@ -25,59 +22,9 @@ from offboard.dialect import Flavor, Mode
 from offboard.flight import FlightManager, FlightOptions, Phase
 from offboard.mavsdk_backend import MavsdkSession, open_mavsdk_session
 from offboard.profile import load_profile
+from tests.plant_process import Plant, _run, _when
 
-PROFILE = """
-[profile]
-name = "short_hover"
-description = "3 s hover at 5 m for end-to-end tests"
-[trajectory]
-type = "hover"
-position_m = [0.0, 0.0, -5.0]
-duration_s = 3.0
-[wind]
-mean_m_s = [1.0, 0.0, 0.0]
-[sensors]
-outlier_probability = 0.0
-"""
 MSG_SET_ATTITUDE_TARGET = 82
-
-
-class Plant:
-    """The bundled plant as a process on loopback (as in tests/test_offboard_flight.py)."""
-
-    def __init__(self, flavor: str, tmp_path) -> None:
-        self.plant_port, self.companion_port = free_udp_port(), free_udp_port()
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "sitl_plant.cli", "--flavor", flavor, "--mavlink",
-             f"udpin://127.0.0.1:{self.plant_port}", "--mavlink",
-             f"udpout://127.0.0.1:{self.companion_port}"],
-            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-        time.sleep(0.5)
-        assert self.proc.poll() is None, self.proc.stderr.read().decode()
-        self.profile = tmp_path / "short_hover.toml"
-        self.profile.write_text(PROFILE)
-        self.log_dir = tmp_path / "logs"
-        self.lines: list[str] = []
-
-    @property
-    def url(self) -> str:
-        return f"udpin://127.0.0.1:{self.companion_port}"
-
-    def log(self, line: str) -> None:
-        self.lines.append(line)
-
-    def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGINT)
-            try:
-                self.proc.wait(5)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-
-
-def _run(coro, timeout_s: float = 90.0):
-    return asyncio.run(asyncio.wait_for(coro, timeout_s))
 
 
 async def fly_mavsdk(plant: Plant, rate_hz: float = 250.0, linger_s: float = 0.0) -> dict:
@@ -277,13 +224,6 @@ def px4_plant(tmp_path):
     p = Plant("px4", tmp_path)
     yield p
     p.stop()
-
-
-async def _when(plant: Plant, text: str, timeout_s: float = 40.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not any(text in line for line in plant.lines):
-        assert time.monotonic() < deadline, f"never saw {text!r}: {plant.lines[-5:]}"
-        await asyncio.sleep(0.05)
 
 
 def test_pilot_mode_change_yields_without_overriding_the_pilot(px4_plant):

@@ -9,64 +9,13 @@ import os
 import random
 import signal
 import socket
-import subprocess
-import sys
-import time
 
 import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
-from offboard.app import FlyArgs, fly, free_udp_port
-
-PROFILE = """
-[profile]
-name = "short_hover"
-description = "3 s hover at 5 m for end-to-end tests"
-[trajectory]
-type = "hover"
-position_m = [0.0, 0.0, -5.0]
-duration_s = 3.0
-[wind]
-mean_m_s = [1.0, 0.0, 0.0]
-[sensors]
-outlier_probability = 0.0
-"""
-
-
-class Plant:
-    def __init__(self, flavor: str, tmp_path, extra: tuple[str, ...] = ()) -> None:
-        self.plant_port, self.companion_port = free_udp_port(), free_udp_port()
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "sitl_plant.cli", "--flavor", flavor, "--mavlink",
-             f"udpin://127.0.0.1:{self.plant_port}", "--mavlink",
-             f"udpout://127.0.0.1:{self.companion_port}", *extra],
-            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-        time.sleep(0.5)
-        assert self.proc.poll() is None, self.proc.stderr.read().decode()
-        self.profile = tmp_path / "short_hover.toml"
-        self.profile.write_text(PROFILE)
-        self.log_dir = tmp_path / "logs"
-        self.lines: list[str] = []
-
-    def args(self, **kw) -> FlyArgs:
-        return FlyArgs(f"udpin://127.0.0.1:{self.companion_port}", str(self.profile),
-                       log_dir=str(self.log_dir), configure=True, **kw)
-
-    def log(self, line: str) -> None:
-        self.lines.append(line)
-
-    def saw(self, text: str) -> bool:
-        return any(text in line for line in self.lines)
-
-    def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGINT)
-            try:
-                self.proc.wait(5)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
+from offboard.app import fly
+from tests.plant_process import PROFILE, Plant, _run, _when
 
 
 @pytest.fixture(params=["px4", "ardupilot"])
@@ -81,17 +30,6 @@ def px4_plant(tmp_path):
     p = Plant("px4", tmp_path)
     yield p
     p.stop()
-
-
-def _run(coro, timeout_s: float = 90.0):
-    return asyncio.run(asyncio.wait_for(coro, timeout_s))
-
-
-async def _when(plant: Plant, text: str, timeout_s: float = 40.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not plant.saw(text):
-        assert time.monotonic() < deadline, f"never saw {text!r}: {plant.lines[-5:]}"
-        await asyncio.sleep(0.05)
 
 
 def _send_to_plant(plant: Plant, msg) -> None:

@@ -11,7 +11,7 @@ from pathlib import Path
 from offboard.app import fly, free_udp_port
 from offboard.mission_upload import upload_file
 from offboard.plan_import import load_mission_file, to_ned
-from tests.test_offboard_flight import Plant, _run, _when
+from tests.plant_process import Plant, _run, _when
 
 DATA = Path(__file__).parent / "data"
 TOLERANCE_M = 0.5  # stated pass-through tolerance of a waypoint (m)

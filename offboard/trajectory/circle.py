@@ -33,7 +33,7 @@ import math
 from collections.abc import Sequence
 
 from offboard.trajectory.base import Trajectory, finite, non_negative, positive, vec3
-from offboard.trajectory.smoothstep import smoothstep7
+from offboard.trajectory.smoothstep import RampProfile
 from offboard.types import Reference
 
 _ACCEL_SAMPLES_PER_RAMP = 2000  # dense search for the peak acceleration, once
@@ -78,15 +78,10 @@ class Circle(Trajectory):
         self.settle_s = non_negative(settle_s, "settle_s", "s")
 
         self._sigma = 1.0 if self.clockwise else -1.0
-        self._t_ramp_up_s = self.settle_s
-        self._t_cruise_s = self._t_ramp_up_s + self.ramp_s
-        self._t_ramp_down_s = self._t_cruise_s + self.cruise_s
-        self._t_rest_s = self._t_ramp_down_s + self.ramp_s
-        self.duration_s = self._t_rest_s + self.settle_s
-        # Arc length [m] flown by the end of each ramp-up and of the cruise.
-        self._arc_ramp_m = 0.5 * self.speed_m_s * self.ramp_s
-        self._arc_cruise_end_m = self._arc_ramp_m + self.speed_m_s * self.cruise_s
-        self.arc_length_m = 2.0 * self._arc_ramp_m + self.speed_m_s * self.cruise_s
+        # Arc length along the circle: rest, ramp to speed_m_s, cruise, ramp down, rest.
+        self._arc = RampProfile(self.speed_m_s, self.ramp_s, self.cruise_s, self.settle_s)
+        self.duration_s = self._arc.duration_s
+        self.arc_length_m = self._arc.theta_total
         """Total distance flown along the circle [m]."""
 
         self.max_speed_m_s = self.speed_m_s
@@ -95,25 +90,8 @@ class Circle(Trajectory):
         """Peak acceleration magnitude [m/s^2]: v^2/R at cruise unless the ramps are
         steeper; found by dense sampling of the ramp once, here."""
 
-    def _arc_speed(self, tau_s: float) -> tuple[float, float, float, float, float]:
-        """Arc length [m], speed [m/s] and its first three derivatives along the circle."""
-        V, T = self.speed_m_s, self.ramp_s
-        if tau_s < self._t_ramp_up_s:
-            return 0.0, 0.0, 0.0, 0.0, 0.0
-        if tau_s < self._t_cruise_s:
-            S, s, s1, s2, s3 = smoothstep7((tau_s - self._t_ramp_up_s) / T)
-            return V * T * S, V * s, V * s1 / T, V * s2 / (T * T), V * s3 / (T * T * T)
-        if tau_s < self._t_ramp_down_s:
-            return self._arc_ramp_m + V * (tau_s - self._t_cruise_s), V, 0.0, 0.0, 0.0
-        if tau_s < self._t_rest_s:
-            u = (tau_s - self._t_ramp_down_s) / T
-            S, s, s1, s2, s3 = smoothstep7(u)
-            arc = self._arc_cruise_end_m + V * T * (u - S)
-            return arc, V * (1.0 - s), -V * s1 / T, -V * s2 / (T * T), -V * s3 / (T * T * T)
-        return self.arc_length_m, 0.0, 0.0, 0.0, 0.0
-
     def _evaluate(self, t_s: float, tau_s: float) -> Reference:
-        arc, v, v1, v2, v3 = self._arc_speed(tau_s)
+        arc, v, v1, v2, v3 = self._arc(tau_s)
         R, k = self.radius_m, self._sigma / self.radius_m
         theta = self.start_angle_rad + k * arc
         c, s = math.cos(theta), math.sin(theta)
@@ -142,8 +120,8 @@ class Circle(Trajectory):
         # Only the ramps can beat the cruise value: |a|^2 = v'^2 + (v^2 / R)^2.
         peak_sq = (self.speed_m_s**2 / self.radius_m) ** 2
         for i in range(_ACCEL_SAMPLES_PER_RAMP + 1):
-            tau = self._t_ramp_up_s + self.ramp_s * i / _ACCEL_SAMPLES_PER_RAMP
-            _, v, v1, _, _ = self._arc_speed(tau)
+            tau = self._arc.t_up + self.ramp_s * i / _ACCEL_SAMPLES_PER_RAMP
+            _, v, v1, _, _ = self._arc(tau)
             peak_sq = max(peak_sq, v1 * v1 + (v * v / self.radius_m) ** 2)
         return math.sqrt(peak_sq)
 

@@ -44,44 +44,12 @@ import math
 from collections.abc import Sequence
 
 from offboard.trajectory.base import Trajectory, finite, non_negative, positive, vec3
-from offboard.trajectory.smoothstep import smoothstep7
+from offboard.trajectory.smoothstep import RampProfile, smoothstep7
 from offboard.types import ZERO3, Reference, Vec3
 
 _PEAK_S1 = 2.1875  # max s'(u) of the order-7 smoothstep, at u = 1/2
 _HALF_TURN_S = 0.068359375  # S(1/2) = int_0^1/2 s(u) du
 _MAX_TURN_DEG = 170.0  # sharper corners would all but stop the vehicle
-
-
-class _PhaseRamp:
-    """theta(t) and its 4 derivatives: rest, smoothstep ramp, cruise, ramp down, rest."""
-
-    def __init__(self, rate: float, ramp_s: float, cruise_s: float, settle_s: float) -> None:
-        self.rate = rate
-        self.ramp_s = ramp_s
-        self.t_up = settle_s
-        self.t_cruise = settle_s + ramp_s
-        self.t_down = self.t_cruise + cruise_s
-        self.t_rest = self.t_down + ramp_s
-        self.duration_s = self.t_rest + settle_s
-        self.theta_ramp = 0.5 * rate * ramp_s
-        self.theta_cruise_end = self.theta_ramp + rate * cruise_s
-        self.theta_total = 2.0 * self.theta_ramp + rate * cruise_s
-
-    def __call__(self, tau_s: float) -> tuple[float, float, float, float, float]:
-        W, T = self.rate, self.ramp_s
-        if tau_s < self.t_up:
-            return 0.0, 0.0, 0.0, 0.0, 0.0
-        if tau_s < self.t_cruise:
-            S, s, s1, s2, s3 = smoothstep7((tau_s - self.t_up) / T)
-            return W * T * S, W * s, W * s1 / T, W * s2 / (T * T), W * s3 / (T * T * T)
-        if tau_s < self.t_down:
-            return self.theta_ramp + W * (tau_s - self.t_cruise), W, 0.0, 0.0, 0.0
-        if tau_s < self.t_rest:
-            u = (tau_s - self.t_down) / T
-            S, s, s1, s2, s3 = smoothstep7(u)
-            theta = self.theta_cruise_end + W * T * (u - S)
-            return theta, W * (1.0 - s), -W * s1 / T, -W * s2 / (T * T), -W * s3 / (T * T * T)
-        return self.theta_total, 0.0, 0.0, 0.0, 0.0
 
 
 def _chain(p1: float, p2: float, p3: float, p4: float, w1: float, w2: float, w3: float,
@@ -137,7 +105,7 @@ class Figure8(Trajectory):
         a, b = self.half_length_m, self.half_width_m
         self.rate_rad_s = self.speed_m_s / math.sqrt(a * a + 4.0 * b * b)
         """Cruise phase rate [rad/s]."""
-        self._phase = _PhaseRamp(self.rate_rad_s, ramp_s, cruise_s, settle_s)
+        self._phase = RampProfile(self.rate_rad_s, ramp_s, cruise_s, settle_s)
         self.duration_s = self._phase.duration_s
         self.loops = self._phase.theta_total / (2.0 * math.pi)
         """Number of loops flown (each loop passes the crossing twice)."""
@@ -222,7 +190,7 @@ class Helix(Trajectory):
         horizontal = math.sqrt(self.speed_m_s**2 - self.climb_m_s**2)
         self.rate_rad_s = horizontal / self.radius_m
         """Cruise phase rate [rad/s] (angular rate about the vertical)."""
-        self._phase = _PhaseRamp(self.rate_rad_s, ramp_s, cruise_s, settle_s)
+        self._phase = RampProfile(self.rate_rad_s, ramp_s, cruise_s, settle_s)
         self.duration_s = self._phase.duration_s
         self._sigma = 1.0 if self.clockwise else -1.0
         self._down_per_rad = -self.climb_m_s / self.rate_rad_s
