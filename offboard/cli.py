@@ -10,7 +10,7 @@ import argparse
 import sys
 from collections.abc import Sequence
 
-from offboard.config import ConfigError
+from offboard.config.schema import ConfigError
 from offboard.control.cascade import CONTROLLERS
 
 
@@ -57,7 +57,11 @@ def build_parser() -> argparse.ArgumentParser:
                     "serial:///dev/ttyAMA0:921600 (default PX4's offboard port)")
     fl.add_argument("--profile", default="mission_profiles/aggressive_circle.toml")
     fl.add_argument("--controller", choices=CONTROLLERS, default="proposed")
-    fl.add_argument("--mass-kg", type=float, help="vehicle mass (default: the profile's preset)")
+    fl.add_argument("--mass-kg", type=float,
+                    help="vehicle mass in kg (overrides --airframe and the profile's [airframe])")
+    fl.add_argument("--airframe", metavar="FILE",
+                    help="TOML file with an [airframe] table (mass_kg, drag_coefficient_n_s2_m2); "
+                         "default: the profile's [airframe]")
     fl.add_argument("--rate-hz", type=float, default=250.0, help="setpoint rate cap")
     fl.add_argument("--log-dir", default="logs")
     fl.add_argument("--configure", action="store_true",
@@ -119,8 +123,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
-    from offboard.evaluate import evaluate, format_table, write_json
-    from offboard.plots import write_plots
+    from offboard.lab.evaluate import evaluate, format_table, write_json
+    from offboard.lab.plots import write_plots
 
     first_seed = args.seeds[0]
     traces = {}
@@ -141,8 +145,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
-    from offboard.bench import format_bench, run_bench
-    from offboard.evaluate import write_json
+    from offboard.lab.bench import format_bench, run_bench
+    from offboard.lab.evaluate import write_json
 
     if args.repeat < 10:
         print("offboard bench: --repeat must be >= 10", file=sys.stderr)
@@ -150,7 +154,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     result = run_bench(repeat=args.repeat, sim_seconds=args.sim_seconds)
     print(format_bench(result))
     if args.mavlink:
-        from offboard.bench import format_mavlink_bench, run_mavlink_bench
+        from offboard.lab.bench import format_mavlink_bench, run_mavlink_bench
 
         result["mavlink"] = run_mavlink_bench()
         print(format_mavlink_bench(result["mavlink"]))
@@ -161,7 +165,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
 
 def _finish_flight(summary: dict, json_out: str | None) -> int:
-    from offboard.app import format_summary, write_summary
+    from offboard.companion.app import format_summary, write_summary
 
     print(format_summary(summary))
     if json_out:
@@ -178,7 +182,7 @@ def _finish_flight(summary: dict, json_out: str | None) -> int:
 def _cmd_fly(args: argparse.Namespace) -> int:
     import asyncio
 
-    from offboard.app import FlyArgs, fly
+    from offboard.companion.app import FlyArgs, fly
 
     summary = asyncio.run(fly(FlyArgs(
         args.connect, args.profile, args.controller, args.mass_kg, args.rate_hz, args.log_dir,
@@ -187,7 +191,7 @@ def _cmd_fly(args: argparse.Namespace) -> int:
         start_on_upload=args.start_on_upload, gcs_connect=args.gcs_connect,
         gcs_systems=tuple(args.gcs_system_id or (255,)),
         allow_upload_in_flight=args.allow_upload_in_flight,
-        upload_timeout_s=args.upload_timeout_s)))
+        upload_timeout_s=args.upload_timeout_s, airframe=args.airframe)))
     return _finish_flight(summary, args.json)
 
 
@@ -195,7 +199,7 @@ def _cmd_upload(args: argparse.Namespace) -> int:
     import asyncio
 
     from offboard.mavlink import LinkUrlError, SigningConfig, SigningKeyError, load_signing_key
-    from offboard.mission_upload import MissionError, format_result, upload_file
+    from offboard.mission.upload import MissionError, format_result, upload_file
 
     try:
         signing = (SigningConfig(load_signing_key(args.signing_key)) if args.signing_key
@@ -225,7 +229,7 @@ def _cmd_upload(args: argparse.Namespace) -> int:
 def _cmd_demo(args: argparse.Namespace) -> int:
     import asyncio
 
-    from offboard.app import demo
+    from offboard.companion.app import demo
 
     summary = asyncio.run(demo(args.profile, args.flavor, args.controller, args.log_dir,
                                args.seed, args.backend))
@@ -235,7 +239,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 def _cmd_plot(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from offboard.plots import FlightTrace, write_plots
+    from offboard.lab.plots import FlightTrace, write_plots
 
     try:
         trace = FlightTrace(args.log)

@@ -18,10 +18,10 @@ import dataclasses
 import signal
 import sys
 
-from offboard.controller_config import load_controller_config
+from offboard.config.controller import load_controller_config
+from offboard.config.faults import FAULT_SPEC_FORMS, parse_fault
 from offboard.mavlink import SigningConfig, TcpServerLink, UdpLink, load_signing_key
-from sitl_plant.autopilot import Autopilot, Flavor, Mode
-from sitl_plant.faults import FAULT_SPEC_FORMS, parse_fault
+from sitl_plant.autopilot import Flavor, Mode, make_autopilot
 from sitl_plant.mavlink_link import MavlinkServer, parse_endpoints
 from sitl_plant.physics import VehicleConfigError, load_vehicle
 
@@ -95,7 +95,7 @@ async def _run(args: argparse.Namespace) -> int:
         faults = [parse_fault(spec) for spec in args.fault]
         profile = None
         if args.profile:
-            from offboard.profile import load_profile
+            from offboard.config.profile import load_profile
 
             profile = load_profile(args.profile)
             faults = [*profile.faults, *faults]
@@ -103,7 +103,7 @@ async def _run(args: argparse.Namespace) -> int:
         print(f"sitl-plant: {error}", file=sys.stderr)
         return 2
     config = dataclasses.replace(endpoints, system_id=args.system_id, signing=signing)
-    ap = Autopilot(args.flavor, vehicle, load_controller_config(), args.seed,
+    ap = make_autopilot(args.flavor, vehicle, load_controller_config(), args.seed,
                    sensors=profile.sensors if profile else None,
                    wind=profile.wind if profile else None)
     for fault in faults:
@@ -201,7 +201,7 @@ async def _bench_run(args: argparse.Namespace, speed: float, seconds: float) -> 
     from sitl_plant.mavlink_link import LinkConfig
 
     vehicle = load_vehicle(args.vehicle)
-    ap = Autopilot(args.flavor, vehicle, load_controller_config(), args.seed)
+    ap = make_autopilot(args.flavor, vehicle, load_controller_config(), args.seed)
     # measured flying, not parked: every loop runs (lockstep take-off to a 5 m hover first)
     ap.run_for(1.0)
     if ap.flavor is Flavor.ARDUPILOT:

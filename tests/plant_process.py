@@ -8,7 +8,7 @@ import subprocess
 import sys
 import time
 
-from offboard.app import FlyArgs, free_udp_port
+from offboard.companion.app import FlyArgs, free_udp_port
 
 PROFILE = """
 [profile]
@@ -18,6 +18,8 @@ description = "3 s hover at 5 m for end-to-end tests"
 type = "hover"
 position_m = [0.0, 0.0, -5.0]
 duration_s = 3.0
+[airframe]
+mass_kg = 1.2
 [wind]
 mean_m_s = [1.0, 0.0, 0.0]
 [sensors]

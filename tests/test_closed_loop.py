@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 
 from offboard.cli import main as offboard_main
+from offboard.config.controller import load_controller_config
+from offboard.config.profile import load_profile
 from offboard.control.cascade import CONTROLLERS
-from offboard.controller_config import load_controller_config
-from offboard.evaluate import evaluate, format_table
-from offboard.profile import load_profile
+from offboard.lab.evaluate import evaluate, format_table
 from sitl_plant.lockstep import LoopRates, run_closed_loop
 from sitl_plant.physics import load_vehicle
 

@@ -24,7 +24,8 @@ import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from offboard.config import ConfigError
+from offboard.config.controller import DEFAULT_PATH, load_controller_config
+from offboard.config.schema import ConfigError
 from offboard.control.allocation import Allocator, RotorGeometry
 from offboard.control.aneso import Aneso3, ObserverGains
 from offboard.control.attitude import (
@@ -53,7 +54,6 @@ from offboard.control.rotation import (
 )
 from offboard.control.thrust_model import G_M_S2, ThrustModel
 from offboard.control.translational import TrackingController, limit_thrust_vector
-from offboard.controller_config import DEFAULT_PATH, load_controller_config
 from offboard.types import IDENTITY_Q, ZERO3, Reference, VehicleState
 from sitl_plant.physics import load_vehicle
 

@@ -1,4 +1,4 @@
-"""The MAVSDK backend (offboard.mavsdk_backend) on loopback: its guard against MAVSDK's
+"""The MAVSDK backend (offboard.companion.mavsdk_backend) on loopback: its guard against MAVSDK's
 20 Hz re-sending of the last setpoint (against a fake autopilot socket), and a full
 FlightManager flight through MAVSDK against the bundled plant (px4 flavour), compared
 with the pymavlink backend on the same short hover profile in one session."""
@@ -15,25 +15,25 @@ from pymavlink.dialects.v20 import common as mavlink
 
 pytest.importorskip("mavsdk")
 
-from offboard.app import FlyArgs, fly, free_udp_port, vehicle_mass_kg
+from offboard.companion.app import FlyArgs, fly, free_udp_port, vehicle_mass_kg
+from offboard.companion.flight import FlightManager, FlightOptions, Phase
+from offboard.companion.mavsdk_backend import MavsdkSession, open_mavsdk_session
+from offboard.config.controller import load_controller_config
+from offboard.config.profile import load_profile
 from offboard.control.cascade import make_position_controller
-from offboard.controller_config import load_controller_config
-from offboard.dialect import Flavor, Mode
-from offboard.flight import FlightManager, FlightOptions, Phase
-from offboard.mavsdk_backend import MavsdkSession, open_mavsdk_session
-from offboard.profile import load_profile
+from offboard.mavlink.dialect import Flavor, Mode
 from tests.plant_process import Plant, _run, _when
 
 MSG_SET_ATTITUDE_TARGET = 82
 
 
 async def fly_mavsdk(plant: Plant, rate_hz: float = 250.0, linger_s: float = 0.0) -> dict:
-    """FlightManager through MavsdkSession, wired as offboard.app.fly wires it; with
+    """FlightManager through MavsdkSession, wired as offboard.companion.app.fly wires it; with
     ``linger_s``, the session stays open that long after the flight and ``mode_after``
     says the vehicle's mode then."""
     profile = load_profile(str(plant.profile))
     cfg = load_controller_config(profile.controller, str(profile.path))
-    mass = vehicle_mass_kg(profile)
+    mass = vehicle_mass_kg(plant.args(), profile)
     session = await open_mavsdk_session(plant.url)
     try:
         manager = FlightManager(
@@ -208,7 +208,7 @@ def test_set_mode_offboard_without_a_setpoint_is_refused():
     # GIVEN a session that never sent a setpoint
     # WHEN OFFBOARD is asked for
     # THEN it raises CommandError (MAVSDK's NO_SETPOINT_SET) without calling MAVSDK.
-    from offboard.vehicle import CommandError
+    from offboard.companion.vehicle import CommandError
 
     session = MavsdkSession(mavsdk=None)
     session.system = object()

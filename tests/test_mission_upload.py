@@ -17,16 +17,7 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from offboard.mavlink import SigningConfig, open_link
-from offboard.mission_server import (
-    FlightCheck,
-    MissionRejected,
-    MissionResult,
-    MissionServerConfig,
-    open_mission_server,
-    path_validator,
-)
-from offboard.mission_upload import MissionClient, format_result, upload, upload_file
-from offboard.plan_import import (
+from offboard.mission.plan_import import (
     GeoPoint,
     MissionItem,
     PlanError,
@@ -37,6 +28,15 @@ from offboard.plan_import import (
     to_ned,
     trajectory_spec,
 )
+from offboard.mission.server import (
+    FlightCheck,
+    MissionRejected,
+    MissionResult,
+    MissionServerConfig,
+    open_mission_server,
+    path_validator,
+)
+from offboard.mission.upload import MissionClient, format_result, upload, upload_file
 
 DATA = Path(__file__).parent / "data"
 PLAN = DATA / "square.plan"
@@ -296,7 +296,7 @@ def test_out_of_sequence_item_is_rerequested_and_legacy_mission_item_accepted():
 
 
 def _fence(radius_m: float):
-    from offboard.geofence import Geofence
+    from offboard.config.geofence import Geofence
 
     return Geofence("cylinder", (-1e4, -1e4, -100.0), (1e4, 1e4, 0.0), radius_m=radius_m)
 
@@ -535,7 +535,7 @@ MAVPROXY = Path(sys.executable).parent / "mavproxy.py"
 def test_mavproxy_wp_load_uploads_to_the_companion(path, tmp_path):
     if path.suffix == ".plan":
         # MAVProxy's ``wp load`` reads QGC WPL text; give it the plan's items in that form
-        from offboard.plan_import import format_items
+        from offboard.mission.plan_import import format_items
 
         wpl = tmp_path / "plan.waypoints"
         wpl.write_text(format_items(load_mission_file(path).items))

@@ -14,7 +14,7 @@ import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
-from offboard.app import fly
+from offboard.companion.app import fly
 from tests.plant_process import PROFILE, Plant, _run, _when
 
 

@@ -9,10 +9,11 @@ import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
-from offboard.config import ConfigError
-from offboard.geofence import Geofence, geofence_from_table
-from offboard.telemetry import ClockMap, TelemetryIntake
-from offboard.tlog import TlogWriter, TraceWriter
+from offboard.companion.telemetry import ClockMap, TelemetryIntake
+from offboard.companion.trace import TraceWriter
+from offboard.config.geofence import Geofence, geofence_from_table
+from offboard.config.schema import ConfigError
+from offboard.mavlink.tlog import TlogWriter
 from offboard.trajectory import Circle, Hover
 
 MAV = mavlink.MAVLink(None, 1, 1)

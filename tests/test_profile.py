@@ -8,12 +8,11 @@ from pathlib import Path
 
 import pytest
 
-from offboard import profile as profile_module
-from offboard.config import VEC3, ConfigError, Field, read_table
-from offboard.profile import Rates, Score, load_profile
+from offboard.config import profile as profile_module
+from offboard.config.profile import Rates, Score, load_profile
+from offboard.config.schema import VEC3, ConfigError, Field, read_table
+from offboard.config.world import GustEvent, SensorConfig
 from offboard.trajectory import Circle, Hover, Step
-from sitl_plant.physics.sensors import SensorConfig
-from sitl_plant.physics.wind import GustEvent
 
 PROFILES = Path(__file__).resolve().parent.parent / "mission_profiles"
 CIRCLE_TEXT = (PROFILES / "aggressive_circle.toml").read_text()

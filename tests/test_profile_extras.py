@@ -7,8 +7,8 @@ import sys
 
 import pytest
 
-from offboard.config import ConfigError
-from offboard.profile import load_profile
+from offboard.config.profile import load_profile
+from offboard.config.schema import ConfigError
 
 BASE = """
 [profile]

@@ -7,11 +7,11 @@ import math
 
 import pytest
 
-from offboard.config import ConfigError
+from offboard.config.controller import load_controller_config
+from offboard.config.faults import FaultEvent, FaultKind, faults_from_table, parse_fault
+from offboard.config.schema import ConfigError
 from offboard.control.rotation import q_from_euler, q_to_euler, tilt_angle_rad
-from offboard.controller_config import load_controller_config
-from sitl_plant.autopilot import RESULT_ACCEPTED, Autopilot, Mode
-from sitl_plant.faults import FaultEvent, FaultKind, faults_from_table, parse_fault
+from sitl_plant.autopilot import RESULT_ACCEPTED, Autopilot, Mode, make_autopilot
 from sitl_plant.physics import load_vehicle
 
 VEHICLE = load_vehicle("x390")
@@ -21,7 +21,7 @@ ZERO = (0.0, 0.0, 0.0)
 
 def _hovering(flavor: str = "px4", alt_m: float = 3.0) -> Autopilot:
     """A vehicle that took off with MAV_CMD_NAV_TAKEOFF and holds ``alt_m`` (t ~ 6 s)."""
-    ap = Autopilot(flavor, VEHICLE, CFG, seed=0)
+    ap = make_autopilot(flavor, VEHICLE, CFG, seed=0)
     ap.run_for(1.0)
     if flavor == "ardupilot":
         assert ap.set_mode(Mode.OFFBOARD).result == RESULT_ACCEPTED  # GUIDED
@@ -79,7 +79,7 @@ def test_px4_offboard_attitude_target_roll_10deg_reached_within_half_second_and_
 
 def test_px4_attitude_target_needs_thrust_and_finite_quaternion():
     # GIVEN PX4 (setpoints are taken, and count as a stream, in any mode)
-    ap = Autopilot("px4", VEHICLE, CFG, seed=0)
+    ap = make_autopilot("px4", VEHICLE, CFG, seed=0)
     q = (1.0, 0.0, 0.0, 0.0)
     # THEN attitude without thrust (bit 64), NaN or zero q, or no q at all are refused
     assert not ap.set_attitude_target(0b111 | 64, ZERO, 0.5, q)
@@ -88,7 +88,7 @@ def test_px4_attitude_target_needs_thrust_and_finite_quaternion():
     assert not ap.set_attitude_target(0b111, ZERO, 0.5)
     # a non-unit q is normalized (PX4 takes any non-zero quaternion): 2 * identity
     assert ap.set_attitude_target(0b111, ZERO, 0.5, (2.0, 0.0, 0.0, 0.0))
-    assert ap._offboard_sp.attitude_q == pytest.approx((1.0, 0.0, 0.0, 0.0))
+    assert ap._attitude_sp.attitude_q == pytest.approx((1.0, 0.0, 0.0, 0.0))
 
 
 def test_ardupilot_guided_attitude_target_unit_q_flown_non_unit_refused():
@@ -99,7 +99,7 @@ def test_ardupilot_guided_attitude_target_unit_q_flown_non_unit_refused():
     long_q = tuple(c * math.sqrt(1.01) for c in q)
     # THEN it is refused with a STATUSTEXT, and no guided target is set
     assert not ap.set_attitude_target(0b111, ZERO, 0.5, long_q)
-    assert ap._guided_sp is None
+    assert ap._attitude_sp is None
     assert any("not unit length" in text for _, text in ap.status_texts)
     # WHEN the unit q streams with thrust field 0.5 (climb rate 0: hold altitude)
     z0 = ap.plant.position_m[2]
@@ -116,7 +116,7 @@ def test_ardupilot_guided_attitude_target_unit_q_flown_non_unit_refused():
 
 def test_position_target_echo_builtin_hold_offboard_target_and_none_when_disarmed():
     # GIVEN a landed, disarmed vehicle: no targets
-    ap = Autopilot("px4", VEHICLE, CFG, seed=0)
+    ap = make_autopilot("px4", VEHICLE, CFG, seed=0)
     ap.run_for(1.0)
     assert ap.attitude_target is None and ap.position_target is None
     # WHEN it holds 3 m after takeoff
@@ -212,7 +212,7 @@ def test_faults_from_table_profile_array_and_errors():
 
 def test_telemetry_dropout_flag_exactly_for_window_and_logged():
     # GIVEN a dropout from 1.2 s for 0.5 s
-    ap = Autopilot("px4", VEHICLE, CFG, seed=0)
+    ap = make_autopilot("px4", VEHICLE, CFG, seed=0)
     ap.schedule_fault(parse_fault("dropout@1.2+0.5"))
     flags = []
     for _ in range(2000):
@@ -311,14 +311,14 @@ def test_gust_1_minus_cos_added_to_wind_and_flown_out():
 
 def test_builtin_controller_uses_px4_default_gains_and_tilt_parameter():
     # GIVEN either flavour  THEN the built-in controller flies PX4's defaults, not [pid]
-    px4 = Autopilot("px4", VEHICLE, CFG, seed=0)
+    px4 = make_autopilot("px4", VEHICLE, CFG, seed=0)
     g = px4._pos_ctrl.g
     assert g.pos_p_per_s == (0.95, 0.95, 1.0) and g.vel_p_per_s == (1.8, 1.8, 4.0)
     assert g.vel_i_per_s2 == (0.4, 0.4, 2.0) and g.vel_d == (0.2, 0.2, 0.0)
     assert g.max_speed_xy_m_s == 12.0
     assert g.max_tilt_rad == pytest.approx(math.radians(45.0))  # MPC_TILTMAX_AIR
     assert px4.cfg is CFG  # the rate loop keeps the caller's gains
-    apm = Autopilot("ardupilot", VEHICLE, CFG, seed=0)
+    apm = make_autopilot("ardupilot", VEHICLE, CFG, seed=0)
     assert apm._pos_ctrl.g.max_tilt_rad == pytest.approx(math.radians(30.0))  # ANGLE_MAX 3000
     assert px4.set_param("MPC_TILTMAX_AIR", 35.0)
     assert px4._pos_ctrl.g.max_tilt_rad == pytest.approx(math.radians(35.0))
@@ -352,7 +352,7 @@ def test_rtl_from_6m_north_returns_lands_and_disarms_with_default_gains():
 
 def test_disarmed_rotors_spin_down_and_stop_idle_when_armed():
     # GIVEN a landed vehicle: disarmed, the rotors make no thrust
-    ap = Autopilot("px4", VEHICLE, CFG, seed=0)
+    ap = make_autopilot("px4", VEHICLE, CFG, seed=0)
     ap.run_for(1.0)
     assert ap.plant.motor_efficiency == (0.0, 0.0, 0.0, 0.0) and ap.plant.thrust_n == 0.0
     # WHEN armed on the ground: idle (150 rad/s: 4 c_t r^2 = 4 * 5.3e-6 * 150^2 = 0.48 N)
@@ -373,7 +373,7 @@ def test_disarmed_rotors_spin_down_and_stop_idle_when_armed():
 
 def test_motor_fault_scheduled_while_disarmed_applies_once_armed():
     # GIVEN motor 3 at 50 % from t = 0 on a landed, disarmed vehicle
-    ap = Autopilot("px4", VEHICLE, CFG, seed=0)
+    ap = make_autopilot("px4", VEHICLE, CFG, seed=0)
     ap.schedule_fault(parse_fault("motor:3:0.5@0+100"))
     ap.run_for(1.0)
     # THEN disarmed the rotors stay stopped; armed, motor 3 runs at 50 %

@@ -22,9 +22,9 @@ import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from offboard.controller_config import load_controller_config
+from offboard.config.controller import load_controller_config
 from offboard.mavlink import FrameCodec, SigningConfig
-from sitl_plant.autopilot import RESULT_ACCEPTED, RESULT_TEMPORARILY_REJECTED, Autopilot, Mode
+from sitl_plant.autopilot import RESULT_ACCEPTED, RESULT_TEMPORARILY_REJECTED, Mode, make_autopilot
 from sitl_plant.mavlink_link import LinkConfig, MavlinkServer, parse_endpoints
 from sitl_plant.physics import load_vehicle
 
@@ -40,7 +40,7 @@ class Plant:
 
     def __init__(self, flavor: str = "px4", speed: float = 1.0,
                  signing: SigningConfig | None = None) -> None:
-        self.ap = Autopilot(flavor, VEHICLE, CFG, seed=0)
+        self.ap = make_autopilot(flavor, VEHICLE, CFG, seed=0)
         cfg = LinkConfig(("127.0.0.1", 0), (), urls=("tcpin://127.0.0.1:0",),
                          signing=signing)
         self.server = MavlinkServer(self.ap, cfg, speed)

@@ -15,7 +15,7 @@ import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from offboard.controller_config import load_controller_config
+from offboard.config.controller import load_controller_config
 from sitl_plant.autopilot import (
     RESULT_ACCEPTED,
     RESULT_DENIED,
@@ -23,6 +23,7 @@ from sitl_plant.autopilot import (
     RESULT_UNSUPPORTED,
     Autopilot,
     Mode,
+    make_autopilot,
 )
 from sitl_plant.cli import main as cli_main
 from sitl_plant.mavlink_link import HEARTBEAT, LinkConfig, MavlinkServer, parse_endpoints
@@ -35,7 +36,7 @@ _REPLIES = frozenset({"COMMAND_ACK", "STATUSTEXT", "PARAM_VALUE", "AUTOPILOT_VER
 
 
 def _autopilot(flavor: str = "px4") -> Autopilot:
-    return Autopilot(flavor, VEHICLE, CFG, seed=0)
+    return make_autopilot(flavor, VEHICLE, CFG, seed=0)
 
 
 def _stream_rates(ap: Autopilot, duration_s: float, thrust: float, hz: float = 50.0) -> None:
@@ -383,7 +384,7 @@ def test_udp_malformed_datagrams_counted_and_ignored(px4):
     assert px4.server.stats.bad_data > before
     assert px4.server.stats.rejected >= 1
     assert px4.ap.mode is mode and px4.ap.armed is armed
-    assert px4.ap._offboard_sp is None
+    assert px4.ap._attitude_sp is None
 
 
 def test_parse_endpoints_and_cli_rejects_bad_url(capsys):
@@ -432,7 +433,7 @@ def test_lockstep_ardupilot_guided_climb_rate_semantics_and_timeout():
     assert math.hypot(q[1], q[2]) < 0.05  # level
     # a mix of given and ignored rates re-initialises guided (position hold)
     assert not ap.set_attitude_target(128 | 1, (0.0, 0.0, 0.0), 0.5)
-    assert ap._guided_sp is None
+    assert ap._attitude_sp is None
 
 
 def test_lockstep_ardupilot_guid_options_thrust_mode():

@@ -11,8 +11,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from offboard.config import ConfigError
-from offboard.profile import load_profile
+from offboard.config.profile import load_profile
+from offboard.config.schema import ConfigError
 from offboard.trajectory import (
     AlongVelocity,
     Circle,

@@ -8,9 +8,9 @@ import csv
 import math
 from pathlib import Path
 
-from offboard.app import fly, free_udp_port
-from offboard.mission_upload import upload_file
-from offboard.plan_import import load_mission_file, to_ned
+from offboard.companion.app import fly, free_udp_port
+from offboard.mission.plan_import import load_mission_file, to_ned
+from offboard.mission.upload import upload_file
 from tests.plant_process import Plant, _run, _when
 
 DATA = Path(__file__).parent / "data"

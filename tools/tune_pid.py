@@ -22,8 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
-from offboard.controller_config import load_controller_config
-from offboard.profile import load_profile
+from offboard.config.controller import load_controller_config
+from offboard.config.profile import load_profile
 from sitl_plant.lockstep import LoopRates, run_closed_loop
 from sitl_plant.physics import load_vehicle
 

@@ -2,7 +2,7 @@
 
 The table uses the user-facing keys of a mission profile: SI units in the key names,
 degrees only where the key says ``_deg``, and ``direction = "ccw" | "cw"``. Ranges and
-unknown keys are checked by the profile loader (``offboard.profile``) before this runs;
+unknown keys are checked by the profile loader (``offboard.config.profile``) before this runs;
 the moving types take ``yaw_mode = "fixed" | "velocity" | "point"`` (with ``yaw_deg``
 the fixed or fallback heading and ``yaw_target_m`` the NED point to face);
 this module only maps keys to constructor arguments and reports what is still wrong

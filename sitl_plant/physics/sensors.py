@@ -11,40 +11,16 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
 
+from offboard.config.world import SensorConfig
 from offboard.types import Quat, Vec3
 
 _BLOCK = 1024  # samples of random numbers drawn per numpy call
 _SENSORS = 5  # position, velocity, attitude, gyro, accelerometer; 3 axes each
-
-
-@dataclass(frozen=True, slots=True)
-class SensorConfig:
-    """Noise standard deviations (1 sigma, per axis), outliers and delay."""
-
-    position_noise_m: float = 0.02
-    velocity_noise_m_s: float = 0.05
-    attitude_noise_rad: float = 0.005  # per axis of a small body-frame rotation
-    gyro_noise_rad_s: float = 0.01
-    accel_noise_m_s2: float = 0.2
-    outlier_probability: float = 0.0  # per sample per sensor
-    outlier_scale: float = 10.0  # spike size as a multiple of that sensor's sigma
-    delay_s: float = 0.0  # age of every measurement, rounded to whole plant steps
-
-    def __post_init__(self) -> None:
-        for spec in fields(self):
-            value = getattr(self, spec.name)
-            if not value >= 0.0:
-                raise ValueError(f"SensorConfig.{spec.name} = {value} must be >= 0")
-        if self.outlier_probability > 1.0:
-            raise ValueError(
-                f"SensorConfig.outlier_probability = {self.outlier_probability} is out of "
-                "range (0 .. 1)"
-            )
 
 
 @dataclass(frozen=True, slots=True)

@@ -8,60 +8,13 @@ All vectors are NED [m/s].
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 
-from offboard.types import ZERO3, Vec3
+from offboard.config.world import WindConfig
+from offboard.types import Vec3
 
 _BLOCK = 4096  # gust samples drawn per numpy call (3 normals each)
-
-
-@dataclass(frozen=True, slots=True)
-class GustEvent:
-    """A discrete "1-cos" gust: ``peak (1 - cos(2 pi (t - start) / duration)) / 2``.
-
-    Zero outside ``start_s .. start_s + duration_s``; reaches ``peak_m_s`` (NED) halfway.
-    """
-
-    start_s: float
-    duration_s: float
-    peak_m_s: Vec3
-
-    def __post_init__(self) -> None:
-        if not self.duration_s > 0.0:
-            raise ValueError(f"GustEvent.duration_s = {self.duration_s} must be > 0 s")
-
-    def velocity_m_s(self, t_s: float) -> Vec3:
-        """The gust's wind velocity at time ``t_s`` [m/s]."""
-        phase = (t_s - self.start_s) / self.duration_s
-        if not 0.0 < phase < 1.0:
-            return ZERO3
-        shape = 0.5 * (1.0 - math.cos(2.0 * math.pi * phase))
-        px, py, pz = self.peak_m_s
-        return (shape * px, shape * py, shape * pz)
-
-
-@dataclass(frozen=True, slots=True)
-class WindConfig:
-    """Wind description: mean (NED), turbulent gust std per axis, scripted gust events.
-
-    ``gust_std_m_s`` is the stationary standard deviation of each axis of the gust and
-    ``gust_time_constant_s`` its correlation time (first-order Gauss-Markov process).
-    """
-
-    mean_m_s: Vec3 = ZERO3
-    gust_std_m_s: float = 0.0
-    gust_time_constant_s: float = 2.0
-    events: tuple[GustEvent, ...] = ()
-
-    def __post_init__(self) -> None:
-        if not self.gust_std_m_s >= 0.0:
-            raise ValueError(f"WindConfig.gust_std_m_s = {self.gust_std_m_s} must be >= 0 m/s")
-        if not self.gust_time_constant_s > 0.0:
-            raise ValueError(
-                f"WindConfig.gust_time_constant_s = {self.gust_time_constant_s} must be > 0 s"
-            )
 
 
 class WindField:

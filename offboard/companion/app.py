@@ -20,14 +20,23 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from offboard.companion.flight import (
+    TRACE_COLUMNS,
+    FlightError,
+    FlightManager,
+    FlightOptions,
+    Phase,
+)
+from offboard.companion.trace import TraceWriter
+from offboard.companion.vehicle import MAV_COMP_ID_ONBOARD_COMPUTER, VehicleSession
+from offboard.config.airframe import load_airframe
+from offboard.config.controller import load_controller_config
+from offboard.config.profile import Profile, load_profile
+from offboard.config.schema import ConfigError
 from offboard.control.cascade import make_position_controller
-from offboard.controller_config import load_controller_config
-from offboard.flight import TRACE_COLUMNS, FlightError, FlightManager, FlightOptions, Phase
 from offboard.mavlink import load_signing_key, open_link
 from offboard.mavlink.codec import SigningConfig
-from offboard.profile import Profile, load_profile
-from offboard.tlog import TlogWriter, TraceWriter
-from offboard.vehicle import MAV_COMP_ID_ONBOARD_COMPUTER, VehicleSession
+from offboard.mavlink.tlog import TlogWriter
 
 
 @dataclass
@@ -35,7 +44,7 @@ class FlyArgs:
     connect: str
     profile: str
     controller: str = "proposed"
-    mass_kg: float | None = None
+    mass_kg: float | None = None  # overrides the airframe's
     rate_hz: float = 250.0
     log_dir: str = "logs"
     configure: bool = False
@@ -51,13 +60,21 @@ class FlyArgs:
     allow_upload_in_flight: bool = False
     upload_timeout_s: float | None = None  # None: wait for ever
     default_speed_m_s: float = 5.0  # mission segments without DO_CHANGE_SPEED
+    airframe: str | None = None  # TOML file with an [airframe] table (else the profile's)
 
 
-def vehicle_mass_kg(profile: Profile) -> float:
-    """The preset's mass: CLI wiring may read the plant's vehicle file (DESIGN.md)."""
-    from sitl_plant.physics import load_vehicle
-
-    return load_vehicle(profile.vehicle).mass_kg
+def vehicle_mass_kg(args: FlyArgs, profile: Profile) -> float:
+    """The vehicle's mass [kg]: ``--mass-kg``, else ``--airframe FILE``, else the
+    profile's ``[airframe]``; ConfigError when none gives it."""
+    if args.mass_kg is not None:
+        return args.mass_kg
+    if args.airframe is not None:
+        return load_airframe(args.airframe).mass_kg
+    if profile.airframe is not None:
+        return profile.airframe.mass_kg
+    raise ConfigError(str(profile.path), "the companion needs the vehicle's mass: give "
+                      "--mass-kg, --airframe FILE or an [airframe] mass_kg in the profile",
+                      "airframe.mass_kg")
 
 
 async def fly(args: FlyArgs, log=print) -> dict[str, Any]:
@@ -68,7 +85,7 @@ async def fly(args: FlyArgs, log=print) -> dict[str, Any]:
     """
     profile = load_profile(args.profile)
     cfg = load_controller_config(profile.controller, str(profile.path))
-    mass = args.mass_kg or vehicle_mass_kg(profile)
+    mass = vehicle_mass_kg(args, profile)
     stamp = time.strftime("%Y%m%d-%H%M%S")
     log_dir = Path(args.log_dir)
     tlog = TlogWriter(log_dir / f"flight-{stamp}.tlog")
@@ -85,7 +102,7 @@ async def fly(args: FlyArgs, log=print) -> dict[str, Any]:
     manager: FlightManager | None = None
     try:
         if args.backend == "mavsdk":
-            from offboard.mavsdk_backend import open_mavsdk_session
+            from offboard.companion.mavsdk_backend import open_mavsdk_session
 
             if signing is not None:
                 raise FlightError(Phase.CONNECT, "--signing-key is not supported with "
@@ -184,7 +201,7 @@ async def _open_mission_server(args: FlyArgs, profile: Profile,
     """The mission server (on ``args.gcs_connect``, else on the vehicle link ``link``) and
     its validator: the uploaded mission must make a trajectory feasible under the
     profile's limits, inside its geofence (if it has one)."""
-    from offboard.mission_server import FlightCheck, MissionServer, MissionServerConfig
+    from offboard.mission.server import FlightCheck, MissionServer, MissionServerConfig
 
     check = FlightCheck(profile.limits, profile.geofence, args.default_speed_m_s)
     config = MissionServerConfig(system_id=args.system_id,

@@ -22,7 +22,8 @@ from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from offboard.mission_server import (
+from offboard.mission.plan_import import MissionItem, load_mission_file
+from offboard.mission.server import (
     MAV_CMD_MISSION_START,
     MAV_COMP_ID_ONBOARD_COMPUTER,
     MAV_MISSION_TYPE_MISSION,
@@ -30,7 +31,6 @@ from offboard.mission_server import (
     item_from_message,
     item_to_message,
 )
-from offboard.plan_import import MissionItem, load_mission_file
 
 GCS_SYSTEM_ID = 255
 MAV_COMP_ID_MISSIONPLANNER = 190
@@ -290,7 +290,7 @@ async def upload_file(url: str, path: str | Path, progress: Progress | None = No
                       **kwargs: Any) -> UploadResult:
     """Read a ``.plan`` or ``.waypoints`` file and :func:`upload` its items (home first).
 
-    Raises :class:`~offboard.plan_import.PlanError` (a ``ConfigError``) for a bad file.
+    Raises :class:`~offboard.mission.plan_import.PlanError` (a ``ConfigError``) for a bad file.
     """
     mission = load_mission_file(path)
     return await upload(url, mission.items, progress=progress, **kwargs)

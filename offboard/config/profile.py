@@ -82,10 +82,10 @@ key ends in ``_deg``. Vectors are NED ``[north, east, down]`` (altitude 20 m is
             ``yaw_deg``         [deg] -360 .. 360, default 0
 
 ``[[faults]]``       faults the bundled plant injects (``sitl-plant --profile``;
-                     ``sitl_plant.faults``): ``kind`` = "telemetry_dropout" | "sensor_spike"
+                     ``offboard.config.faults``): ``kind`` = "telemetry_dropout" | "sensor_spike"
                      | "motor" | "gust", ``start_s``, ``duration_s`` [s], and per kind
                      ``sensor`` + ``size``, ``motor`` + ``efficiency``, ``peak_m_s``
-``[geofence]``       optional box or cylinder (``offboard.geofence``): ``kind`` = "box" |
+``[geofence]``       optional box or cylinder (``offboard.config.geofence``): ``kind`` = "box" |
                      "cylinder", ``min_m`` / ``max_m`` [m] NED corners (for a cylinder
                      only their down components: the floor and ceiling), ``center_m``,
                      ``radius_m`` [m], ``margin_m`` [m] clearance the whole trajectory
@@ -96,8 +96,12 @@ key ends in ``_deg``. Vectors are NED ``[north, east, down]`` (altitude 20 m is
     ``max_accel_m_s2``  [m/s^2] peak acceleration, 0.1 .. 100, default 20
     ``max_tilt_deg``    [deg] peak tilt of the thrust from vertical, 1 .. 89, default 65
 
-``[vehicle]``
+``[vehicle]``        the bundled plant's airframe (the simulated truth)
     ``preset``       str, vehicle preset name, default "x390" (the paper's platform)
+
+``[airframe]``       what the companion knows of the vehicle (``offboard.config.airframe``):
+                     ``mass_kg`` [kg] (required in the table), ``drag_coefficient_n_s2_m2``;
+                     ``offboard fly`` needs it here, in ``--airframe FILE`` or ``--mass-kg``
 
 ``[rates]``          integer loop rates [Hz]
     ``plant_hz``     plant integration rate, 100 .. 5000, default 1000
@@ -139,7 +143,7 @@ key ends in ``_deg``. Vectors are NED ``[north, east, down]`` (altitude 20 m is
     ``initial_offset_m``      [m] NED start offset from the reference's first point,
                               each -20 .. 20, default [0, 0, 0]
 
-Errors raise ``offboard.config.ConfigError`` naming the file, the dotted key and what was
+Errors raise ``offboard.config.schema.ConfigError`` naming the file, the dotted key and what was
 allowed, e.g. ``step.toml: rates.inner_hz = 300 must divide rates.plant_hz = 1000``.
 """
 
@@ -152,8 +156,11 @@ from pathlib import Path
 from types import MappingProxyType
 from typing import Any
 
-from offboard.config import VEC3, ConfigError, Field, dotted, load_toml, read_table
-from offboard.geofence import Geofence, geofence_from_table
+from offboard.config.airframe import Airframe, airframe_from_table
+from offboard.config.faults import FaultEvent, faults_from_table
+from offboard.config.geofence import Geofence, geofence_from_table
+from offboard.config.schema import VEC3, ConfigError, Field, dotted, load_toml, read_table
+from offboard.config.world import GustEvent, SensorConfig, WindConfig
 from offboard.trajectory import (
     BUILDERS,
     DIRECTIONS,
@@ -162,9 +169,6 @@ from offboard.trajectory import (
     Trajectory,
     build_trajectory,
 )
-from sitl_plant.faults import FaultEvent, faults_from_table
-from sitl_plant.physics.sensors import SensorConfig
-from sitl_plant.physics.wind import GustEvent, WindConfig
 
 POSITION_LIMIT_M = 10_000.0
 """Bound on each NED position component [m]: a local frame, not a continent."""
@@ -219,9 +223,11 @@ class Profile:
     limits: Limits = Limits()
     """Kinematic limits of the ``[limits]`` table."""
     geofence: Geofence | None = None
-    """The ``[geofence]`` table (``offboard.geofence``), or None without one."""
+    """The ``[geofence]`` table (``offboard.config.geofence``), or None without one."""
     faults: tuple[FaultEvent, ...] = ()
     """``[[faults]]`` the bundled plant injects (``sitl-plant --profile``)."""
+    airframe: Airframe | None = None
+    """The ``[airframe]`` table: the companion's model of the vehicle, or None."""
 
 
 def _position(key: str, doc: str) -> Field:
@@ -389,6 +395,7 @@ SECTIONS = (
     Field("geofence", dict, {}),
     Field("faults", list, []),
     Field("vehicle", dict, {}),
+    Field("airframe", dict, {}),
     Field("rates", dict, {}),
     Field("wind", dict, {}),
     Field("sensors", dict, {}),
@@ -429,6 +436,7 @@ def load_profile(path: str | Path) -> Profile:
         limits=limits,
         geofence=geofence_from_table(doc["geofence"], file) if doc["geofence"] else None,
         faults=faults_from_table(list(doc["faults"]), file),
+        airframe=airframe_from_table(doc["airframe"], file) if doc["airframe"] else None,
     )
 
 

@@ -15,7 +15,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from offboard.config import VEC3, ConfigError, Field, load_toml, read_table
+from offboard.config.schema import VEC3, ConfigError, Field, load_toml, read_table
 from offboard.control.aneso import ObserverGains
 from offboard.control.attitude import AttitudeGains
 from offboard.control.cascade import ControllerConfig

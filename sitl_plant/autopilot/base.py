@@ -1,4 +1,7 @@
-"""Autopilot emulation around the bundled plant: modes, arming, takeoff/land, offboard rules.
+"""What both emulated autopilots share: plant, sensors, rate loop, modes, arming, takeoff,
+land, RTL, faults. Each autopilot's own rules (parameters, mode encoding, offboard/guided
+setpoint semantics, failsafes) are in ``px4.py`` and ``ardupilot.py``, which cite the
+autopilot's source they follow; :func:`sitl_plant.autopilot.make_autopilot` picks one.
 
 Pure: no sockets, no clock. :meth:`Autopilot.step` advances simulated time by one plant
 step (1 ms); every time-out (setpoint loss, auto-disarm) is in simulated time, so the
@@ -18,7 +21,7 @@ Attitude targets (SET_ATTITUDE_TARGET with the attitude used) are flown by PX4's
 attitude P law (``px4_attitude_rates``, MC_ROLL_P/MC_PITCH_P/MC_YAW_P 6.5/6.5/2.8) at
 250 Hz into the same rate loop. The built-in controllers use PX4's default gains
 (``BUILTIN_PID_OVERRIDES``), not the ``[pid]`` gains tuned for the paper's 2 g circle.
-Faults (``sitl_plant.faults``) are scheduled with :meth:`Autopilot.schedule_fault`.
+Faults (``offboard.config.faults``) are scheduled with :meth:`Autopilot.schedule_fault`.
 Disarmed, the rotors are commanded 0 and spin down through the plant's motor model, then
 stop (``motor_efficiency`` 0, see :meth:`Autopilot._apply_motor_efficiency`).
 
@@ -35,17 +38,16 @@ import math
 from collections import deque
 from dataclasses import dataclass
 from functools import cache
-from typing import Any, NamedTuple
+from typing import Any, ClassVar, NamedTuple
 
+from offboard.config.controller import load_controller_config
+from offboard.config.faults import FaultEvent, FaultKind, FaultLogEntry
 from offboard.control.allocation import Allocator
 from offboard.control.cascade import ControllerConfig, make_rate_loop
-from offboard.control.pid import PidPositionController, px4_attitude_rates
-from offboard.control.rotation import q_body_z, q_normalize
-from offboard.control.thrust_model import G_M_S2, ThrustModel
-from offboard.controller_config import load_controller_config
-from offboard.dialect import APM_MODES, PX4_MODES, Flavor, Mode, px4_custom_mode
+from offboard.control.pid import PidPositionController
+from offboard.control.thrust_model import ThrustModel
+from offboard.mavlink.dialect import Flavor, Mode
 from offboard.types import ZERO3, Quat, Reference, Vec3
-from sitl_plant.faults import FaultEvent, FaultKind, FaultLogEntry
 from sitl_plant.lockstep import measured_state, rotor_geometry
 from sitl_plant.physics import (
     GustEvent,
@@ -90,19 +92,13 @@ DEFAULT_TAKEOFF_ALT_M = 2.5  # PX4 MIS_TAKEOFF_ALT default, used when param7 is 
 TAKEOFF_DONE_M = 0.1  # takeoff complete within this of the target altitude
 RTL_ARRIVED_M = 0.5  # RTL switches to landing within this horizontal distance of home
 ESTIMATOR_INIT_S = 0.5  # pre-arm: no position estimate before this much simulated time
-LAND_DISARM_S = {"px4": 2.0, "ardupilot": 1.0}  # COM_DISARM_LAND / ArduPilot land detector
-APM_SPEED_UP_M_S = 2.5  # ArduPilot WPNAV_SPEED_UP default 250 cm/s
-APM_SPEED_DN_M_S = 1.5  # ArduPilot WPNAV_SPEED_DN default 150 cm/s
 HOME_ALT_AMSL_M = 0.0
 """Stated geodetic origin: home is at 0 m AMSL, so PX4's AMSL takeoff altitude (param7)
 equals the height above home."""
-APM_UNIT_Q_TOL = 1e-3
-"""ArduPilot ``Quaternion::is_unit_length``: ``|q.q - 1| < 1e-3``; GUIDED drops a
-SET_ATTITUDE_TARGET whose used quaternion fails it (``GCS_MAVLink_Copter.cpp``)."""
 SPUN_DOWN_FRACTION = 1.01
 """Disarmed rotors count as stopped once within 1 % of the plant's idle clamp."""
-_NAN3: Vec3 = (math.nan, math.nan, math.nan)
-_NAN4: Quat = (math.nan, math.nan, math.nan, math.nan)
+NAN3: Vec3 = (math.nan, math.nan, math.nan)
+NAN4: Quat = (math.nan, math.nan, math.nan, math.nan)
 _HALF_STEP_S = 0.5 * PLANT_DT_S  # fault windows are compared to the clock with this slack
 
 BUILTIN_PID_OVERRIDES: dict[str, Any] = {
@@ -136,22 +132,6 @@ def builtin_controller_config() -> ControllerConfig:
     return load_controller_config(BUILTIN_PID_OVERRIDES, "<autopilot>")
 
 
-# Modes and their encodings are the companion's (offboard/dialect.py): one definition of
-# what PX4's custom_mode union and ArduPilot's mode numbers mean, used on both ends.
-_PX4_MODES: dict[Mode, int] = {m: px4_custom_mode(*ms) for m, ms in PX4_MODES.items()}
-_APM_MODES: dict[Mode, int] = dict(APM_MODES)
-_APM_BY_NUMBER = {v: k for k, v in _APM_MODES.items()}
-_PX4_BY_NUMBER = {v: k for k, v in _PX4_MODES.items()}
-_PX4_MAIN_ONLY = {1: Mode.MANUAL, 2: Mode.ALTCTL, 3: Mode.POSCTL, 6: Mode.OFFBOARD}
-
-# COM_OBL_RC_ACT: 0 position, 1 altitude, 2 manual, 3 return, 4 land, 5 hold,
-# 6 terminate, 7 disarm (commander_params.c). None = disarm.
-_PX4_LOSS_ACTION: dict[int, Mode | None] = {
-    0: Mode.POSCTL, 1: Mode.ALTCTL, 2: Mode.MANUAL, 3: Mode.RTL, 4: Mode.LAND,
-    5: Mode.HOLD, 6: None, 7: None,
-}
-
-
 @dataclass(frozen=True, slots=True)
 class ParamSpec:
     default: float
@@ -161,44 +141,10 @@ class ParamSpec:
     description: str
 
 
-def _param_table(flavor: Flavor, vehicle: VehicleParams) -> dict[str, ParamSpec]:
-    # The hover-thrust parameters default to the vehicle's true values, as if PX4's
-    # hover-thrust estimator / ArduPilot's MOT_HOVER_LEARN had converged.
-    hover = round(vehicle.hover_thrust_normalized, 4)
-    fac = vehicle.thrust_curve_factor
-    if flavor is Flavor.PX4:
-        return {
-            "MPC_THR_HOVER": ParamSpec(hover, 0.1, 0.8, False, "hover thrust, normalized"),
-            "THR_MDL_FAC": ParamSpec(fac, 0.0, 1.0, False, "thrust curve factor f"),
-            "COM_OF_LOSS_T": ParamSpec(1.0, 0.0, 60.0, False, "offboard loss timeout in s"),
-            "COM_OBL_RC_ACT": ParamSpec(0, 0, 7, True, "offboard loss action"),
-            "MPC_TILTMAX_AIR": ParamSpec(45.0, 20.0, 89.0, False, "max tilt in deg"),
-        }
-    return {
-        "MOT_THST_HOVER": ParamSpec(hover, 0.2, 0.8, False, "hover thrust, normalized"),
-        "MOT_THST_EXPO": ParamSpec(fac, -1.0, 1.0, False, "thrust curve expo"),
-        "GUID_OPTIONS": ParamSpec(0, 0, 1023, True, "guided options bitmask"),
-        "GUID_TIMEOUT": ParamSpec(3.0, 0.1, 5.0, False, "guided setpoint timeout in s"),
-        "ANGLE_MAX": ParamSpec(3000, 1000, 8000, True, "max lean angle in centidegrees"),
-    }
-
-
 @dataclass(frozen=True, slots=True)
 class CommandResult:
     result: int  # MAV_RESULT
     reason: str = ""
-
-
-@dataclass(frozen=True, slots=True)
-class RateSetpoint:
-    """PX4 OFFBOARD SET_ATTITUDE_TARGET: body rates, or with ``attitude_q`` an attitude
-    target (``body_rates_rad_s`` then holds the yaw-rate feed-forward only)."""
-
-    body_rates_rad_s: Vec3
-    thrust_normalized: float
-    t_s: float
-    attitude_q: Quat | None = None  # body FRD -> NED, unit
-    type_mask: int = 128
 
 
 @dataclass(frozen=True, slots=True)
@@ -212,20 +158,6 @@ class PositionTarget:
     yaw_rate_rad_s: float
     t_s: float
     type_mask: int = 0
-
-
-@dataclass(frozen=True, slots=True)
-class GuidedSetpoint:
-    """ArduPilot GUIDED angle/rate target: body rates and a climb rate [m/s, up] or a
-    normalized thrust (GUID_OPTIONS bit 3)."""
-
-    body_rates_rad_s: Vec3
-    climb_rate_m_s: float
-    thrust_normalized: float | None
-    t_s: float
-    attitude_q: Quat | None = None  # body FRD -> NED, unit; rates are feed-forward then
-    type_mask: int = 128
-    thrust_field: float = math.nan  # the message's thrust field as received
 
 
 class AttitudeTargetEcho(NamedTuple):
@@ -264,6 +196,11 @@ class PositionTargetEcho(NamedTuple):
 class Autopilot:
     """One emulated autopilot and its airframe, advanced by :meth:`step` (1 ms).
 
+    Abstract: ``Px4Autopilot`` and ``ArduPilotAutopilot`` fill in the flavour's hooks
+    (``flavor``, ``initial_mode``, ``land_disarm_s``, ``param_specs``, ``custom_mode``,
+    ``set_custom_mode``, ``set_attitude_target`` and the ``_attitude_control`` that flies
+    it, and the small ``_*_denial`` / ``_*_mode`` rules).
+
     ``cfg`` supplies the rate loop (the paper's rotational subsystem); the built-in
     position and attitude controllers use :func:`builtin_controller_config` (PX4
     defaults), available as ``builtin_cfg``.
@@ -274,16 +211,19 @@ class Autopilot:
     ``fault_log``; faults are added with :meth:`schedule_fault`.
     """
 
+    flavor: ClassVar[Flavor]
+    initial_mode: ClassVar[Mode]
+    land_disarm_s: ClassVar[float]
+    """Time on the ground after a landing before the auto-disarm [s]."""
+
     def __init__(
         self,
-        flavor: Flavor | str,
         vehicle: VehicleParams,
         cfg: ControllerConfig,
         seed: int = 0,
         sensors: SensorConfig | None = None,
         wind: WindConfig | None = None,
     ) -> None:
-        self.flavor = Flavor(flavor)
         self.vehicle = vehicle
         self.cfg = cfg
         self.wind = WindField(wind or WindConfig(), seed)
@@ -295,11 +235,11 @@ class Autopilot:
                                         vehicle.motor_time_constant_s)
         self.allocator = Allocator(rotor_geometry(vehicle))
         self.builtin_cfg = builtin_controller_config()
-        self._specs = _param_table(self.flavor, vehicle)
+        self._specs = self.param_specs(vehicle)
         self.params: dict[str, float] = {k: s.default for k, s in self._specs.items()}
         self._pos_ctrl = self._make_pos_ctrl()
         self.armed = False
-        self.mode = Mode.POSCTL if self.flavor is Flavor.PX4 else Mode.MANUAL
+        self.mode = self.initial_mode
         self.airborne = False
         # (MAV_SEVERITY, text), drained by the links; bounded for lockstep use without one
         self.status_texts: deque[tuple[int, str]] = deque(maxlen=64)
@@ -312,8 +252,7 @@ class Autopilot:
         self._thrust_u = 0.0
         self._landed_since: float | None = None
         self._takeoff_target_z: float | None = None
-        self._offboard_sp: RateSetpoint | None = None
-        self._guided_sp: GuidedSetpoint | None = None
+        self._attitude_sp: Any = None  # the flavour's attitude/rate setpoint
         self._position_sp: PositionTarget | None = None
         self._climb_int = 0.0
         self._stream_start_s: float | None = None
@@ -348,28 +287,12 @@ class Autopilot:
             meas = self._spiked(meas)
         self.measurement = meas
         rotor_cmd: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0)  # clamped to idle by the plant
-        if self.armed and self.mode is Mode.OFFBOARD and self._offboard_sp is not None \
-                and self.flavor is Flavor.PX4:
-            sp = self._offboard_sp
-            if sp.attitude_q is None:
-                self._rate_cmd = sp.body_rates_rad_s
-            elif k % OUTER_EVERY == 0:
-                # PX4 mc_att_control (AttitudeControl::update) at 250 Hz, yaw-rate ff.
-                g = self.builtin_cfg.pid
-                self._rate_cmd = px4_attitude_rates(meas.attitude_q, sp.attitude_q,
-                                                    g.att_p_per_s, sp.body_rates_rad_s[2],
-                                                    g.max_rate_rad_s)
-            self._thrust_u = sp.thrust_normalized
-            if self._thrust_u > 0.0 and not self.airborne:
-                self._start_flying()
-            fly = self.airborne
-        elif self.armed and self.mode is Mode.OFFBOARD and self._position_sp is not None:
+        if self.armed and self.mode is Mode.OFFBOARD and self._position_sp is not None:
             if k % OUTER_EVERY == 0:
                 self._position_target_control(meas)
             fly = self.airborne
-        elif self.armed and self.mode is Mode.OFFBOARD and self._guided_sp is not None:
-            if k % OUTER_EVERY == 0:
-                self._guided_rate_control(meas)
+        elif self.armed and self.mode is Mode.OFFBOARD and self._attitude_sp is not None:
+            self._attitude_control(k, meas)
             fly = self.airborne
         elif self.armed and self.airborne:
             if k % OUTER_EVERY == 0:
@@ -401,12 +324,8 @@ class Autopilot:
 
     @property
     def custom_mode(self) -> int:
-        if self.flavor is Flavor.PX4:
-            return _PX4_MODES[self.mode]
-        mode = Mode.OFFBOARD if self.mode is Mode.TAKEOFF else self.mode
-        if mode is Mode.POSCTL:
-            mode = Mode.HOLD
-        return _APM_MODES[mode]
+        """HEARTBEAT custom_mode of the current mode, in this flavour's encoding."""
+        raise NotImplementedError
 
     @property
     def landed_state(self) -> int:
@@ -450,13 +369,6 @@ class Autopilot:
         """The faults active now."""
         return tuple(self._active_faults)
 
-    @property
-    def offboard_stream_ok(self) -> bool:
-        """PX4's proof of life: setpoints at > 2 Hz for more than 1 s."""
-        t = self.t_s
-        return (self._stream_start_s is not None and self._last_sp_s is not None
-                and t - self._last_sp_s < 0.5 and t - self._stream_start_s > 1.0)
-
     # -- commands ------------------------------------------------------------------------
 
     def command(self, command_id: int, params: tuple[float, ...]) -> CommandResult:
@@ -468,9 +380,7 @@ class Autopilot:
         if command_id == CMD_DO_SET_MODE:
             if not int(p[0]) & 1:  # MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
                 return self._refuse(RESULT_UNSUPPORTED, "only custom modes are supported")
-            if self.flavor is Flavor.PX4:
-                return self.set_custom_mode(px4_custom_mode(int(p[1]), int(p[2])))
-            return self.set_custom_mode(int(p[1]))
+            return self.set_custom_mode(self._custom_mode_of_command(p))
         if command_id == CMD_NAV_TAKEOFF:
             return self.takeoff(p[6])
         if command_id == CMD_NAV_LAND:
@@ -488,9 +398,9 @@ class Autopilot:
                                     "Arming denied: no position estimate yet")
             if self.mode in (Mode.LAND, Mode.RTL):
                 return self._refuse(RESULT_DENIED, "Arming denied: mode not armable")
-            if self.mode is Mode.OFFBOARD and self.flavor is Flavor.PX4 \
-                    and not self.offboard_stream_ok:
-                return self._refuse(RESULT_DENIED, "Arming denied: no offboard signal")
+            denial = self._arm_denial()
+            if denial is not None:
+                return denial
         self.armed = True
         self._landed_since = self.t_s
         self._apply_motor_efficiency()
@@ -507,23 +417,19 @@ class Autopilot:
 
     def set_custom_mode(self, custom_mode: int) -> CommandResult:
         """A HEARTBEAT/SET_MODE custom_mode number of this flavour."""
-        if self.flavor is Flavor.PX4:
-            main_mode = (custom_mode >> 16) & 0xFF
-            mode = _PX4_BY_NUMBER.get(custom_mode & 0xFFFF0000)
-            if mode is None:  # non-AUTO main modes ignore the sub mode
-                mode = _PX4_MAIN_ONLY.get(main_mode)
-        else:
-            mode = _APM_BY_NUMBER.get(custom_mode)
-        if mode is None:
-            return self._refuse(RESULT_UNSUPPORTED, f"mode {custom_mode:#x} not supported")
-        return self.set_mode(mode)
+        raise NotImplementedError
+
+    def set_attitude_target(self, type_mask: int, body_rates_rad_s: Vec3,
+                            thrust: float, q: Quat | None = None) -> bool:
+        """SET_ATTITUDE_TARGET as this flavour applies it; False when it is not taken."""
+        raise NotImplementedError
 
     def set_mode(self, mode: Mode) -> CommandResult:
         if mode is self.mode:
             return CommandResult(RESULT_ACCEPTED)
-        if mode is Mode.OFFBOARD and self.flavor is Flavor.PX4 and not self.offboard_stream_ok:
-            return self._refuse(RESULT_TEMPORARILY_REJECTED,
-                                "Switching to Offboard denied: no offboard signal")
+        denial = self._mode_denial(mode)
+        if denial is not None:
+            return denial
         if mode is Mode.TAKEOFF:
             return self.takeoff(float("nan"))
         if mode in (Mode.LAND, Mode.RTL) and not self.airborne:
@@ -533,7 +439,7 @@ class Autopilot:
             return CommandResult(RESULT_ACCEPTED)
         if self.mode is Mode.OFFBOARD:
             self._pos_ctrl.reset()  # its integrators are stale after offboard flight
-            self._guided_sp = None
+            self._attitude_sp = None
             self._position_sp = None
         self.mode = mode
         self._hold_here()
@@ -547,72 +453,20 @@ class Autopilot:
         """MAV_CMD_NAV_TAKEOFF: climb to ``altitude_m`` above home, then hold."""
         if not self.armed:
             return self._refuse(RESULT_DENIED, "Takeoff denied: disarmed")
-        if self.flavor is Flavor.ARDUPILOT and self.mode is not Mode.OFFBOARD:
-            return self._refuse(RESULT_DENIED, "Takeoff denied: mode is not GUIDED")
+        denial = self._takeoff_denial()
+        if denial is not None:
+            return denial
         alt = DEFAULT_TAKEOFF_ALT_M if math.isnan(altitude_m) else altitude_m - HOME_ALT_AMSL_M
         if not 0.5 <= alt <= 100.0:
             return self._refuse(RESULT_DENIED, f"Takeoff denied: altitude {alt:.1f} m")
         if not self.airborne:
             self._start_flying()
         self._hold_here()
-        self._guided_sp = None
+        self._attitude_sp = None
         self.mode = Mode.TAKEOFF
         self._takeoff_target_z = -alt
         self._ref_vz = -TAKEOFF_CLIMB_M_S
         return CommandResult(RESULT_ACCEPTED)
-
-    def set_attitude_target(self, type_mask: int, body_rates_rad_s: Vec3,
-                            thrust: float, q: Quat | None = None) -> bool:
-        """SET_ATTITUDE_TARGET as PX4 applies it; returns False when it is not taken.
-
-        ``q`` is the message's attitude (w, x, y, z), body FRD -> NED (MAVLink: it
-        rotates LOCAL_NED to BODY_FRD axes, the same quaternion as ATTITUDE_QUATERNION
-        reports); ``None`` (callers that do not pass it) refuses attitude targets.
-
-        PX4 (mavlink_receiver.cpp): with the attitude used (bit 128 clear) it flies ``q``
-        (normalized) with scalar thrust 0..1 and takes only the yaw rate as feed-forward
-        (``yaw_sp_move_rate``, unless bit 4); otherwise it uses body rates when neither
-        the roll- nor the pitch-rate ignore bit (1, 2) is set. It reads the thrust unless
-        bit 64 is set, and only a setpoint with thrust counts as an offboard signal
-        (PR 27627). The attitude loop is PX4's P law (``px4_attitude_rates``, MC_*_P
-        6.5/6.5/2.8) into the rate loop. ArduPilot: see :meth:`_guided_attitude_target`.
-        """
-        if self.flavor is Flavor.ARDUPILOT:
-            return self._guided_attitude_target(type_mask, body_rates_rad_s, thrust, q)
-        use_att = not type_mask & 128
-        if type_mask & 64 or (use_att and q is None) or (not use_att and type_mask & 0b11):
-            return False
-        values = (*body_rates_rad_s, thrust, *(q if use_att else ()))
-        if not all(math.isfinite(v) for v in values):
-            return False
-        q_d: Quat | None = None
-        if use_att:
-            # mavlink_receiver.cpp: `if (attitude) {... yaw_sp_move_rate = (type_mask &
-            # ..._BODY_YAW_RATE_IGNORE) ? NAN : body_yaw_rate ...} else if (body_rates)`:
-            # the attitude wins over rates, and only the yaw rate is feed-forward.
-            if math.sqrt(sum(c * c for c in q)) < 1e-6:
-                return False
-            q_d = q_normalize(tuple(float(c) for c in q))
-            rates = (0.0, 0.0, 0.0 if type_mask & 4 else float(body_rates_rad_s[2]))
-        else:
-            rates = body_rates_rad_s
-            if type_mask & 4:
-                rates = (rates[0], rates[1], 0.0)
-        t = self.t_s
-        if self._last_sp_s is None or t - self._last_sp_s >= 0.5:  # gap: < 2 Hz
-            self._stream_start_s = t
-        self._last_sp_s = t
-        u = min(1.0, max(0.0, thrust))
-        self._offboard_sp = RateSetpoint(rates, u, t, q_d, type_mask)
-        self._position_sp = None
-        if use_att:
-            echo_rates = (math.nan, math.nan, math.nan if type_mask & 4 else rates[2])
-        else:
-            echo_rates = rates
-        if self.mode is Mode.OFFBOARD:  # streamed before the switch: not applied yet
-            self._att_echo = AttitudeTargetEcho(t, q_d or _NAN4, echo_rates, u, type_mask)
-            self._pos_echo = None
-        return True
 
     def set_position_target(self, type_mask: int, position_m: Vec3, velocity_m_s: Vec3,
                             acceleration_m_s2: Vec3, yaw_rad: float,
@@ -631,13 +485,9 @@ class Autopilot:
             values[6:9] if use_acc else ())
         if not given or not all(math.isfinite(v) for v in given):
             return False
-        if self.flavor is Flavor.ARDUPILOT and self.mode is not Mode.OFFBOARD:
+        if not self._accept_position_target():
             return False
         t = self.t_s
-        if self.flavor is Flavor.PX4:
-            if self._last_sp_s is None or t - self._last_sp_s >= 0.5:
-                self._stream_start_s = t
-            self._last_sp_s = t
         yaw = yaw_rad if not type_mask & 1024 and math.isfinite(yaw_rad) else None
         rate = yaw_rate_rad_s if not type_mask & 2048 and math.isfinite(yaw_rate_rad_s) \
             else 0.0
@@ -645,103 +495,15 @@ class Autopilot:
             tuple(position_m) if use_pos else None,
             tuple(velocity_m_s) if use_vel else ZERO3,
             tuple(acceleration_m_s2) if use_acc else ZERO3, yaw, rate, t, type_mask)
-        self._offboard_sp = None
-        self._guided_sp = None
+        self._attitude_sp = None
         if self.mode is not Mode.OFFBOARD:
             return True  # PX4: streamed before the switch, not applied yet
         self._pos_echo = PositionTargetEcho(
-            t, type_mask, tuple(position_m) if use_pos else _NAN3,
-            tuple(velocity_m_s) if use_vel else _NAN3,
-            tuple(acceleration_m_s2) if use_acc else _NAN3,
+            t, type_mask, tuple(position_m) if use_pos else NAN3,
+            tuple(velocity_m_s) if use_vel else NAN3,
+            tuple(acceleration_m_s2) if use_acc else NAN3,
             math.nan if yaw is None else yaw, rate if not type_mask & 2048 else math.nan)
         return True
-
-    def _guided_attitude_target(self, type_mask: int, rates: Vec3, thrust: float,
-                                q: Quat | None = None) -> bool:
-        """ArduPilot Copter GUIDED (GCS_MAVLink_Copter.cpp, rates since 4.2, PR 18833).
-
-        Only in GUIDED; the thrust field cannot be ignored (bit 64); body rates are used
-        when all three are given, a mix re-initialises guided (position hold); with the
-        attitude ignored (bit 128) the rates drive it, with the attitude used ``q`` must
-        be unit length (``|q.q - 1| < 1e-3``, else the message is dropped) and the rates
-        are its feed-forward (``set_angle``). The thrust field is a climb rate (0.5
-        hold, 1 climb at WPNAV_SPEED_UP, 0 descend at WPNAV_SPEED_DN) unless
-        GUID_OPTIONS bit 3 (8) makes it thrust.
-        """
-        use_att = not type_mask & 128
-        if self.mode is not Mode.OFFBOARD or type_mask & 64 or (use_att and q is None):
-            return False
-        if not all(math.isfinite(v) for v in (*rates, thrust, *(q if use_att else ()))):
-            return False
-        q_d: Quat | None = None
-        if use_att:
-            if abs(sum(c * c for c in q) - 1.0) >= APM_UNIT_Q_TOL:
-                self._note(4, "Guided: attitude quaternion not unit length, ignored")
-                return False
-            q_d = q_normalize(tuple(float(c) for c in q))
-        ignored = type_mask & 0b111
-        if ignored and ignored != 0b111:
-            self._guided_sp = None
-            self._hold_here()
-            return False
-        if ignored == 0b111:
-            rates = ZERO3
-        use_thrust = bool(int(self.params["GUID_OPTIONS"]) & 8)
-        if use_thrust:
-            climb, u = 0.0, min(1.0, max(0.0, thrust))
-        else:
-            c = min(1.0, max(0.0, thrust))
-            climb = (c - 0.5) * 2.0 * (APM_SPEED_UP_M_S if c > 0.5 else APM_SPEED_DN_M_S)
-            u = None
-        if not self.airborne and self.armed and (climb > 0.0 or (u is not None and u > 0.0)):
-            self._start_flying()  # a positive thrust or climb rate triggers takeoff
-            self._climb_int = 0.0
-        self._guided_sp = GuidedSetpoint(rates, climb, u, self.t_s, q_d, type_mask,
-                                         float(thrust))
-        self._position_sp = None
-        self._pos_echo = None
-        return True
-
-    def _guided_rate_control(self, meas) -> None:
-        sp = self._guided_sp
-        assert sp is not None
-        dt = OUTER_EVERY * PLANT_DT_S
-        if self.t_s - sp.t_s > self.params["GUID_TIMEOUT"]:
-            # Time-out: roll/pitch level, yaw rate zero, climb rate zero.
-            yaw = _yaw_of(meas.attitude_q)
-            q_level = (math.cos(0.5 * yaw), 0.0, 0.0, math.sin(0.5 * yaw))
-            g = self.builtin_cfg.pid
-            self._rate_cmd = px4_attitude_rates(meas.attitude_q, q_level, g.att_p_per_s, 0.0,
-                                                g.max_rate_rad_s)
-            climb, u = 0.0, None
-            self._att_echo = AttitudeTargetEcho(self.t_s, q_level, ZERO3, 0.5, 0)
-        elif sp.attitude_q is not None:
-            # AC_AttitudeControl input_quaternion with the rates as feed-forward; the
-            # attitude P law is PX4's here (one attitude loop for both flavours).
-            g = self.builtin_cfg.pid
-            fb = px4_attitude_rates(meas.attitude_q, sp.attitude_q, g.att_p_per_s, 0.0,
-                                    g.max_rate_rad_s)
-            ff = sp.body_rates_rad_s
-            self._rate_cmd = (fb[0] + ff[0], fb[1] + ff[1], fb[2] + ff[2])
-            climb, u = sp.climb_rate_m_s, sp.thrust_normalized
-            self._att_echo = AttitudeTargetEcho(sp.t_s, sp.attitude_q, ff, sp.thrust_field,
-                                                sp.type_mask)
-        else:
-            self._rate_cmd = sp.body_rates_rad_s
-            climb, u = sp.climb_rate_m_s, sp.thrust_normalized
-            self._att_echo = AttitudeTargetEcho(sp.t_s, _NAN4, sp.body_rates_rad_s,
-                                                sp.thrust_field, sp.type_mask)
-        if u is None:
-            # Vertical velocity PI (NED, down positive) -> collective thrust.
-            g = self.builtin_cfg.pid
-            e = -climb - meas.velocity_m_s[2]
-            self._climb_int = min(G_M_S2, max(-G_M_S2, self._climb_int
-                                               + g.vel_i_per_s2[2] * e * dt))
-            a_down = g.vel_p_per_s[2] * e + self._climb_int
-            r33 = max(0.3, q_body_z(meas.attitude_q)[2])
-            thrust_n = self.vehicle.mass_kg * (G_M_S2 - a_down) / r33
-            u = self._pos_ctrl.thrust_model.to_normalized(thrust_n)
-        self._thrust_u = u
 
     # -- parameters ----------------------------------------------------------------------
 
@@ -760,16 +522,50 @@ class Autopilot:
         self._pos_ctrl = self._make_pos_ctrl()
         return True
 
+    # -- the flavour's rules (overridden in px4.py / ardupilot.py) ------------------------
+
+    @classmethod
+    def param_specs(cls, vehicle: VehicleParams) -> dict[str, ParamSpec]:
+        """The parameters this flavour serves, with defaults for ``vehicle``."""
+        raise NotImplementedError
+
+    def _custom_mode_of_command(self, params: tuple[float, ...]) -> int:
+        """MAV_CMD_DO_SET_MODE params -> this flavour's custom_mode number."""
+        raise NotImplementedError
+
+    def _attitude_control(self, step: int, meas: Measurement) -> None:
+        """Fly ``_attitude_sp`` (set by ``set_attitude_target``) at plant step ``step``."""
+        raise NotImplementedError
+
+    def _builtin_thrust_and_tilt(self) -> tuple[float, float, float]:
+        """(hover thrust, thrust-curve factor, max tilt [rad]) of the built-in controller."""
+        raise NotImplementedError
+
+    def _arm_denial(self) -> CommandResult | None:
+        return None
+
+    def _mode_denial(self, mode: Mode) -> CommandResult | None:
+        return None
+
+    def _takeoff_denial(self) -> CommandResult | None:
+        return None
+
+    def _accept_position_target(self) -> bool:
+        return True
+
+    def _mode_after_disarm(self) -> Mode:
+        return self.mode
+
+    def _mode_after_takeoff(self) -> Mode:
+        return Mode.HOLD
+
+    def _supervise_setpoints(self, t: float) -> None:
+        """Per-step setpoint-loss rules of the flavour (before the landing rules)."""
+
     # -- internals -----------------------------------------------------------------------
 
     def _make_pos_ctrl(self) -> PidPositionController:
-        p = self.params
-        if self.flavor is Flavor.PX4:
-            hover, fac = p["MPC_THR_HOVER"], p["THR_MDL_FAC"]
-            tilt = math.radians(p["MPC_TILTMAX_AIR"])
-        else:
-            hover, fac = p["MOT_THST_HOVER"], min(1.0, max(0.0, p["MOT_THST_EXPO"]))
-            tilt = math.radians(p["ANGLE_MAX"] / 100.0)
+        hover, fac, tilt = self._builtin_thrust_and_tilt()
         gains = dataclasses.replace(self.builtin_cfg.pid, max_tilt_rad=tilt)
         return PidPositionController(self.vehicle.mass_kg,
                                      ThrustModel(self.vehicle.mass_kg, hover, fac), gains)
@@ -789,10 +585,7 @@ class Autopilot:
         self._att_echo = None
         self._pos_echo = None
         self._apply_motor_efficiency()
-        if self.flavor is Flavor.PX4 and self.mode in (Mode.LAND, Mode.RTL, Mode.TAKEOFF):
-            self.mode = Mode.HOLD  # PX4 leaves the auto modes after landing
-        elif self.mode is Mode.TAKEOFF:
-            self.mode = Mode.OFFBOARD  # ArduPilot: takeoff is part of GUIDED
+        self.mode = self._mode_after_disarm()
         self._note(6, why)
 
     def _start_flying(self) -> None:
@@ -806,7 +599,7 @@ class Autopilot:
         self._target = m.position_m
         self._ref_z = m.position_m[2]
         self._ref_vz = 0.0
-        self._target_yaw = _yaw_of(m.attitude_q)
+        self._target_yaw = yaw_of(m.attitude_q)
 
     def _position_control(self, meas) -> None:
         dt = OUTER_EVERY * PLANT_DT_S
@@ -934,22 +727,7 @@ class Autopilot:
     def _supervise(self) -> None:
         t = self.t_s
         meas = self.measurement
-        # Offboard setpoint loss (PX4 COM_OF_LOSS_T -> COM_OBL_RC_ACT).
-        if self.mode is Mode.OFFBOARD and self.flavor is Flavor.PX4 and (
-                self._last_sp_s is None or t - self._last_sp_s > self.params["COM_OF_LOSS_T"]):
-            action = _PX4_LOSS_ACTION[int(self.params["COM_OBL_RC_ACT"])]
-            self._note(4, "Offboard signal lost: failsafe")
-            self._offboard_sp = None
-            self._position_sp = None
-            if action is None:
-                self._disarm("Disarmed: offboard loss")
-                self.mode = Mode.POSCTL
-            else:
-                # Leave offboard to a position hold here, then run the action.
-                self._pos_ctrl.reset()
-                self.mode = Mode.POSCTL
-                self._hold_here()
-                self.set_mode(action)
+        self._supervise_setpoints(t)
         if not self.armed:
             return
         # Takeoff complete -> hold (PX4 AUTO.LOITER, ArduPilot stays GUIDED).
@@ -959,7 +737,7 @@ class Autopilot:
             self._ref_z = self._takeoff_target_z
             self._takeoff_target_z = None
             self._ref_vz = 0.0
-            self.mode = Mode.HOLD if self.flavor is Flavor.PX4 else Mode.OFFBOARD
+            self.mode = self._mode_after_takeoff()
             self._note(6, "Takeoff complete")
         # RTL: over home -> descend.
         if self.mode is Mode.RTL and self._ref_vz == 0.0 and math.hypot(
@@ -973,13 +751,13 @@ class Autopilot:
                 if self.airborne:
                     self.airborne = False
                     self._note(6, "Landing detected")
-            wait = LAND_DISARM_S[self.flavor.value] if descending else 10.0  # COM_DISARM_PRFLT
+            wait = self.land_disarm_s if descending else 10.0  # COM_DISARM_PRFLT
             if t - self._landed_since >= wait:
                 self._disarm("Disarmed: landed")
         elif self.airborne:
             self._landed_since = None
 
 
-def _yaw_of(q: tuple[float, float, float, float]) -> float:
+def yaw_of(q: tuple[float, float, float, float]) -> float:
     qw, qx, qy, qz = q
     return math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))

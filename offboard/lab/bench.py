@@ -29,8 +29,8 @@ from typing import Any
 
 import numpy as np
 
-from offboard.controller_config import load_controller_config
-from offboard.profile import load_profile
+from offboard.config.controller import load_controller_config
+from offboard.config.profile import load_profile
 from sitl_plant.lockstep import (
     LoopRates,
     measured_state,
@@ -155,7 +155,7 @@ def run_mavlink_bench(profile: str | Path = PROFILE.parent / "hover.toml",
     """Fly ``profile`` once per backend through the bundled plant; side-by-side figures."""
     import asyncio
 
-    from offboard.app import demo
+    from offboard.companion.app import demo
 
     out: dict[str, Any] = {"profile": str(profile), "backends": {}}
     for backend in ("pymavlink", "mavsdk"):

@@ -3,7 +3,7 @@
 For users who keep their MAVSDK stack (``--backend mavsdk``): the same flight manager,
 controller and watchdog fly through MAVSDK 4.x (the in-process C++ library, no gRPC, no
 mavsdk_server): setpoints go out with ``Offboard.set_attitude_rate`` and the state comes
-from MAVSDK's telemetry streams. The pymavlink backend (``offboard.vehicle``) remains the
+from MAVSDK's telemetry streams. The pymavlink backend (``offboard.companion.vehicle``) remains the
 reference; this one trades some control for compatibility, as listed below.
 
 What FlightManager uses, and how it maps (duck typing, same names as ``VehicleSession``):
@@ -32,9 +32,9 @@ What FlightManager uses, and how it maps (duck typing, same names as ``VehicleSe
 Telemetry, frames and time. Samples are NED (position, velocity), quaternion ``(w, x, y, z)``
 body FRD -> NED (MAVSDK copies ATTITUDE_QUATERNION q1..q4), body rates FRD, and the IMU's
 specific force in FRD, turned into NED kinematic acceleration ``R f_body + g e3`` as in
-``offboard.telemetry``. ``Quaternion.timestamp_us`` and ``Imu.timestamp_us`` carry the
+``offboard.companion.telemetry``. ``Quaternion.timestamp_us`` and ``Imu.timestamp_us`` carry the
 autopilot's boot time and are mapped to the local monotonic clock with
-``offboard.telemetry.ClockMap``. ``PositionVelocityNed`` carries no timestamp, so the
+``offboard.companion.telemetry.ClockMap``. ``PositionVelocityNed`` carries no timestamp, so the
 position/velocity sample time is the *local receive time* (when MAVSDK handed it to
 Python): position ages and ``dt`` therefore include MAVSDK's internal delay and jitter.
 The MAVSDK streams are subscribed with plain callbacks on MAVSDK's callback thread, which
@@ -79,27 +79,27 @@ import threading
 import time
 from collections.abc import Callable
 
-from offboard.control.rotation import q_normalize
-from offboard.dialect import Flavor, Mode
-from offboard.telemetry import StreamStats, TelemetryIntake
-from offboard.types import Vec3, VehicleState
-from offboard.vehicle import (
+from offboard.companion.telemetry import StreamStats, TelemetryIntake
+from offboard.companion.vehicle import (
     MAV_CMD_COMPONENT_ARM_DISARM,
     MAV_CMD_DO_SET_MODE,
     MAV_CMD_SET_MESSAGE_INTERVAL,
     AutopilotStatus,
     CommandError,
 )
+from offboard.control.rotation import q_normalize
+from offboard.mavlink.dialect import Flavor, Mode
+from offboard.types import Vec3, VehicleState
 
 MSG_LOCAL_POSITION_NED = 32
 MSG_ATTITUDE_QUATERNION = 31
 MSG_HIGHRES_IMU = 105
 MSG_EXTENDED_SYS_STATE = 245
-# Stream names as offboard.telemetry tracks them: the MAVLink messages MAVSDK decodes.
+# Stream names as offboard.companion.telemetry tracks them: the MAVLink messages MAVSDK decodes.
 POSE = "LOCAL_POSITION_NED"
 ATTITUDE = "ATTITUDE_QUATERNION"
 IMU = "HIGHRES_IMU"
-# MAV_RESULT codes (offboard.vehicle.MAV_RESULT_NAMES) nearest to MAVSDK's result names.
+# MAV_RESULT codes (offboard.companion.vehicle.MAV_RESULT_NAMES) nearest to MAVSDK's result names.
 _RESULT_CODES = {"BUSY": 1, "COMMAND_DENIED": 2, "COMMAND_DENIED_LANDED_STATE_UNKNOWN": 2,
                  "COMMAND_DENIED_NOT_LANDED": 2, "NO_SETPOINT_SET": 2, "UNSUPPORTED": 3,
                  "TIMEOUT": None, "NO_SYSTEM": None, "CONNECTION_ERROR": None}

@@ -52,7 +52,7 @@ from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from offboard.plan_import import (
+from offboard.mission.plan_import import (
     KNOWN_FRAMES,
     MissionItem,
     NedPath,
@@ -233,7 +233,7 @@ class FlightCheck:
     """
 
     limits: Any  # offboard.trajectory.Limits
-    geofence: Any = None  # offboard.geofence.Geofence
+    geofence: Any = None  # offboard.config.geofence.Geofence
     default_speed_m_s: float = 5.0
     max_thrust_n: float | None = None
     mass_kg: float | None = None
@@ -241,7 +241,7 @@ class FlightCheck:
     trajectory: Any = None
 
     def __call__(self, items: Items) -> tuple[int, str]:
-        from offboard.plan_import import trajectory_spec
+        from offboard.mission.plan_import import trajectory_spec
         from offboard.trajectory import build_trajectory, check_feasibility
 
         code, reason = validate_path(items)

@@ -29,7 +29,7 @@ far below what a multicopter flight of this kind spans. Altitudes: relative fram
 height above home (down = -z); absolute frames (AMSL) are referred to home's AMSL
 altitude. Terrain frames are refused (no terrain model here).
 
-Errors are :class:`PlanError` (a :class:`~offboard.config.ConfigError`) naming the file,
+Errors are :class:`PlanError` (a :class:`~offboard.config.schema.ConfigError`) naming the file,
 the item and the field: ``mission.plan: mission.items[3].params[4]: latitude 123.0 is
 out of range (-90 .. 90 deg)``.
 """
@@ -43,7 +43,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from offboard.config import ConfigError
+from offboard.config.schema import ConfigError
 
 # MAV_FRAME (common.xml)
 MAV_FRAME_GLOBAL = 0

@@ -26,9 +26,9 @@ from typing import Any, TextIO
 import numpy as np
 
 from offboard import metrics
+from offboard.config.controller import load_controller_config
+from offboard.config.profile import Profile, load_profile
 from offboard.control.cascade import CONTROLLERS
-from offboard.controller_config import load_controller_config
-from offboard.profile import Profile, load_profile
 from sitl_plant.lockstep import ClosedLoopTrace, LoopRates, run_closed_loop
 from sitl_plant.physics import load_vehicle
 

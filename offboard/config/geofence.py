@@ -1,6 +1,6 @@
 """Geofence: a box or a vertical cylinder in the local NED frame, checked on the whole
 trajectory before flight and on every state in flight (a breach commands the
-autopilot's hold; ``offboard/flight.py``).
+autopilot's hold; ``offboard/companion/flight.py``).
 
 A fence has a margin: a trajectory must stay ``margin_m`` inside it (room for the
 tracking error), while the in-flight check trips only at the fence itself.
@@ -12,7 +12,7 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
-from offboard.config import REQUIRED, VEC3, ConfigError, Field, read_table
+from offboard.config.schema import REQUIRED, VEC3, ConfigError, Field, read_table
 from offboard.trajectory import Trajectory
 from offboard.types import Vec3
 

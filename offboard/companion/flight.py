@@ -29,15 +29,15 @@ from pathlib import Path
 import numpy as np
 
 from offboard import metrics
+from offboard.companion.trace import TraceWriter
+from offboard.companion.vehicle import CommandError, VehicleSession
+from offboard.config.geofence import Geofence
 from offboard.control.cascade import PositionController
 from offboard.control.thrust_model import ThrustModel
-from offboard.dialect import Flavor, Mode, thrust_parameters
-from offboard.geofence import Geofence
-from offboard.tlog import TraceWriter
+from offboard.mavlink.dialect import Flavor, Mode, thrust_parameters
 from offboard.trajectory import Hover, Limits, Trajectory, check_feasibility
 from offboard.trajectory.transfer import Chain, Transfer
 from offboard.types import VehicleState
-from offboard.vehicle import CommandError, VehicleSession
 
 MSG_LOCAL_POSITION_NED = 32
 MSG_ATTITUDE_QUATERNION = 31

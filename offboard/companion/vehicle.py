@@ -26,15 +26,15 @@ from dataclasses import dataclass
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from offboard.dialect import (
+from offboard.companion.telemetry import TelemetryIntake
+from offboard.mavlink.dialect import (
     MAV_MODE_FLAG_SAFETY_ARMED,
     Flavor,
     Mode,
     decode_mode,
     set_mode_params,
 )
-from offboard.telemetry import TelemetryIntake
-from offboard.tlog import TlogWriter
+from offboard.mavlink.tlog import TlogWriter
 from offboard.types import Vec3, VehicleState
 
 MAV_COMP_ID_AUTOPILOT1 = 1

@@ -36,7 +36,7 @@ from dataclasses import dataclass
 from enum import StrEnum
 from typing import Any, NamedTuple
 
-from offboard.config import VEC3, ConfigError, Field, dotted, read_table
+from offboard.config.schema import VEC3, ConfigError, Field, dotted, read_table
 from offboard.types import ZERO3, Vec3
 
 MAX_FAULT_TIME_S = 1e6

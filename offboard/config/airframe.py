@@ -1,0 +1,55 @@
+"""What the companion knows of its own airframe, independent of the bundled plant.
+
+A user flying their own vehicle describes it here (no plant preset needed): a TOML file
+with an ``[airframe]`` table (``offboard fly --airframe FILE``), the same table in the
+mission profile, or ``--mass-kg`` alone. The plant's truth (``sitl_plant/vehicles/``) is
+a different file on purpose: a wrong companion model then shows up as tracking error,
+which the observers have to absorb, as on a real aircraft.
+
+``[airframe]``
+    ``mass_kg``                   [kg] take-off mass, 0.05 .. 100 (required)
+    ``drag_coefficient_n_s2_m2``  [N s^2/m^2] quadratic drag, |F| = c |v|^2, 0 .. 10,
+                                  default 0 (unknown: the feasibility check assumes none)
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from offboard.config.schema import ConfigError, Field, load_toml, read_table
+
+AIRFRAME_FIELDS = (
+    Field("mass_kg", float, min=0.05, max=100.0, unit="kg", doc="take-off mass"),
+    Field("drag_coefficient_n_s2_m2", float, 0.0, 0.0, 10.0, "N s^2/m^2",
+          doc="quadratic drag coefficient"),
+)
+
+
+@dataclass(frozen=True)
+class Airframe:
+    """The companion's airframe model."""
+
+    mass_kg: float
+    """Take-off mass [kg]."""
+    drag_coefficient_n_s2_m2: float = 0.0
+    """Quadratic drag [N s^2/m^2]: drag force ``c |v|^2`` at air speed ``|v|``."""
+    source: str = ""
+    """Where it came from (a file, ``--mass-kg``), for messages and the summary."""
+
+
+def airframe_from_table(table: Mapping[str, Any], file: str, where: str = "airframe"
+                        ) -> Airframe:
+    """An :class:`Airframe` from an ``[airframe]`` table; ConfigError naming the key."""
+    return Airframe(**read_table(table, AIRFRAME_FIELDS, where, file), source=file)
+
+
+def load_airframe(path: str | Path) -> Airframe:
+    """Read the ``[airframe]`` table of the TOML file at ``path``."""
+    file = str(path)
+    doc = load_toml(Path(path))
+    if "airframe" not in doc:
+        raise ConfigError(file, "no [airframe] table (needs at least mass_kg)", "airframe")
+    return airframe_from_table(doc["airframe"], file)

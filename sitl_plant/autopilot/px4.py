@@ -1,0 +1,213 @@
+"""PX4's rules: parameters, custom_mode union, offboard entry and setpoint-loss failsafe,
+SET_ATTITUDE_TARGET as ``mavlink_receiver.cpp`` applies it.
+
+Followed from PX4's code (read only; PX4 SITL cannot be built here), as cited in
+``../shared/PROTOCOL_NOTES.md``: custom_mode union ``src/modules/commander/px4_custom_mode.h``;
+offboard availability ``HealthAndArmingChecks/checks/offboardCheck.cpp`` (a setpoint
+newer than COM_OF_LOSS_T, no minimum history); COM_OF_LOSS_T / COM_OBL_RC_ACT
+``src/modules/commander/commander_params.c``; SET_ATTITUDE_TARGET
+``src/modules/mavlink/mavlink_receiver.cpp``; takeoff/land speeds
+``mc_pos_control_params.c`` / ``land_detector``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from offboard.control.pid import px4_attitude_rates
+from offboard.control.rotation import q_normalize
+from offboard.mavlink.dialect import PX4_MODES, Flavor, Mode, px4_custom_mode
+from offboard.types import Quat, Vec3
+from sitl_plant.autopilot.base import (
+    NAN4,
+    OUTER_EVERY,
+    RESULT_DENIED,
+    RESULT_TEMPORARILY_REJECTED,
+    RESULT_UNSUPPORTED,
+    AttitudeTargetEcho,
+    Autopilot,
+    CommandResult,
+    ParamSpec,
+)
+from sitl_plant.physics import Measurement, VehicleParams
+
+_MODES: dict[Mode, int] = {m: px4_custom_mode(*ms) for m, ms in PX4_MODES.items()}
+_BY_NUMBER = {v: k for k, v in _MODES.items()}
+_MAIN_ONLY = {1: Mode.MANUAL, 2: Mode.ALTCTL, 3: Mode.POSCTL, 6: Mode.OFFBOARD}
+
+# COM_OBL_RC_ACT: 0 position, 1 altitude, 2 manual, 3 return, 4 land, 5 hold,
+# 6 terminate, 7 disarm (commander_params.c). None = disarm.
+_LOSS_ACTION: dict[int, Mode | None] = {
+    0: Mode.POSCTL, 1: Mode.ALTCTL, 2: Mode.MANUAL, 3: Mode.RTL, 4: Mode.LAND,
+    5: Mode.HOLD, 6: None, 7: None,
+}
+
+
+@dataclass(frozen=True, slots=True)
+class RateSetpoint:
+    """PX4 OFFBOARD SET_ATTITUDE_TARGET: body rates, or with ``attitude_q`` an attitude
+    target (``body_rates_rad_s`` then holds the yaw-rate feed-forward only)."""
+
+    body_rates_rad_s: Vec3
+    thrust_normalized: float
+    t_s: float
+    attitude_q: Quat | None = None  # body FRD -> NED, unit
+    type_mask: int = 128
+
+
+
+class Px4Autopilot(Autopilot):
+    """PX4 multicopter (v1.15-ish commander and mavlink receiver)."""
+
+    flavor = Flavor.PX4
+    initial_mode = Mode.POSCTL
+    land_disarm_s = 2.0  # COM_DISARM_LAND
+
+    @classmethod
+    def param_specs(cls, vehicle: VehicleParams) -> dict[str, ParamSpec]:
+        # The hover thrust defaults to the vehicle's true value, as if PX4's hover-thrust
+        # estimator had converged.
+        hover = round(vehicle.hover_thrust_normalized, 4)
+        return {
+            "MPC_THR_HOVER": ParamSpec(hover, 0.1, 0.8, False, "hover thrust, normalized"),
+            "THR_MDL_FAC": ParamSpec(vehicle.thrust_curve_factor, 0.0, 1.0, False,
+                                     "thrust curve factor f"),
+            "COM_OF_LOSS_T": ParamSpec(1.0, 0.0, 60.0, False, "offboard loss timeout in s"),
+            "COM_OBL_RC_ACT": ParamSpec(0, 0, 7, True, "offboard loss action"),
+            "MPC_TILTMAX_AIR": ParamSpec(45.0, 20.0, 89.0, False, "max tilt in deg"),
+        }
+
+    @property
+    def custom_mode(self) -> int:
+        return _MODES[self.mode]
+
+    @property
+    def offboard_stream_ok(self) -> bool:
+        """PX4's proof of life: setpoints at > 2 Hz for more than 1 s."""
+        t = self.t_s
+        return (self._stream_start_s is not None and self._last_sp_s is not None
+                and t - self._last_sp_s < 0.5 and t - self._stream_start_s > 1.0)
+
+    def set_custom_mode(self, custom_mode: int) -> CommandResult:
+        main_mode = (custom_mode >> 16) & 0xFF
+        mode = _BY_NUMBER.get(custom_mode & 0xFFFF0000)
+        if mode is None:  # non-AUTO main modes ignore the sub mode
+            mode = _MAIN_ONLY.get(main_mode)
+        if mode is None:
+            return self._refuse(RESULT_UNSUPPORTED, f"mode {custom_mode:#x} not supported")
+        return self.set_mode(mode)
+
+    def _custom_mode_of_command(self, params: tuple[float, ...]) -> int:
+        return px4_custom_mode(int(params[1]), int(params[2]))
+
+    def set_attitude_target(self, type_mask: int, body_rates_rad_s: Vec3,
+                            thrust: float, q: Quat | None = None) -> bool:
+        """SET_ATTITUDE_TARGET as PX4 applies it; returns False when it is not taken.
+
+        ``q`` is the message's attitude (w, x, y, z), body FRD -> NED (MAVLink: it
+        rotates LOCAL_NED to BODY_FRD axes, the same quaternion as ATTITUDE_QUATERNION
+        reports); ``None`` (callers that do not pass it) refuses attitude targets.
+
+        PX4 (mavlink_receiver.cpp): with the attitude used (bit 128 clear) it flies ``q``
+        (normalized) with scalar thrust 0..1 and takes only the yaw rate as feed-forward
+        (``yaw_sp_move_rate``, unless bit 4); otherwise it uses body rates when neither
+        the roll- nor the pitch-rate ignore bit (1, 2) is set. It reads the thrust unless
+        bit 64 is set, and only a setpoint with thrust counts as an offboard signal
+        (PR 27627). The attitude loop is PX4's P law (``px4_attitude_rates``, MC_*_P
+        6.5/6.5/2.8) into the rate loop.
+        """
+        use_att = not type_mask & 128
+        if type_mask & 64 or (use_att and q is None) or (not use_att and type_mask & 0b11):
+            return False
+        values = (*body_rates_rad_s, thrust, *(q if use_att else ()))
+        if not all(math.isfinite(v) for v in values):
+            return False
+        q_d: Quat | None = None
+        if use_att:
+            # mavlink_receiver.cpp: `if (attitude) {... yaw_sp_move_rate = (type_mask &
+            # ..._BODY_YAW_RATE_IGNORE) ? NAN : body_yaw_rate ...} else if (body_rates)`:
+            # the attitude wins over rates, and only the yaw rate is feed-forward.
+            if math.sqrt(sum(c * c for c in q)) < 1e-6:
+                return False
+            q_d = q_normalize(tuple(float(c) for c in q))
+            rates = (0.0, 0.0, 0.0 if type_mask & 4 else float(body_rates_rad_s[2]))
+        else:
+            rates = body_rates_rad_s
+            if type_mask & 4:
+                rates = (rates[0], rates[1], 0.0)
+        t = self.t_s
+        if self._last_sp_s is None or t - self._last_sp_s >= 0.5:  # gap: < 2 Hz
+            self._stream_start_s = t
+        self._last_sp_s = t
+        u = min(1.0, max(0.0, thrust))
+        self._attitude_sp = RateSetpoint(rates, u, t, q_d, type_mask)
+        self._position_sp = None
+        if use_att:
+            echo_rates = (math.nan, math.nan, math.nan if type_mask & 4 else rates[2])
+        else:
+            echo_rates = rates
+        if self.mode is Mode.OFFBOARD:  # streamed before the switch: not applied yet
+            self._att_echo = AttitudeTargetEcho(t, q_d or NAN4, echo_rates, u, type_mask)
+            self._pos_echo = None
+        return True
+
+
+    def _attitude_control(self, step: int, meas: Measurement) -> None:
+        sp = self._attitude_sp
+        if sp.attitude_q is None:
+            self._rate_cmd = sp.body_rates_rad_s
+        elif step % OUTER_EVERY == 0:
+            # PX4 mc_att_control (AttitudeControl::update) at 250 Hz, yaw-rate ff.
+            g = self.builtin_cfg.pid
+            self._rate_cmd = px4_attitude_rates(meas.attitude_q, sp.attitude_q,
+                                                g.att_p_per_s, sp.body_rates_rad_s[2],
+                                                g.max_rate_rad_s)
+        self._thrust_u = sp.thrust_normalized
+        if self._thrust_u > 0.0 and not self.airborne:
+            self._start_flying()
+
+    def _builtin_thrust_and_tilt(self) -> tuple[float, float, float]:
+        p = self.params
+        return p["MPC_THR_HOVER"], p["THR_MDL_FAC"], math.radians(p["MPC_TILTMAX_AIR"])
+
+    def _arm_denial(self) -> CommandResult | None:
+        if self.mode is Mode.OFFBOARD and not self.offboard_stream_ok:
+            return self._refuse(RESULT_DENIED, "Arming denied: no offboard signal")
+        return None
+
+    def _mode_denial(self, mode: Mode) -> CommandResult | None:
+        if mode is Mode.OFFBOARD and not self.offboard_stream_ok:
+            return self._refuse(RESULT_TEMPORARILY_REJECTED,
+                                "Switching to Offboard denied: no offboard signal")
+        return None
+
+    def _accept_position_target(self) -> bool:
+        t = self.t_s  # a position target is an offboard signal too
+        if self._last_sp_s is None or t - self._last_sp_s >= 0.5:
+            self._stream_start_s = t
+        self._last_sp_s = t
+        return True
+
+    def _mode_after_disarm(self) -> Mode:
+        if self.mode in (Mode.LAND, Mode.RTL, Mode.TAKEOFF):
+            return Mode.HOLD  # PX4 leaves the auto modes after landing
+        return self.mode
+
+    def _supervise_setpoints(self, t: float) -> None:
+        # Offboard setpoint loss (COM_OF_LOSS_T -> COM_OBL_RC_ACT).
+        if self.mode is Mode.OFFBOARD and (
+                self._last_sp_s is None or t - self._last_sp_s > self.params["COM_OF_LOSS_T"]):
+            action = _LOSS_ACTION[int(self.params["COM_OBL_RC_ACT"])]
+            self._note(4, "Offboard signal lost: failsafe")
+            self._attitude_sp = None
+            self._position_sp = None
+            if action is None:
+                self._disarm("Disarmed: offboard loss")
+                self.mode = Mode.POSCTL
+            else:
+                # Leave offboard to a position hold here, then run the action.
+                self._pos_ctrl.reset()
+                self.mode = Mode.POSCTL
+                self._hold_here()
+                self.set_mode(action)
