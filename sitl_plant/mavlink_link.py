@@ -28,8 +28,9 @@ from dataclasses import dataclass, field
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from offboard.control.rotation import q_rotate_inv
-from offboard.mavlink import Link as TransportLink
-from offboard.mavlink import Peer, Scheme, SigningConfig, UdpLink, open_link, parse_url
+from offboard.mavlink import Link, Peer, Scheme, SigningConfig, UdpLink, open_link, parse_url
+from offboard.mission.plan_import import MissionItem
+from offboard.mission.server import item_from_message, item_to_message
 from sitl_plant.autopilot import (
     CMD_DO_SET_MODE,
     ESTIMATOR_INIT_S,
@@ -153,21 +154,6 @@ MISSION_RETRY_S = 0.5  # simulated time before an item is requested again
 MISSION_RETRIES = 5
 
 
-@dataclass(frozen=True, slots=True)
-class MissionItem:
-    """One stored MISSION_ITEM_INT (x, y in degE7 or local units as the frame says)."""
-
-    seq: int
-    frame: int
-    command: int
-    current: int
-    autocontinue: int
-    params: tuple[float, float, float, float]
-    x: int
-    y: int
-    z: float
-
-
 @dataclass
 class _Upload:
     mission_type: int
@@ -179,7 +165,7 @@ class _Upload:
 
 
 @dataclass
-class Link:
+class PeerLink:
     """One peer (a link in the MAVLink sense): its telemetry schedule (simulated time)
     and its mission upload in progress; the transport peer owns parser and packer."""
 
@@ -220,8 +206,8 @@ class MavlinkServer:
         self.ap = autopilot
         self.config = config or LinkConfig()
         self.speed = speed
-        self.transports: list[TransportLink] = []
-        self.links: dict[Peer, Link] = {}
+        self.transports: list[Link] = []
+        self.links: dict[Peer, PeerLink] = {}
         self.missions: dict[int, list[MissionItem]] = {t: [] for t in MISSION_TYPES}
         self.rejected = 0
         self.overruns = 0
@@ -231,6 +217,19 @@ class MavlinkServer:
         self._next_due_min = 0.0
         self._after_ack: list = []
         self._unix_at_zero_s = time.time() - autopilot.t_s  # SYSTEM_TIME's wall clock
+        self._encoders: dict[int, Callable[[], object]] = {
+            HEARTBEAT: self._heartbeat, SYS_STATUS: self._sys_status,
+            EXTENDED_SYS_STATE: self._extended_sys_state,
+            ATTITUDE_QUATERNION: self._attitude_quaternion,
+            LOCAL_POSITION_NED: self._local_position_ned, HIGHRES_IMU: self._highres_imu,
+            ODOMETRY: self._odometry, ATTITUDE: self._attitude,
+            GLOBAL_POSITION_INT: self._global_position_int, GPS_RAW_INT: self._gps_raw_int,
+            HOME_POSITION: self._home_position, BATTERY_STATUS: self._battery_status,
+            VFR_HUD: self._vfr_hud, SYSTEM_TIME: self._system_time,
+            ATTITUDE_TARGET: self._attitude_target,
+            POSITION_TARGET_LOCAL_NED: self._position_target_local_ned,
+        }
+        assert set(self._encoders) == set(STREAMABLE)
 
     @property
     def stats(self) -> LinkStats:
@@ -304,7 +303,7 @@ class MavlinkServer:
 
     def _on_peer(self, peer: Peer) -> None:
         now = self.ap.t_s
-        link = Link(peer, {k: 1.0 / v for k, v in DEFAULT_RATES_HZ[self.ap.flavor].items()})
+        link = PeerLink(peer, {k: 1.0 / v for k, v in DEFAULT_RATES_HZ[self.ap.flavor].items()})
         link.next_due_s = {k: now for k in link.interval_s}
         self.links[peer] = link
         self._next_due_min = now
@@ -327,7 +326,7 @@ class MavlinkServer:
         target = getattr(msg, "target_system", 0)
         return target in (0, self.config.system_id)
 
-    def _handle(self, link: Link, msg) -> None:
+    def _handle(self, link: PeerLink, msg) -> None:
         kind = msg.get_type()
         if kind == "HEARTBEAT":
             return
@@ -395,11 +394,11 @@ class MavlinkServer:
         else:
             self.rejected += 1  # understood by the codec, not by this autopilot
 
-    def _ack(self, link: Link, msg, command: int, result: int) -> None:
+    def _ack(self, link: PeerLink, msg, command: int, result: int) -> None:
         self._send(link, mavlink.MAVLink_command_ack_message(
             command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()))
 
-    def _timesync(self, link: Link, msg) -> None:
+    def _timesync(self, link: PeerLink, msg) -> None:
         """MAVLink TIMESYNC: a request has tc1 = 0; answer tc1 = our time [ns] with the
         request's ts1 echoed (PX4 ``Timesync::handle_message``, lib/timesync); a tc1 != 0
         is an answer to a request of ours, which we never send."""
@@ -408,7 +407,7 @@ class MavlinkServer:
         now_ns = int(round(self.ap.t_s * 1e9))
         self._send(link, mavlink.MAVLink_timesync_message(now_ns, msg.ts1))
 
-    def _command(self, link: Link, command: int, p: tuple[float, ...]) -> int:
+    def _command(self, link: PeerLink, command: int, p: tuple[float, ...]) -> int:
         needed = _REQUIRED_PARAMS.get(command, 0)
         if not all(math.isfinite(v) for v in p[:needed]):
             # NaN means "unchanged/default" in most params (MAVSDK sends NaN for unused
@@ -444,7 +443,7 @@ class MavlinkServer:
 
     # -- mission protocol (enough for clients to connect, upload and download) ------------
 
-    def _mission(self, link: Link, msg) -> None:
+    def _mission(self, link: PeerLink, msg) -> None:
         """PX4/ArduPilot mission micro-service, per mission type (mission, fence, rally):
         list -> COUNT; COUNT -> REQUEST_INT per item -> ACK; REQUEST(_INT) -> ITEM_INT;
         CLEAR_ALL -> ACK. Items are stored, not flown (MISSION mode holds position)."""
@@ -465,10 +464,8 @@ class MavlinkServer:
             if not 0 <= msg.seq < len(items):
                 self._mission_ack(link, msg, mtype, mavlink.MAV_MISSION_INVALID_SEQUENCE)
                 return
-            it = items[msg.seq]
-            self._send(link, mavlink.MAVLink_mission_item_int_message(
-                msg.get_srcSystem(), msg.get_srcComponent(), it.seq, it.frame, it.command,
-                it.current, it.autocontinue, *it.params, it.x, it.y, it.z, mtype))
+            self._send(link, item_to_message(items[msg.seq], msg.get_srcSystem(),
+                                             msg.get_srcComponent()))
         elif kind == "MISSION_CLEAR_ALL":
             for t in (MISSION_TYPES if mtype == mavlink.MAV_MISSION_TYPE_ALL else (mtype,)):
                 self.missions[t] = []
@@ -492,16 +489,7 @@ class MavlinkServer:
             if msg.seq != len(up.items):
                 self._request_item(link)  # out of sequence: ask again for the one we want
                 return
-            params = (msg.param1, msg.param2, msg.param3, msg.param4)
-            if kind == "MISSION_ITEM_INT":
-                x, y = msg.x, msg.y
-            elif msg.frame in (mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT,
-                               mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT):
-                x, y = int(round(msg.x * 1e7)), int(round(msg.y * 1e7))
-            else:  # local frames: MISSION_ITEM_INT carries metres x 1e4
-                x, y = int(round(msg.x * 1e4)), int(round(msg.y * 1e4))
-            up.items.append(MissionItem(msg.seq, msg.frame, msg.command, msg.current,
-                                        msg.autocontinue, params, x, y, msg.z))
+            up.items.append(item_from_message(msg))
             if len(up.items) == up.count:
                 self.missions[mtype] = up.items
                 link.upload = None
@@ -512,7 +500,7 @@ class MavlinkServer:
         else:
             self.rejected += 1
 
-    def _request_item(self, link: Link) -> None:
+    def _request_item(self, link: PeerLink) -> None:
         up = link.upload
         assert up is not None
         up.deadline_s = self.ap.t_s + MISSION_RETRY_S
@@ -533,7 +521,7 @@ class MavlinkServer:
                 up.retries += 1
                 self._request_item(link)
 
-    def _mission_ack(self, link: Link, msg, mtype: int, result: int) -> None:
+    def _mission_ack(self, link: PeerLink, msg, mtype: int, result: int) -> None:
         self._send(link, mavlink.MAVLink_mission_ack_message(
             msg.get_srcSystem(), msg.get_srcComponent(), result, mtype))
 
@@ -552,7 +540,7 @@ class MavlinkServer:
             return float(struct.unpack("<i", struct.pack("<f", value))[0])
         return value
 
-    def _send_param(self, link: Link, index: int) -> None:
+    def _send_param(self, link: PeerLink, index: int) -> None:
         names = list(self.ap.params)
         name = names[index]
         spec = self.ap.param_spec(name)
@@ -562,7 +550,7 @@ class MavlinkServer:
 
     # -- send ---------------------------------------------------------------------------------
 
-    def _send(self, link: Link, msg) -> None:
+    def _send(self, link: PeerLink, msg) -> None:
         link.peer.send(msg)
 
     def _send_telemetry(self) -> None:
@@ -594,105 +582,146 @@ class MavlinkServer:
                 self._send(link, msg)
 
     def _telemetry_message(self, msg_id: int):
+        """The message ``msg_id`` as the autopilot would send it now, or None when there
+        is nothing to send (no target to echo)."""
+        encode = self._encoders.get(msg_id)
+        if encode is None:
+            raise ValueError(f"message {msg_id} is not streamable")
+        return encode()
+
+    # -- encoders, one per streamable message (``_encoders``) -----------------------------
+
+    @property
+    def _t_ms(self) -> int:
+        return int(self.ap.t_s * 1000.0) & 0xFFFFFFFF
+
+    @property
+    def _t_us(self) -> int:
+        return int(self.ap.t_s * 1e6)
+
+    def _heartbeat(self):
         ap = self.ap
-        m = ap.measurement
-        t_ms = int(ap.t_s * 1000.0) & 0xFFFFFFFF
-        t_us = int(ap.t_s * 1e6)
-        if msg_id == HEARTBEAT:
-            base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
-            if ap.armed:
-                base |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
-            status = mavlink.MAV_STATE_ACTIVE if ap.armed else mavlink.MAV_STATE_STANDBY
-            return mavlink.MAVLink_heartbeat_message(
-                mavlink.MAV_TYPE_QUADROTOR, self._autopilot_type, base, ap.custom_mode,
-                status, 3)
-        if msg_id == ATTITUDE_QUATERNION:
-            q, w = m.attitude_q, m.gyro_rad_s
-            return mavlink.MAVLink_attitude_quaternion_message(
-                t_ms, q[0], q[1], q[2], q[3], w[0], w[1], w[2], [0.0, 0.0, 0.0, 0.0])
-        if msg_id == LOCAL_POSITION_NED:
-            p, v = m.position_m, m.velocity_m_s
-            return mavlink.MAVLink_local_position_ned_message(t_ms, *p, *v)
-        if msg_id == HIGHRES_IMU:
-            a, w = m.accel_body_m_s2, m.gyro_rad_s
-            return mavlink.MAVLink_highres_imu_message(
-                t_us, *a, *w, 0.0, 0.0, 0.0, 1013.25, 0.0, -m.position_m[2], 25.0,
-                0b111111, 0)
-        if msg_id == ODOMETRY:
-            # PX4: pose in LOCAL_NED, velocity and rates in BODY_FRD (child frame).
-            p, q, w = m.position_m, m.attitude_q, m.gyro_rad_s
-            vb = q_rotate_inv(q, m.velocity_m_s)
-            nan21 = [math.nan] * 21
-            return mavlink.MAVLink_odometry_message(
-                t_us, mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_BODY_FRD, *p, list(q),
-                *vb, *w, nan21, nan21, 0, mavlink.MAV_ESTIMATOR_TYPE_NAIVE, 100)
-        if msg_id == SYS_STATUS:
-            healthy = _SENSORS
-            if ap.t_s >= ESTIMATOR_INIT_S:
-                healthy |= mavlink.MAV_SYS_STATUS_PREARM_CHECK
-            return mavlink.MAVLink_sys_status_message(
-                _SENSORS | mavlink.MAV_SYS_STATUS_PREARM_CHECK,
-                _SENSORS | mavlink.MAV_SYS_STATUS_PREARM_CHECK, healthy,
-                100, 16000, -1, 100, 0, 0, 0, 0, 0, 0)
-        if msg_id == EXTENDED_SYS_STATE:
-            return mavlink.MAVLink_extended_sys_state_message(0, ap.landed_state)
-        if msg_id == ATTITUDE:
-            qw, qx, qy, qz = m.attitude_q
-            roll = math.atan2(2.0 * (qw * qx + qy * qz), 1.0 - 2.0 * (qx * qx + qy * qy))
-            pitch = math.asin(max(-1.0, min(1.0, 2.0 * (qw * qy - qz * qx))))
-            yaw = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
-            return mavlink.MAVLink_attitude_message(t_ms, roll, pitch, yaw, *m.gyro_rad_s)
-        if msg_id in (GLOBAL_POSITION_INT, GPS_RAW_INT, VFR_HUD):
-            n, e, d = m.position_m
-            vn, ve, vd = m.velocity_m_s
-            lat = int(round((ORIGIN_LAT_DEG + math.degrees(n / EARTH_RADIUS_M)) * 1e7))
-            lon = int(round((ORIGIN_LON_DEG + math.degrees(
-                e / (EARTH_RADIUS_M * math.cos(math.radians(ORIGIN_LAT_DEG))))) * 1e7))
-            alt_mm = int(round((HOME_ALT_AMSL_M - d) * 1000.0))
-            ground = math.hypot(vn, ve)
-            cog = math.degrees(math.atan2(ve, vn)) % 360.0
-            if msg_id == GLOBAL_POSITION_INT:
-                return mavlink.MAVLink_global_position_int_message(
-                    t_ms, lat, lon, alt_mm, int(round(-d * 1000.0)), int(vn * 100),
-                    int(ve * 100), int(vd * 100), 65535)
-            if msg_id == GPS_RAW_INT:
-                return mavlink.MAVLink_gps_raw_int_message(
-                    t_us, 3, lat, lon, alt_mm, 80, 120, int(ground * 100),
-                    int(cog * 100) % 36000, 12)
-            throttle = int(round(100.0 * ap._thrust_u)) if ap.armed else 0
-            return mavlink.MAVLink_vfr_hud_message(ground, ground, int(cog), throttle,
-                                                  HOME_ALT_AMSL_M - d, -vd)
-        if msg_id == HOME_POSITION:
-            return mavlink.MAVLink_home_position_message(
-                int(round(ORIGIN_LAT_DEG * 1e7)), int(round(ORIGIN_LON_DEG * 1e7)),
-                int(HOME_ALT_AMSL_M * 1000), 0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0],
-                0.0, 0.0, 0.0, t_us)
-        if msg_id == BATTERY_STATUS:
-            return mavlink.MAVLink_battery_status_message(
-                0, mavlink.MAV_BATTERY_FUNCTION_ALL, mavlink.MAV_BATTERY_TYPE_LIPO, 2500,
-                [4000, 4000, 4000, 4000] + [65535] * 6, -1, -1, -1, 100)
-        if msg_id == SYSTEM_TIME:
-            unix_us = int((self._unix_at_zero_s + ap.t_s) * 1e6)
-            return mavlink.MAVLink_system_time_message(unix_us, t_ms)
-        if msg_id == ATTITUDE_TARGET:
-            # read-only echo of what the autopilot's attitude/rate loops follow; an
-            # autopilot without it (or with no target now) sends nothing
-            target = getattr(ap, "attitude_target", None)
-            if target is None:
-                return None
-            return mavlink.MAVLink_attitude_target_message(
-                int(target.time_s * 1000.0) & 0xFFFFFFFF, target.type_mask,
-                [float(v) for v in target.q], *(float(v) for v in target.body_rates_rad_s),
-                float(target.thrust))
-        if msg_id == POSITION_TARGET_LOCAL_NED:
-            target = getattr(ap, "position_target", None)
-            if target is None:
-                return None
-            return mavlink.MAVLink_position_target_local_ned_message(
-                int(target.time_s * 1000.0) & 0xFFFFFFFF, mavlink.MAV_FRAME_LOCAL_NED,
-                target.type_mask, *target.position_m, *target.velocity_m_s,
-                *target.acceleration_m_s2, target.yaw_rad, target.yaw_rate_rad_s)
-        raise ValueError(f"message {msg_id} is not streamable")
+        base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+        if ap.armed:
+            base |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+        status = mavlink.MAV_STATE_ACTIVE if ap.armed else mavlink.MAV_STATE_STANDBY
+        return mavlink.MAVLink_heartbeat_message(
+            mavlink.MAV_TYPE_QUADROTOR, self._autopilot_type, base, ap.custom_mode, status, 3)
+
+    def _attitude_quaternion(self):
+        m = self.ap.measurement
+        q, w = m.attitude_q, m.gyro_rad_s
+        return mavlink.MAVLink_attitude_quaternion_message(
+            self._t_ms, q[0], q[1], q[2], q[3], w[0], w[1], w[2], [0.0, 0.0, 0.0, 0.0])
+
+    def _local_position_ned(self):
+        m = self.ap.measurement
+        return mavlink.MAVLink_local_position_ned_message(self._t_ms, *m.position_m,
+                                                          *m.velocity_m_s)
+
+    def _highres_imu(self):
+        m = self.ap.measurement
+        return mavlink.MAVLink_highres_imu_message(
+            self._t_us, *m.accel_body_m_s2, *m.gyro_rad_s, 0.0, 0.0, 0.0, 1013.25, 0.0,
+            -m.position_m[2], 25.0, 0b111111, 0)
+
+    def _odometry(self):
+        # PX4: pose in LOCAL_NED, velocity and rates in BODY_FRD (child frame).
+        m = self.ap.measurement
+        p, q, w = m.position_m, m.attitude_q, m.gyro_rad_s
+        vb = q_rotate_inv(q, m.velocity_m_s)
+        nan21 = [math.nan] * 21
+        return mavlink.MAVLink_odometry_message(
+            self._t_us, mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_BODY_FRD, *p, list(q),
+            *vb, *w, nan21, nan21, 0, mavlink.MAV_ESTIMATOR_TYPE_NAIVE, 100)
+
+    def _sys_status(self):
+        healthy = _SENSORS
+        if self.ap.t_s >= ESTIMATOR_INIT_S:
+            healthy |= mavlink.MAV_SYS_STATUS_PREARM_CHECK
+        return mavlink.MAVLink_sys_status_message(
+            _SENSORS | mavlink.MAV_SYS_STATUS_PREARM_CHECK,
+            _SENSORS | mavlink.MAV_SYS_STATUS_PREARM_CHECK, healthy,
+            100, 16000, -1, 100, 0, 0, 0, 0, 0, 0)
+
+    def _extended_sys_state(self):
+        return mavlink.MAVLink_extended_sys_state_message(0, self.ap.landed_state)
+
+    def _attitude(self):
+        m = self.ap.measurement
+        qw, qx, qy, qz = m.attitude_q
+        roll = math.atan2(2.0 * (qw * qx + qy * qz), 1.0 - 2.0 * (qx * qx + qy * qy))
+        pitch = math.asin(max(-1.0, min(1.0, 2.0 * (qw * qy - qz * qx))))
+        yaw = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
+        return mavlink.MAVLink_attitude_message(self._t_ms, roll, pitch, yaw, *m.gyro_rad_s)
+
+    def _geodetic(self) -> tuple[int, int, int, float, float]:
+        """(lat degE7, lon degE7, alt AMSL mm, ground speed m/s, course deg) now."""
+        n, e, d = self.ap.measurement.position_m
+        vn, ve, _ = self.ap.measurement.velocity_m_s
+        lat = int(round((ORIGIN_LAT_DEG + math.degrees(n / EARTH_RADIUS_M)) * 1e7))
+        lon = int(round((ORIGIN_LON_DEG + math.degrees(
+            e / (EARTH_RADIUS_M * math.cos(math.radians(ORIGIN_LAT_DEG))))) * 1e7))
+        alt_mm = int(round((HOME_ALT_AMSL_M - d) * 1000.0))
+        return lat, lon, alt_mm, math.hypot(vn, ve), math.degrees(math.atan2(ve, vn)) % 360.0
+
+    def _global_position_int(self):
+        lat, lon, alt_mm, _, _ = self._geodetic()
+        _, _, d = self.ap.measurement.position_m
+        vn, ve, vd = self.ap.measurement.velocity_m_s
+        return mavlink.MAVLink_global_position_int_message(
+            self._t_ms, lat, lon, alt_mm, int(round(-d * 1000.0)), int(vn * 100),
+            int(ve * 100), int(vd * 100), 65535)
+
+    def _gps_raw_int(self):
+        lat, lon, alt_mm, ground, cog = self._geodetic()
+        return mavlink.MAVLink_gps_raw_int_message(
+            self._t_us, 3, lat, lon, alt_mm, 80, 120, int(ground * 100),
+            int(cog * 100) % 36000, 12)
+
+    def _vfr_hud(self):
+        ap = self.ap
+        _, _, _, ground, cog = self._geodetic()
+        _, _, d = ap.measurement.position_m
+        throttle = int(round(100.0 * ap._thrust_u)) if ap.armed else 0
+        return mavlink.MAVLink_vfr_hud_message(ground, ground, int(cog), throttle,
+                                              HOME_ALT_AMSL_M - d,
+                                              -ap.measurement.velocity_m_s[2])
+
+    def _home_position(self):
+        return mavlink.MAVLink_home_position_message(
+            int(round(ORIGIN_LAT_DEG * 1e7)), int(round(ORIGIN_LON_DEG * 1e7)),
+            int(HOME_ALT_AMSL_M * 1000), 0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0],
+            0.0, 0.0, 0.0, self._t_us)
+
+    def _battery_status(self):
+        return mavlink.MAVLink_battery_status_message(
+            0, mavlink.MAV_BATTERY_FUNCTION_ALL, mavlink.MAV_BATTERY_TYPE_LIPO, 2500,
+            [4000, 4000, 4000, 4000] + [65535] * 6, -1, -1, -1, 100)
+
+    def _system_time(self):
+        unix_us = int((self._unix_at_zero_s + self.ap.t_s) * 1e6)
+        return mavlink.MAVLink_system_time_message(unix_us, self._t_ms)
+
+    def _attitude_target(self):
+        # read-only echo of what the autopilot's attitude/rate loops follow; an
+        # autopilot without it (or with no target now) sends nothing
+        target = getattr(self.ap, "attitude_target", None)
+        if target is None:
+            return None
+        return mavlink.MAVLink_attitude_target_message(
+            int(target.time_s * 1000.0) & 0xFFFFFFFF, target.type_mask,
+            [float(v) for v in target.q], *(float(v) for v in target.body_rates_rad_s),
+            float(target.thrust))
+
+    def _position_target_local_ned(self):
+        target = getattr(self.ap, "position_target", None)
+        if target is None:
+            return None
+        return mavlink.MAVLink_position_target_local_ned_message(
+            int(target.time_s * 1000.0) & 0xFFFFFFFF, mavlink.MAV_FRAME_LOCAL_NED,
+            target.type_mask, *target.position_m, *target.velocity_m_s,
+            *target.acceleration_m_s2, target.yaw_rad, target.yaw_rate_rad_s)
 
     def _autopilot_version(self):
         caps = (mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2
