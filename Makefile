@@ -5,7 +5,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 PYTHON ?= python3
 
-.PHONY: test demo evaluate bench lint clean
+.PHONY: test test-ardupilot demo evaluate bench lint clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -18,6 +18,13 @@ lint: $(STAMP)
 test: $(STAMP)
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/pytest -q
+
+# Real ArduCopter SITL (../shared/ardupilot-sitl/, or ARDUPILOT_SITL=path): real time,
+# one boot (~42 s) and a few short flights, under 15 minutes.
+ARDUPILOT_SITL ?= $(abspath ../shared/ardupilot-sitl/arducopter-sitl)
+test-ardupilot: $(STAMP)
+	ARDUPILOT_SITL=$(ARDUPILOT_SITL) $(VENV)/bin/pytest -q -s -m ardupilot_sitl \
+		tests/test_ardupilot_sitl.py
 
 demo: $(STAMP)
 	$(VENV)/bin/offboard demo --profile mission_profiles/aggressive_circle.toml --json out/demo.json

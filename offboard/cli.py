@@ -59,6 +59,11 @@ def build_parser() -> argparse.ArgumentParser:
     fl.add_argument("--controller", choices=CONTROLLERS, default="proposed")
     fl.add_argument("--mass-kg", type=float,
                     help="vehicle mass in kg (overrides --airframe and the profile's [airframe])")
+    fl.add_argument("--restore-params", action="store_true",
+                    help="at exit, write back every parameter --configure changed")
+    fl.add_argument("--startup-timeout-s", type=float, default=180.0, metavar="S",
+                    help="how long to wait for the autopilot to boot and its estimator to "
+                         "have a position (default 180)")
     fl.add_argument("--airframe", metavar="FILE",
                     help="TOML file with an [airframe] table (mass_kg, drag_coefficient_n_s2_m2); "
                          "default: the profile's [airframe]")
@@ -191,7 +196,8 @@ def _cmd_fly(args: argparse.Namespace) -> int:
         start_on_upload=args.start_on_upload, gcs_connect=args.gcs_connect,
         gcs_systems=tuple(args.gcs_system_id or (255,)),
         allow_upload_in_flight=args.allow_upload_in_flight,
-        upload_timeout_s=args.upload_timeout_s, airframe=args.airframe)))
+        upload_timeout_s=args.upload_timeout_s, airframe=args.airframe,
+        restore_params=args.restore_params, startup_timeout_s=args.startup_timeout_s)))
     return _finish_flight(summary, args.json)
 
 

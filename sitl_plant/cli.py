@@ -22,6 +22,7 @@ from offboard.config.controller import load_controller_config
 from offboard.config.faults import FAULT_SPEC_FORMS, parse_fault
 from offboard.mavlink import SigningConfig, TcpServerLink, UdpLink, load_signing_key
 from sitl_plant.autopilot import Flavor, Mode, make_autopilot
+from sitl_plant.autopilot.ardupilot import Startup
 from sitl_plant.mavlink_link import MavlinkServer, parse_endpoints
 from sitl_plant.physics import VehicleConfigError, load_vehicle
 
@@ -38,6 +39,13 @@ def build_parser() -> argparse.ArgumentParser:
                         "add a peer to it, tcpin://HOST:PORT a TCP server (ArduPilot SITL: "
                         "5760), tcp://HOST:PORT, serial:///dev/ttyX:BAUD; repeatable "
                         "(default: bind 127.0.0.1:14580, send to :14540 and :14550)")
+    p.add_argument("--ekf-delay-s", type=float, default=None, metavar="S",
+                   help="ArduPilot flavour: simulated seconds from start until the EKF has a "
+                        "position (LOCAL_POSITION_NED, arming); boot, GPS fix and origin "
+                        "scale with it (default 41.7, as measured on ArduCopter SITL)")
+    p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                   help="set an autopilot parameter at start (as a ground station would), "
+                        "e.g. MOT_THST_HOVER=0.39; repeatable")
     p.add_argument("--system-id", type=int, default=1)
     p.add_argument("--signing-key", metavar="FILE",
                    help="MAVLink 2 signing: a 32-byte key (raw or 64 hex digits); "
@@ -84,6 +92,15 @@ def _status_line(server: MavlinkServer) -> str:
             f"overruns={st.overruns}")
 
 
+def _startup(ekf_delay_s: float | None) -> Startup:
+    """ArduPilot's start-up: as measured on ArduCopter SITL, or scaled to ``ekf_delay_s``."""
+    if ekf_delay_s is None:
+        return Startup()
+    if not 0.1 <= ekf_delay_s <= 600.0:
+        raise SystemExit(f"sitl-plant: --ekf-delay-s {ekf_delay_s} is out of range (0.1 .. 600)")
+    return Startup.scaled(ekf_delay_s)
+
+
 async def _run(args: argparse.Namespace) -> int:
     try:
         vehicle = load_vehicle(args.vehicle)
@@ -104,8 +121,19 @@ async def _run(args: argparse.Namespace) -> int:
         return 2
     config = dataclasses.replace(endpoints, system_id=args.system_id, signing=signing)
     ap = make_autopilot(args.flavor, vehicle, load_controller_config(), args.seed,
-                   sensors=profile.sensors if profile else None,
-                   wind=profile.wind if profile else None)
+                        sensors=profile.sensors if profile else None,
+                        wind=profile.wind if profile else None,
+                        startup=_startup(args.ekf_delay_s))
+    for spec in args.param:
+        name, _, value = spec.partition("=")
+        try:
+            ok = ap.param_spec(name) is not None and ap.set_param(name, float(value))
+        except ValueError:
+            ok = False
+        if not ok:
+            print(f"sitl-plant: --param {spec!r}: not NAME=VALUE with a {args.flavor} "
+                  f"parameter (known: {', '.join(sorted(ap.params))})", file=sys.stderr)
+            return 2
     for fault in faults:
         ap.schedule_fault(fault)
         print(f"sitl-plant: fault scheduled: {fault.describe()}", flush=True)

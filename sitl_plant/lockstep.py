@@ -6,8 +6,9 @@ One plant step of ``1/plant_hz`` (1 kHz default, RK4) per iteration; every
 rotational subsystem (30), (31), (36) with ``G1`` allocation, or PX4's rate PID for the
 ``pid`` row); every ``plant_hz/outer_hz`` steps the position controller runs on the
 delayed, noisy state estimate, exactly what the companion would receive over MAVLink.
-The autopilot maps normalized thrust to newtons by the vehicle's true thrust curve; the
-controller maps it by its own thrust model.
+The autopilot takes normalized thrust as linear thrust (a fraction of the maximum) and
+its output stage inverts the thrust curve the motors really have (parameters matching the
+airframe); the controller maps it by its own thrust model.
 
 The observers see only measurements. The plant's truth is recorded separately to score:
 the lumped disturbances as the observers' models define them,
@@ -69,9 +70,9 @@ class ClosedLoopTrace:
 
 
 def vehicle_thrust_model(vehicle: VehicleParams) -> ThrustModel:
-    """The vehicle's true thrust curve, as PX4's MPC_THR_HOVER/THR_MDL_FAC would hold it."""
-    return ThrustModel(vehicle.mass_kg, vehicle.hover_thrust_normalized,
-                       vehicle.thrust_curve_factor)
+    """A controller's thrust model with the vehicle's true hover thrust (PX4's hover-thrust
+    estimator / ArduPilot's MOT_HOVER_LEARN converged)."""
+    return ThrustModel(vehicle.mass_kg, vehicle.hover_thrust_linear)
 
 
 def rotor_geometry(vehicle: VehicleParams) -> RotorGeometry:
@@ -123,8 +124,8 @@ def run_closed_loop(
     sens = Sensors(sensors, seed, dt)
     sens.record(plant)
 
-    truth_tm = vehicle_thrust_model(vehicle)
-    ctrl_tm = controller_thrust_model or truth_tm
+    ctrl_tm = controller_thrust_model or vehicle_thrust_model(vehicle)
+    max_thrust_n = vehicle.max_thrust_n
     mass = vehicle.mass_kg
     inertia = vehicle.inertia_kg_m2
     pos_ctrl = make_position_controller(controller, cfg, mass, ctrl_tm)
@@ -170,7 +171,7 @@ def run_closed_loop(
                 df_hat.append(sp.disturbance_force_n)
         if inner:
             tau_cmd = rate_loop.update(meas.gyro_rad_s, rate_cmd, dt_in)
-            alloc = allocator.allocate(truth_tm.to_newtons(u), tau_cmd)
+            alloc = allocator.allocate(max_thrust_n * min(1.0, max(0.0, u)), tau_cmd)
             rate_loop.applied(alloc.torque_n_m, alloc.saturated)
             rotor_cmd = alloc.rotor_speeds_rad_s
             inner_ticks += 1

@@ -33,7 +33,6 @@ from offboard.mission.plan_import import MissionItem
 from offboard.mission.server import item_from_message, item_to_message
 from sitl_plant.autopilot import (
     CMD_DO_SET_MODE,
-    ESTIMATOR_INIT_S,
     HOME_ALT_AMSL_M,
     PLANT_DT_S,
     RESULT_ACCEPTED,
@@ -63,10 +62,16 @@ VFR_HUD = mavlink.MAVLINK_MSG_ID_VFR_HUD
 SYSTEM_TIME = mavlink.MAVLINK_MSG_ID_SYSTEM_TIME
 ATTITUDE_TARGET = mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET
 POSITION_TARGET_LOCAL_NED = mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED
+GPS_GLOBAL_ORIGIN = mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN
+EKF_STATUS_REPORT = mavlink.MAVLINK_MSG_ID_EKF_STATUS_REPORT
 STREAMABLE = (HEARTBEAT, SYS_STATUS, EXTENDED_SYS_STATE, ATTITUDE_QUATERNION,
               LOCAL_POSITION_NED, HIGHRES_IMU, ODOMETRY, ATTITUDE, GLOBAL_POSITION_INT,
               GPS_RAW_INT, HOME_POSITION, BATTERY_STATUS, VFR_HUD, SYSTEM_TIME,
-              ATTITUDE_TARGET, POSITION_TARGET_LOCAL_NED)
+              ATTITUDE_TARGET, POSITION_TARGET_LOCAL_NED, GPS_GLOBAL_ORIGIN, EKF_STATUS_REPORT)
+ESTIMATE_GATED = (LOCAL_POSITION_NED, ODOMETRY, GLOBAL_POSITION_INT)
+"""Sent only while the autopilot's estimator has a position (``Autopilot.position_valid``):
+ArduPilot sends no LOCAL_POSITION_NED before its EKF has an origin and a position, PX4 none
+without a valid xy estimate."""
 
 ORIGIN_LAT_DEG = 47.397742
 ORIGIN_LON_DEG = 8.545594
@@ -215,6 +220,7 @@ class MavlinkServer:
         self._autopilot_type = (mavlink.MAV_AUTOPILOT_PX4 if autopilot.flavor is Flavor.PX4
                                 else mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA)
         self._next_due_min = 0.0
+        self._origin_sent = False
         self._after_ack: list = []
         self._unix_at_zero_s = time.time() - autopilot.t_s  # SYSTEM_TIME's wall clock
         self._encoders: dict[int, Callable[[], object]] = {
@@ -228,6 +234,7 @@ class MavlinkServer:
             VFR_HUD: self._vfr_hud, SYSTEM_TIME: self._system_time,
             ATTITUDE_TARGET: self._attitude_target,
             POSITION_TARGET_LOCAL_NED: self._position_target_local_ned,
+            GPS_GLOBAL_ORIGIN: self._gps_global_origin, EKF_STATUS_REPORT: self._ekf_status_report,
         }
         assert set(self._encoders) == set(STREAMABLE)
 
@@ -291,6 +298,7 @@ class MavlinkServer:
                 if self.ap.t_s >= self._next_due_min:
                     self._send_telemetry()
             self._drain_status_texts()
+            self._announce_origin()
             self._service_uploads()
             if on_second is not None and self.ap.t_s >= next_report:
                 next_report += 1.0
@@ -573,6 +581,16 @@ class MavlinkServer:
                 next_min = min(next_min, due)
         self._next_due_min = next_min
 
+    def _announce_origin(self) -> None:
+        """GPS_GLOBAL_ORIGIN and HOME_POSITION once, unasked, when the estimator sets its
+        origin (ArduPilot does so; measured on ArduCopter SITL)."""
+        if self._origin_sent or not self.ap.origin_valid:
+            return
+        self._origin_sent = True
+        for msg in (self._gps_global_origin(), self._home_position()):
+            for link in self.links.values():
+                self._send(link, msg)
+
     def _drain_status_texts(self) -> None:
         texts = self.ap.status_texts
         while texts:
@@ -583,10 +601,12 @@ class MavlinkServer:
 
     def _telemetry_message(self, msg_id: int):
         """The message ``msg_id`` as the autopilot would send it now, or None when there
-        is nothing to send (no target to echo)."""
+        is nothing to send (no target to echo, no estimate yet)."""
         encode = self._encoders.get(msg_id)
         if encode is None:
             raise ValueError(f"message {msg_id} is not streamable")
+        if msg_id in ESTIMATE_GATED and not self.ap.position_valid:
+            return None
         return encode()
 
     # -- encoders, one per streamable message (``_encoders``) -----------------------------
@@ -604,7 +624,8 @@ class MavlinkServer:
         base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
         if ap.armed:
             base |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
-        status = mavlink.MAV_STATE_ACTIVE if ap.armed else mavlink.MAV_STATE_STANDBY
+        status = (mavlink.MAV_STATE_BOOT if ap.booting else mavlink.MAV_STATE_ACTIVE
+                  if ap.armed else mavlink.MAV_STATE_STANDBY)
         return mavlink.MAVLink_heartbeat_message(
             mavlink.MAV_TYPE_QUADROTOR, self._autopilot_type, base, ap.custom_mode, status, 3)
 
@@ -637,7 +658,7 @@ class MavlinkServer:
 
     def _sys_status(self):
         healthy = _SENSORS
-        if self.ap.t_s >= ESTIMATOR_INIT_S:
+        if self.ap.position_valid:
             healthy |= mavlink.MAV_SYS_STATUS_PREARM_CHECK
         return mavlink.MAVLink_sys_status_message(
             _SENSORS | mavlink.MAV_SYS_STATUS_PREARM_CHECK,
@@ -675,9 +696,10 @@ class MavlinkServer:
 
     def _gps_raw_int(self):
         lat, lon, alt_mm, ground, cog = self._geodetic()
+        fix = self.ap.gps_fix_type
         return mavlink.MAVLink_gps_raw_int_message(
-            self._t_us, 3, lat, lon, alt_mm, 80, 120, int(ground * 100),
-            int(cog * 100) % 36000, 12)
+            self._t_us, fix, lat, lon, alt_mm, 80, 120, int(ground * 100),
+            int(cog * 100) % 36000, 12 if fix else 0)
 
     def _vfr_hud(self):
         ap = self.ap
@@ -689,10 +711,25 @@ class MavlinkServer:
                                               -ap.measurement.velocity_m_s[2])
 
     def _home_position(self):
+        if not self.ap.origin_valid:
+            return None
         return mavlink.MAVLink_home_position_message(
             int(round(ORIGIN_LAT_DEG * 1e7)), int(round(ORIGIN_LON_DEG * 1e7)),
             int(HOME_ALT_AMSL_M * 1000), 0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0],
             0.0, 0.0, 0.0, self._t_us)
+
+    def _gps_global_origin(self):
+        if not self.ap.origin_valid:
+            return None
+        return mavlink.MAVLink_gps_global_origin_message(
+            int(round(ORIGIN_LAT_DEG * 1e7)), int(round(ORIGIN_LON_DEG * 1e7)),
+            int(HOME_ALT_AMSL_M * 1000), self._t_us)
+
+    def _ekf_status_report(self):
+        flags = self.ap.estimator_flags
+        if flags is None:  # a flavour without it (PX4 sends ESTIMATOR_STATUS instead)
+            return None
+        return mavlink.MAVLink_ekf_status_report_message(flags, 0.1, 0.1, 0.1, 0.1, 0.0)
 
     def _battery_status(self):
         return mavlink.MAVLink_battery_status_message(

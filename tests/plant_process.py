@@ -27,13 +27,19 @@ outlier_probability = 0.0
 """
 
 
+EKF_DELAY = ("--ekf-delay-s", "2")
+"""ArduPilot's EKF start-up, compressed from the measured 41.7 s: the companion's wait for
+the estimator runs in every ArduPilot end-to-end test."""
+
+
 class Plant:
     def __init__(self, flavor: str, tmp_path, extra: tuple[str, ...] = ()) -> None:
         self.plant_port, self.companion_port = free_udp_port(), free_udp_port()
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "sitl_plant.cli", "--flavor", flavor, "--mavlink",
              f"udpin://127.0.0.1:{self.plant_port}", "--mavlink",
-             f"udpout://127.0.0.1:{self.companion_port}", *extra],
+             f"udpout://127.0.0.1:{self.companion_port}",
+             *(EKF_DELAY if flavor == "ardupilot" else ()), *extra],
             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
         time.sleep(0.5)
         assert self.proc.poll() is None, self.proc.stderr.read().decode()

@@ -65,12 +65,11 @@ ARM_M = 0.195
 C_T = 5.3e-6
 C_R = 0.016
 R_MIN, R_MAX = 150.0, 1400.0
-CURVE = 0.65
-HOVER_U = load_vehicle("x390").hover_thrust_normalized  # 0.4436
+HOVER_U = load_vehicle("x390").hover_thrust_linear  # 11.768 / 41.552 = 0.2832
 WEIGHT_N = MASS_KG * G_M_S2  # 11.768 N
 
 CFG = load_controller_config()
-THRUST_MODEL = ThrustModel(MASS_KG, HOVER_U, CURVE)
+THRUST_MODEL = ThrustModel(MASS_KG, HOVER_U)
 GEOM = RotorGeometry(ARM_M, C_T, C_R, R_MIN, R_MAX)
 A_ARM = ARM_M * math.sqrt(2.0) / 2.0  # 0.13789 m, the roll/pitch lever of G1 (7)
 T_MIN = C_T * R_MIN**2  # 0.11925 N per rotor
@@ -248,19 +247,18 @@ def test_thrust_model_hover_gives_weight_and_max_thrust_matches_rotors():
 
 
 @PROPERTY
-@given(st.floats(0.0, 1.0), st.sampled_from((0.0, 0.3, CURVE, 1.0)) | st.floats(1e-3, 1.0),
-       st.floats(0.05, 0.95))
-def test_thrust_model_round_trip(u, f, u_h):
-    tm = ThrustModel(MASS_KG, u_h, f)
-    assert tm.to_normalized(tm.to_newtons(u)) == pytest.approx(u, abs=1e-11)
+@given(st.floats(0.0, 1.0), st.floats(0.05, 0.95))
+def test_thrust_model_round_trip(u, u_h):
+    tm = ThrustModel(MASS_KG, u_h)
+    assert tm.to_normalized(tm.to_newtons(u)) == pytest.approx(u, abs=1e-12)
 
 
 @PROPERTY
-@given(st.floats(0.0, 1.0), st.floats(0.0, 1.0), st.floats(0.0, 1.0))
-def test_thrust_model_monotonic(u1, u2, f):
+@given(st.floats(0.0, 1.0), st.floats(0.0, 1.0))
+def test_thrust_model_monotonic(u1, u2):
     assume(abs(u1 - u2) > 1e-9)
     lo, hi = min(u1, u2), max(u1, u2)
-    tm = ThrustModel(MASS_KG, HOVER_U, f)
+    tm = THRUST_MODEL
     assert tm.to_newtons(lo) < tm.to_newtons(hi)
     assert tm.to_normalized(tm.to_newtons(lo) * 0.999) <= tm.to_normalized(tm.to_newtons(hi))
 
@@ -274,9 +272,10 @@ def test_thrust_model_clamps():
     assert tm.to_normalized(10.0 * tm.max_thrust_n) == 1.0
 
 
-def test_thrust_model_linear_curve():
-    # GIVEN f = 0 and u_h = 0.5: T(u) = m g u / 0.5, so T(0.25) = m g / 2 = 5.884 N
-    tm = ThrustModel(MASS_KG, 0.5, 0.0)
+def test_thrust_model_is_linear_in_the_autopilots_units():
+    # GIVEN u_h = 0.5: T(u) = m g u / 0.5 (no curve: the autopilot applies it after its
+    # mixer), so T(0.25) = m g / 2 = 5.884 N and T(1) = 2 m g
+    tm = ThrustModel(MASS_KG, 0.5)
     assert tm.to_newtons(0.25) == pytest.approx(WEIGHT_N / 2, rel=1e-12)
     assert tm.max_thrust_n == pytest.approx(2 * WEIGHT_N, rel=1e-12)
     assert tm.to_normalized(WEIGHT_N * 1.5) == pytest.approx(0.75, rel=1e-12)
@@ -290,23 +289,13 @@ def test_thrust_model_linear_curve():
         dict(hover_thrust=-0.2),
         dict(hover_thrust=1.3),
         dict(hover_thrust=float("nan")),
-        dict(curve_factor=-0.1),
-        dict(curve_factor=1.1),
         dict(mass_kg=0.0),
     ],
 )
 def test_thrust_model_rejects_bad_parameters(kwargs):
-    args = dict(mass_kg=MASS_KG, hover_thrust=HOVER_U, curve_factor=CURVE) | kwargs
+    args = dict(mass_kg=MASS_KG, hover_thrust=HOVER_U) | kwargs
     with pytest.raises(ValueError):
         ThrustModel(**args)
-
-
-def test_thrust_model_round_trip_tiny_curve_factor():
-    # Regression: the textbook root (-(1-f) + sqrt((1-f)^2 + 4 f r)) / 2f cancels for
-    # small f (round-trip error 4e-8 at f = 2e-9); 2r / ((1-f) + sqrt(...)) does not.
-    tm = ThrustModel(MASS_KG, 0.44, 2e-9)
-    worst = max(abs(tm.to_normalized(tm.to_newtons(k / 100)) - k / 100) for k in range(101))
-    assert worst <= 1e-12
 
 
 # ==================================================================================

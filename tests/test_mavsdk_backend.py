@@ -15,12 +15,17 @@ from pymavlink.dialects.v20 import common as mavlink
 
 pytest.importorskip("mavsdk")
 
-from offboard.companion.app import FlyArgs, fly, free_udp_port, vehicle_mass_kg
+from offboard.companion.app import (
+    FlyArgs,
+    controller_factory,
+    fly,
+    free_udp_port,
+    vehicle_mass_kg,
+)
 from offboard.companion.flight import FlightManager, FlightOptions, Phase
 from offboard.companion.mavsdk_backend import MavsdkSession, open_mavsdk_session
 from offboard.config.controller import load_controller_config
 from offboard.config.profile import load_profile
-from offboard.control.cascade import make_position_controller
 from offboard.mavlink.dialect import Flavor, Mode
 from tests.plant_process import Plant, _run, _when
 
@@ -38,7 +43,7 @@ async def fly_mavsdk(plant: Plant, rate_hz: float = 250.0, linger_s: float = 0.0
     try:
         manager = FlightManager(
             session, profile.trajectory,
-            lambda tm: make_position_controller("proposed", cfg, mass, tm), mass,
+            controller_factory("proposed", cfg, mass), mass,
             FlightOptions(rate_hz=rate_hz, configure=True), log=plant.log)
         phase = await manager.run()
         s = {"result": phase.value,

@@ -62,12 +62,13 @@ def test_full_flight(plant):
     assert {r["phase"] for r in rows} >= {"takeoff", "track", "hover"}
 
 
-def test_offboard_refused_then_recovered(px4_plant):
+def test_offboard_accepted_after_a_short_prime(px4_plant):
     # GIVEN a companion that asks for OFFBOARD after only 0.3 s of setpoints
-    # WHEN PX4 refuses (stream must run > 1 s)
-    # THEN the companion keeps streaming, retries, and the flight completes.
+    # WHEN PX4 checks the offboard signal (offboardCheck.cpp: a setpoint newer than
+    # COM_OF_LOSS_T; no "proof of life" history, whatever the docs say)
+    # THEN it is accepted at the first request and the flight completes.
     s = _run(fly(px4_plant.args(prime_s=0.3), log=px4_plant.log))
-    assert px4_plant.saw("offboard refused")
+    assert not px4_plant.saw("offboard refused")
     assert s["result"] == "done", s
 
 

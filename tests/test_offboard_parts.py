@@ -66,8 +66,9 @@ def test_intake_builds_state_once_position_and_attitude_known():
     assert st.position_m == (1.0, 2.0, -3.0) and st.velocity_m_s == (0.5, 0.0, 0.0)
     assert st.acceleration_m_s2 == pytest.approx((0.0, 0.0, 0.0), abs=1e-9)
     assert st.body_rates_rad_s == pytest.approx((0.0, 0.0, 0.1))
-    # A new position sample gives a new state.
-    st2 = intake.handle(_pos(1008, p=(1.1, 2.0, -3.0)), 11.009)
+    # A new position sample is stored, not a tick: the next attitude sample carries it.
+    assert intake.handle(_pos(1008, p=(1.1, 2.0, -3.0)), 11.009) is None
+    st2 = intake.handle(_att(1008), 11.009)
     assert st2.t_s == pytest.approx(11.009, abs=1e-9) and st2.position_m[0] == 1.1
 
 

@@ -76,11 +76,12 @@ def test_x390_preset_can_fly_the_paper_trajectory_and_has_realistic_drag():
     assert p.hover_rotor_speed_rad_s == pytest.approx(745.05, abs=0.01)
     # drag at 15 m/s: k_x * 15 = 3.75 N = 0.32 g, within the 0.2-0.4 g of this class
     assert 0.2 < p.drag_coeff_n_s_m[0] * 15.0 / p.weight_n < 0.4
-    # the thrust curve at the hover command gives m g, and u = 1 gives the max thrust
-    assert p.thrust_from_normalized(p.hover_thrust_normalized) == pytest.approx(p.weight_n)
-    assert p.thrust_from_normalized(1.0) == pytest.approx(p.max_thrust_n)
-    # h = 11.768 / 41.552 = 0.2832; f = 0.65: u = 2h / (0.35 + sqrt(0.35^2 + 4 f h)) = 0.4436
-    assert p.hover_thrust_normalized == pytest.approx(0.4436, abs=1e-4)
+    # linear hover thrust (the autopilots' units) h = 11.768 / 41.552 = 0.2832; the motor's
+    # true curve f = 0.65 gives f a^2 + (1 - f) a at actuator a: 0.65 + 0.35 = 1 at a = 1,
+    # and at a = 0.4436 0.65 * 0.1968 + 0.35 * 0.4436 = 0.2832 (the hover actuator)
+    assert p.hover_thrust_linear == pytest.approx(0.2832, abs=1e-4)
+    assert p.thrust_fraction(1.0) == pytest.approx(1.0)
+    assert p.thrust_fraction(0.4436) == pytest.approx(0.2832, abs=1e-4)
 
 
 def test_g1_matches_eq_7_with_px4_quad_x_numbering():

@@ -12,6 +12,7 @@ from offboard.config.faults import FaultEvent, FaultKind, faults_from_table, par
 from offboard.config.schema import ConfigError
 from offboard.control.rotation import q_from_euler, q_to_euler, tilt_angle_rad
 from sitl_plant.autopilot import RESULT_ACCEPTED, Autopilot, Mode, make_autopilot
+from sitl_plant.autopilot.ardupilot import ARMING_DELAY_S
 from sitl_plant.physics import load_vehicle
 
 VEHICLE = load_vehicle("x390")
@@ -27,7 +28,8 @@ def _hovering(flavor: str = "px4", alt_m: float = 3.0) -> Autopilot:
         assert ap.set_mode(Mode.OFFBOARD).result == RESULT_ACCEPTED  # GUIDED
     assert ap.arm().result == RESULT_ACCEPTED
     assert ap.takeoff(alt_m).result == RESULT_ACCEPTED
-    ap.run_for(alt_m / 1.5 + 2.5)  # 1.5 m/s climb, then settle
+    # 1.5 m/s climb, then settle; ArduPilot's motors start 2 s after arming
+    ap.run_for(alt_m / 1.5 + 2.5 + (ARMING_DELAY_S if flavor == "ardupilot" else 0.0))
     assert ap.plant.position_m[2] == pytest.approx(-alt_m, abs=0.1)
     return ap
 
@@ -56,7 +58,7 @@ def test_px4_offboard_attitude_target_roll_10deg_reached_within_half_second_and_
     # GIVEN a PX4 vehicle hovering at 3 m, then in OFFBOARD on a level attitude stream
     #       (type_mask 7: rates ignored, attitude and thrust used)
     ap = _hovering("px4")
-    hover_u = VEHICLE.hover_thrust_normalized
+    hover_u = VEHICLE.hover_thrust_linear
     _stream_attitude(ap, 1.2, ap.measurement.attitude_q, hover_u)  # proof of life > 1 s
     assert ap.set_mode(Mode.OFFBOARD).result == RESULT_ACCEPTED
     # WHEN the target is a 10 deg roll (q = [cos 5deg, sin 5deg, 0, 0] = [0.9962, 0.0872,

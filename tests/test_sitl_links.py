@@ -344,9 +344,9 @@ def test_udp_ardupilot_guided_timeout_levels_and_holds():
         assert client.command(176, 1, 4) == RESULT_ACCEPTED  # GUIDED
         assert client.command(400, 1) == RESULT_ACCEPTED
         assert client.command(511, mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 20000) == 0
-        # WHEN climb-rate 0.75 (1.25 m/s up) streams at 50 Hz for 1.5 s wall (3 s sim)
-        # with a roll rate, then stops
-        end = time.monotonic() + 1.5
+        # WHEN climb-rate 0.75 (1.25 m/s up) streams at 50 Hz for 2.5 s wall (5 s sim: the
+        # 2 s arming delay, then 3 s of climb) with a roll rate, then stops
+        end = time.monotonic() + 2.5
         while time.monotonic() < end:
             client.send(mavlink.MAVLink_set_attitude_target_message(
                 0, 1, 1, 128, [1.0, 0.0, 0.0, 0.0], 0.05, 0.0, 0.0, 0.75))

@@ -25,6 +25,7 @@ from sitl_plant.autopilot import (
     Mode,
     make_autopilot,
 )
+from sitl_plant.autopilot.ardupilot import ARMING_DELAY_S
 from sitl_plant.cli import main as cli_main
 from sitl_plant.mavlink_link import HEARTBEAT, LinkConfig, MavlinkServer, parse_endpoints
 from sitl_plant.physics import load_vehicle
@@ -89,7 +90,11 @@ def test_heartbeat_custom_mode_decodes_to_mode_name(flavor, mode, name):
 def test_lockstep_arm_takeoff_hold_land_autodisarm(flavor):
     # GIVEN a landed vehicle, estimator ready after 1 s
     ap = _autopilot(flavor)
-    assert ap.arm().result == RESULT_TEMPORARILY_REJECTED  # t = 0: no position estimate
+    # t = 0: no position estimate; PX4 answers TEMPORARILY_REJECTED, ArduPilot FAILED with
+    # "Arm: Need Position Estimate" (measured on ArduCopter SITL)
+    refused = ap.arm()
+    assert refused.result == (RESULT_TEMPORARILY_REJECTED if flavor == "px4" else 4)
+    assert flavor == "px4" or refused.reason == "Arm: Need Position Estimate"
     ap.run_for(1.0)
     if flavor == "ardupilot":
         assert ap.takeoff(5.0).result == RESULT_DENIED  # disarmed
@@ -117,17 +122,23 @@ def test_lockstep_offboard_entry_rule_and_loss_failsafe():
     # GIVEN a PX4 vehicle without a setpoint stream
     ap = _autopilot("px4")
     ap.run_for(1.0)
-    # THEN OFFBOARD is refused, also after only 0.5 s of stream (proof of life > 1 s)
+    # THEN OFFBOARD is refused (offboardCheck.cpp: no offboard_control_mode newer than
+    # COM_OF_LOSS_T)
     assert ap.set_mode(Mode.OFFBOARD).result == RESULT_TEMPORARILY_REJECTED
-    _stream_rates(ap, 0.5, 0.0)
-    assert ap.set_mode(Mode.OFFBOARD).result == RESULT_TEMPORARILY_REJECTED
-    # a setpoint without thrust (bit 64) is no offboard signal
+    # a setpoint without thrust (bit 64) is no offboard signal (PX4 PR 27627)
     assert not ap.set_attitude_target(128 | 64, (0.0, 0.0, 0.0), 0.5)
-    # WHEN the stream has run > 1 s at 50 Hz: accepted; armed, hover thrust climbs it off
-    _stream_rates(ap, 0.7, 0.0)
+    assert ap.set_mode(Mode.OFFBOARD).result == RESULT_TEMPORARILY_REJECTED
+    # one setpoint that ages past COM_OF_LOSS_T (1 s) is no signal either
+    assert ap.set_attitude_target(128, (0.0, 0.0, 0.0), 0.0)
+    ap.run_for(1.1)
+    assert ap.set_mode(Mode.OFFBOARD).result == RESULT_TEMPORARILY_REJECTED
+    # WHEN one fresh setpoint exists (no minimum history: MAVSDK's examples call
+    # offboard.start() right after the first set_attitude_rate): accepted; armed, hover
+    # thrust climbs it off
+    assert ap.set_attitude_target(128, (0.0, 0.0, 0.0), 0.0)
     assert ap.set_mode(Mode.OFFBOARD).result == RESULT_ACCEPTED
     assert ap.arm().result == RESULT_ACCEPTED
-    _stream_rates(ap, 2.0, VEHICLE.hover_thrust_normalized + 0.1)
+    _stream_rates(ap, 2.0, VEHICLE.hover_thrust_linear + 0.1)
     assert ap.airborne and ap.plant.position_m[2] < -0.3
     # WHEN the stream stops: after COM_OF_LOSS_T (1 s) it leaves offboard to POSCTL
     # (COM_OBL_RC_ACT 0) and holds, airborne
@@ -291,7 +302,7 @@ def test_udp_param_read_and_set_change_value(px4):
     # READ by name, SET a float, READ back
     px4.send(mavlink.MAVLink_param_request_read_message(1, 1, b"MPC_THR_HOVER", -1))
     v = px4.wait_for("PARAM_VALUE", lambda m: m.param_id == "MPC_THR_HOVER")
-    assert v.param_value == pytest.approx(VEHICLE.hover_thrust_normalized, abs=1e-3)
+    assert v.param_value == pytest.approx(VEHICLE.hover_thrust_linear, abs=1e-3)
     px4.send(mavlink.MAVLink_param_set_message(1, 1, b"MPC_THR_HOVER", 0.55, 9))
     v = px4.wait_for("PARAM_VALUE", lambda m: m.param_id == "MPC_THR_HOVER")
     assert v.param_value == pytest.approx(0.55)
@@ -414,7 +425,9 @@ def test_lockstep_ardupilot_guided_climb_rate_semantics_and_timeout():
     assert ap.set_mode(Mode.OFFBOARD).result == RESULT_ACCEPTED
     assert ap.arm().result == RESULT_ACCEPTED
     # WHEN thrust 0.75 streams: climb rate (0.75 - 0.5) * 2 * WPNAV_SPEED_UP 2.5 = 1.25 m/s,
-    #      and the positive climb rate takes off
+    #      and the positive climb rate takes off once the 2 s arming delay has passed
+    _guided_stream(ap, ARMING_DELAY_S, 0.75)
+    assert ap.plant.on_ground
     _guided_stream(ap, 3.0, 0.75)
     assert ap.airborne
     assert ap.plant.velocity_m_s[2] == pytest.approx(-1.25, abs=0.2)
@@ -443,8 +456,9 @@ def test_lockstep_ardupilot_guid_options_thrust_mode():
     assert ap.set_param("GUID_OPTIONS", 8)
     ap.set_mode(Mode.OFFBOARD)
     ap.arm()
-    # WHEN thrust 0.5 streams (above hover ~0.43 on the x390): it climbs and accelerates
-    _guided_stream(ap, 2.0, 0.5)
+    # WHEN thrust 0.5 streams (above the x390's linear hover thrust 0.28), after the 2 s
+    # arming delay: it climbs and accelerates
+    _guided_stream(ap, ARMING_DELAY_S + 1.0, 0.5)
     v1 = ap.plant.velocity_m_s[2]
     _guided_stream(ap, 1.0, 0.5)
     # THEN upward speed keeps growing (open-loop thrust), unlike the climb-rate meaning
@@ -478,7 +492,9 @@ def test_lockstep_px4_offboard_position_targets_flown_by_builtin_controller():
 
 
 def test_udp_request_home_position_and_global_position(px4):
-    # HOME_POSITION on request: the stated origin (PX4 SITL's default, 0 m AMSL)
+    # HOME_POSITION on request, once the estimator has its origin (the first local
+    # position says so): the stated origin (PX4 SITL's default, 0 m AMSL)
+    px4.wait_for("LOCAL_POSITION_NED")
     assert px4.command(512, mavlink.MAVLINK_MSG_ID_HOME_POSITION) == RESULT_ACCEPTED
     home = px4.wait_for("HOME_POSITION")
     assert home.latitude == 473977420 and home.longitude == 85455940 and home.altitude == 0

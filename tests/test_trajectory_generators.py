@@ -33,6 +33,7 @@ from offboard.trajectory import (
 )
 from offboard.trajectory.feasibility import G_M_S2
 from offboard.trajectory.polynomial import min_snap_qp
+from offboard.types import Reference
 
 PROFILES = Path(__file__).resolve().parents[1] / "mission_profiles"
 FIELDS = ("position_m", "velocity_m_s", "acceleration_m_s2", "jerk_m_s3", "snap_m_s4")
@@ -470,7 +471,36 @@ def test_feasibility_reports_each_violation():
     assert jerk.startswith("peak jerk ") and "max_jerk_m_s3 = 10" in jerk
     # 40 N / (2 kg * 9.81) = 2.04 available
     assert thrust.startswith("thrust-to-weight needed 2.28 at t = ")
-    assert thrust.endswith("> available 2.04 (max thrust 40 N, mass 2 kg)")
+    assert "> available 2.04 (short by 0.24 g over t = " in thrust
+    assert thrust.endswith("max thrust 40 N x headroom 1, mass 2 kg)")
+
+
+class _Cruise(Trajectory):
+    """Straight and level at a constant 10 m/s north for 2 s (no acceleration)."""
+
+    duration_s = 2.0
+
+    def _evaluate(self, t_s, tau_s):
+        return Reference(t_s, (10.0 * tau_s, 0.0, -10.0), (10.0, 0.0, 0.0))
+
+
+def test_feasibility_counts_drag_and_the_mixers_headroom():
+    # GIVEN 10 m/s level cruise of a 1 kg vehicle with drag c = 0.1 N s^2/m^2: the thrust
+    # must supply c v^2 / m = 10 m/s^2 forward and g up, |(10, 9.80665)| / g = 1.4283
+    needed = math.hypot(10.0, G_M_S2) / G_M_S2
+    assert needed == pytest.approx(1.4283, abs=1e-4)
+    limits = Limits(15.0, 20.0, 60.0)
+    t_max = 1.45 * G_M_S2  # 1.45 g of thrust
+    # THEN without drag it is feasible (1 g needed), with drag too (1.43 < 1.45) ...
+    assert check_feasibility(_Cruise(), limits, t_max, 1.0) == []
+    assert check_feasibility(_Cruise(), limits, t_max, 1.0,
+                             drag_coefficient_n_s2_m2=0.1) == []
+    # ... but not when the mixer keeps 10 % for attitude control: 0.9 x 1.45 = 1.305 g
+    (line,) = check_feasibility(_Cruise(), limits, t_max, 1.0, drag_coefficient_n_s2_m2=0.1,
+                                thrust_headroom=0.9)
+    assert line.startswith("thrust-to-weight needed 1.43 at t = ")
+    assert "> available 1.30 (short by 0.12 g over t = 0.00 .. 2.00 s" in line
+    assert "drag 0.1 N s^2/m^2" in line
 
 
 def test_feasibility_needs_thrust_and_mass_together():

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
 import json
 import signal
 import socket
@@ -27,13 +28,15 @@ from offboard.companion.flight import (
     FlightOptions,
     Phase,
 )
+from offboard.companion.inner_loop import InnerLoop, restore_params
 from offboard.companion.trace import TraceWriter
 from offboard.companion.vehicle import MAV_COMP_ID_ONBOARD_COMPUTER, VehicleSession
-from offboard.config.airframe import load_airframe
+from offboard.config.airframe import Airframe, load_airframe
 from offboard.config.controller import load_controller_config
 from offboard.config.profile import Profile, load_profile
 from offboard.config.schema import ConfigError
-from offboard.control.cascade import make_position_controller
+from offboard.control.cascade import for_inner_loop, make_position_controller
+from offboard.control.thrust_model import ThrustModel
 from offboard.mavlink import load_signing_key, open_link
 from offboard.mavlink.codec import SigningConfig
 from offboard.mavlink.tlog import TlogWriter
@@ -61,20 +64,27 @@ class FlyArgs:
     upload_timeout_s: float | None = None  # None: wait for ever
     default_speed_m_s: float = 5.0  # mission segments without DO_CHANGE_SPEED
     airframe: str | None = None  # TOML file with an [airframe] table (else the profile's)
+    restore_params: bool = False  # write back every parameter --configure changed, at exit
+    startup_timeout_s: float = 180.0  # for the autopilot's HEARTBEAT, then its estimator
+
+
+def companion_airframe(args: FlyArgs, profile: Profile) -> Airframe:
+    """The companion's airframe: ``--airframe FILE``, else the profile's ``[airframe]``,
+    with ``--mass-kg`` overriding the mass; ConfigError when nothing gives a mass."""
+    frame = load_airframe(args.airframe) if args.airframe is not None else profile.airframe
+    if args.mass_kg is not None:
+        return dataclasses.replace(frame or Airframe(args.mass_kg), mass_kg=args.mass_kg,
+                                   source="--mass-kg")
+    if frame is None:
+        raise ConfigError(str(profile.path), "the companion needs the vehicle's mass: give "
+                          "--mass-kg, --airframe FILE or an [airframe] mass_kg in the "
+                          "profile", "airframe.mass_kg")
+    return frame
 
 
 def vehicle_mass_kg(args: FlyArgs, profile: Profile) -> float:
-    """The vehicle's mass [kg]: ``--mass-kg``, else ``--airframe FILE``, else the
-    profile's ``[airframe]``; ConfigError when none gives it."""
-    if args.mass_kg is not None:
-        return args.mass_kg
-    if args.airframe is not None:
-        return load_airframe(args.airframe).mass_kg
-    if profile.airframe is not None:
-        return profile.airframe.mass_kg
-    raise ConfigError(str(profile.path), "the companion needs the vehicle's mass: give "
-                      "--mass-kg, --airframe FILE or an [airframe] mass_kg in the profile",
-                      "airframe.mass_kg")
+    """The vehicle's mass [kg] (see :func:`companion_airframe`)."""
+    return companion_airframe(args, profile).mass_kg
 
 
 async def fly(args: FlyArgs, log=print) -> dict[str, Any]:
@@ -85,7 +95,8 @@ async def fly(args: FlyArgs, log=print) -> dict[str, Any]:
     """
     profile = load_profile(args.profile)
     cfg = load_controller_config(profile.controller, str(profile.path))
-    mass = vehicle_mass_kg(args, profile)
+    airframe = companion_airframe(args, profile)
+    mass = airframe.mass_kg
     stamp = time.strftime("%Y%m%d-%H%M%S")
     log_dir = Path(args.log_dir)
     tlog = TlogWriter(log_dir / f"flight-{stamp}.tlog")
@@ -116,9 +127,10 @@ async def fly(args: FlyArgs, log=print) -> dict[str, Any]:
                     holder["m"].handle(msg, peer)  # missions arrive through the autopilot
                 holder["s"].handle(msg)
 
-            link = await open_link(args.connect, system_id=args.system_id,
-                                   component_id=MAV_COMP_ID_ONBOARD_COMPUTER, signing=signing,
-                                   on_message=on_message)
+            link = await _open_vehicle_link(
+                args.connect, args.startup_timeout_s, log, system_id=args.system_id,
+                component_id=MAV_COMP_ID_ONBOARD_COMPUTER, signing=signing,
+                on_message=on_message)
             session = VehicleSession(link.send, tlog=tlog)
             holder["s"] = session
         session.start_heartbeat()
@@ -143,10 +155,13 @@ async def fly(args: FlyArgs, log=print) -> dict[str, Any]:
             server.flying = True
         manager = FlightManager(
             session, trajectory,
-            lambda tm: make_position_controller(args.controller, cfg, mass, tm), mass,
+            controller_factory(args.controller, cfg, mass), mass,
             FlightOptions(rate_hz=args.rate_hz, configure=args.configure,
                           land_on_failsafe=args.land_on_failsafe, prime_s=args.prime_s,
-                          geofence=profile.geofence, limits=profile.limits),
+                          geofence=profile.geofence, limits=profile.limits,
+                          drag_coefficient_n_s2_m2=airframe.drag_coefficient_n_s2_m2,
+                          connect_timeout_s=args.startup_timeout_s,
+                          startup_timeout_s=args.startup_timeout_s),
             trace=trace, log=log)
         loop = asyncio.get_running_loop()
         interrupts = 0
@@ -181,6 +196,14 @@ async def fly(args: FlyArgs, log=print) -> dict[str, Any]:
                                                     profile.score.response_hold_s))
             summary.update(manager.stats.summary())
             summary["requested_rate_hz"] = args.rate_hz
+            changes = manager.inner_loop.changes if manager.inner_loop is not None else ()
+            summary["params_changed"] = [
+                {"name": c.name, "old": c.old, "new": c.new} for c in changes]
+            if changes and args.restore_params and session is not None:
+                failed = await restore_params(session, changes, log)
+                summary["params_restored"] = not failed
+                if failed:
+                    summary["params_restore_errors"] = failed
         if session is not None:
             session.close()
             summary["backend"] = args.backend
@@ -194,6 +217,33 @@ async def fly(args: FlyArgs, log=print) -> dict[str, Any]:
         tlog.close()
         trace.close()
     return summary
+
+
+def controller_factory(name: str, cfg, mass_kg: float):
+    """The FlightManager's ``make_controller``: controller ``name`` with ``cfg`` adapted
+    to the autopilot's inner loop (rate limits and rate-target shaping it reported)."""
+    def make(tm: ThrustModel, inner: InnerLoop):
+        return make_position_controller(
+            name, for_inner_loop(cfg, inner.max_rate_rad_s, inner.max_accel_rad_s2),
+            mass_kg, tm)
+    return make
+
+
+async def _open_vehicle_link(url: str, timeout_s: float, log, **kwargs):
+    """``open_link``; a TCP connection the autopilot refuses (it is not up yet, as
+    ArduPilot SITL before its start) is retried every second until ``timeout_s``."""
+    deadline = time.monotonic() + timeout_s
+    told = False
+    while True:
+        try:
+            return await open_link(url, **kwargs)
+        except ConnectionError as exc:
+            if not url.startswith("tcp://") or time.monotonic() > deadline:
+                raise
+            if not told:
+                log(f"{exc}; retrying every 1 s for up to {timeout_s:.0f} s")
+                told = True
+            await asyncio.sleep(1.0)
 
 
 async def _open_mission_server(args: FlyArgs, profile: Profile,

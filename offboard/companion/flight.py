@@ -29,12 +29,15 @@ from pathlib import Path
 import numpy as np
 
 from offboard import metrics
+from offboard.companion.inner_loop import InnerLoop, InnerLoopError, prepare_inner_loop
+from offboard.companion.readiness import estimator_waits
 from offboard.companion.trace import TraceWriter
 from offboard.companion.vehicle import CommandError, VehicleSession
 from offboard.config.geofence import Geofence
 from offboard.control.cascade import PositionController
+from offboard.control.rotation import q_body_z
 from offboard.control.thrust_model import ThrustModel
-from offboard.mavlink.dialect import Flavor, Mode, thrust_parameters
+from offboard.mavlink.dialect import Flavor, Mode
 from offboard.trajectory import Hover, Limits, Trajectory, check_feasibility
 from offboard.trajectory.transfer import Chain, Transfer
 from offboard.types import VehicleState
@@ -43,7 +46,11 @@ MSG_LOCAL_POSITION_NED = 32
 MSG_ATTITUDE_QUATERNION = 31
 MSG_HIGHRES_IMU = 105
 MSG_EXTENDED_SYS_STATE = 245
-GUID_OPTIONS_THRUST = 8  # ArduPilot GUID_OPTIONS bit 3: SET_ATTITUDE_TARGET thrust is thrust
+MSG_SYS_STATUS = 1
+MSG_GPS_RAW_INT = 24
+MSG_EKF_STATUS_REPORT = 193  # ArduPilot
+MSG_ESTIMATOR_STATUS = 230  # PX4
+HEALTH_RATE_HZ = 2.0
 
 
 class Phase(StrEnum):
@@ -91,11 +98,23 @@ class FlightOptions:
     prime_s: float = 1.2
     takeoff_speed_m_s: float = 5.0
     takeoff_accel_m_s2: float = 4.0
+    liftoff_thrust_factor: float = 1.25  # x hover thrust while waiting to leave the ground
+    liftoff_ramp_s: float = 1.0  # thrust ramp from 0 to that
+    liftoff_height_m: float = 0.3  # risen this far (or climbing at liftoff_speed): airborne
+    liftoff_speed_m_s: float = 0.3
+    liftoff_timeout_s: float = 10.0
     hover_s: float = 2.0
-    connect_timeout_s: float = 10.0
+    connect_timeout_s: float = 180.0  # waiting for the autopilot's first HEARTBEAT
+    startup_timeout_s: float = 180.0  # waiting for its estimator (readiness)
+    startup_report_s: float = 10.0  # how often the wait is reported when nothing changes
     land_timeout_s: float = 60.0
     geofence: Geofence | None = None
     limits: Limits | None = None  # checked on the whole trajectory before flight
+    drag_coefficient_n_s2_m2: float = 0.0  # the airframe's, for the feasibility check
+    thrust_headroom: float = 0.9
+    """Fraction of the maximum thrust the feasibility check lets the trajectory use: the
+    rest is the mixer's room for attitude control (both autopilots give attitude priority
+    over collective thrust when motors saturate)."""
     status_period_s: float = 1.0
 
 
@@ -120,7 +139,7 @@ class FlightManager:
         self,
         session: VehicleSession,
         trajectory: Trajectory,
-        make_controller: Callable[[ThrustModel], PositionController],
+        make_controller: Callable[[ThrustModel, InnerLoop], PositionController],
         mass_kg: float,
         options: FlightOptions | None = None,
         trace: TraceWriter | None = None,
@@ -140,13 +159,15 @@ class FlightManager:
         self.stats = LoopStats()
         self.controller: PositionController | None = None
         self.thrust_model: ThrustModel | None = None
+        self.inner_loop: InnerLoop | None = None
+        self._liftoff_t0: float | None = None  # set while lifting off
         self._streaming = False
         self._ref: Trajectory | None = None
         self._ref_t0 = 0.0
-        self._last_update_s = -math.inf
         self._credit = 1.0
         self._tasks: set[asyncio.Task] = set()
-        self._last_sample_t = None
+        self._last_sample_t = None  # sample time of the last update
+        self._last_tick_t = None  # sample time of the last sample seen
         self._last_send_s = -math.inf
         self._stop_reason: str | None = None
         self._land_requested = False
@@ -173,6 +194,11 @@ class FlightManager:
         """Fly; return the final phase (DONE on success)."""
         s = self.session
         try:
+            st = await s.wait_heartbeat(min(2.0, self.opt.connect_timeout_s))
+        except TimeoutError:
+            self.log(f"waiting up to {self.opt.connect_timeout_s:.0f} s for the autopilot's "
+                     "HEARTBEAT")
+        try:
             st = await s.wait_heartbeat(self.opt.connect_timeout_s)
         except TimeoutError:
             raise FlightError(Phase.CONNECT, "no autopilot HEARTBEAT within "
@@ -193,6 +219,8 @@ class FlightManager:
             await self._cmd(Phase.ARM, s.arm(True))
             self._enter(Phase.OFFBOARD)
             await self._enter_offboard()
+        if not await self._lift_off():
+            return self.phase
         state = s.intake.state()
         start = self.trajectory.sample(0.0)
         climb = (state.position_m[0], state.position_m[1], start.position_m[2])
@@ -267,6 +295,14 @@ class FlightManager:
         for msg_id in (MSG_LOCAL_POSITION_NED, MSG_ATTITUDE_QUATERNION, MSG_HIGHRES_IMU):
             await self._cmd(Phase.CHECKS, s.set_message_interval(msg_id, o.rate_hz))
         await self._cmd(Phase.CHECKS, s.set_message_interval(MSG_EXTENDED_SYS_STATE, 5.0))
+        estimator = (MSG_EKF_STATUS_REPORT if s.status.flavor is Flavor.ARDUPILOT
+                     else MSG_ESTIMATOR_STATUS)
+        for msg_id in (MSG_SYS_STATUS, MSG_GPS_RAW_INT, estimator):
+            try:  # health streams: used when the autopilot has them
+                await s.set_message_interval(msg_id, HEALTH_RATE_HZ)
+            except CommandError as exc:
+                self.log(f"message {msg_id} not available ({exc}): not checked")
+        await self._wait_ready()
         await asyncio.sleep(1.0)
         for name in ("LOCAL_POSITION_NED", "ATTITUDE_QUATERNION", "HIGHRES_IMU"):
             rate = s.intake.rate_hz(name)
@@ -275,29 +311,19 @@ class FlightManager:
                                   f"{o.min_telemetry_hz:.0f} Hz")
         if s.intake.state() is None or s.intake.age_s(self.clock()) > o.stale_s:
             raise FlightError(Phase.CHECKS, "no fresh position/attitude estimate")
-        hover_name, fac_name = thrust_parameters(s.status.flavor)
         try:
-            hover = await s.read_param(hover_name)
-            fac = await s.read_param(fac_name)
-        except TimeoutError as exc:
+            self.inner_loop = await prepare_inner_loop(s, s.status.flavor, o.configure, self.log)
+            self.thrust_model = ThrustModel(self.mass_kg, self.inner_loop.hover_thrust)
+        except (TimeoutError, InnerLoopError) as exc:
             raise FlightError(Phase.CHECKS, str(exc)) from None
-        try:
-            self.thrust_model = ThrustModel(self.mass_kg, hover, fac)
         except ValueError as exc:
-            raise FlightError(Phase.CHECKS, f"{hover_name}/{fac_name}: {exc}") from None
-        self.log(f"thrust model: {hover_name} = {hover:.3f}, {fac_name} = {fac:.3f}")
-        if s.status.flavor is Flavor.ARDUPILOT:
-            opts = int(await s.read_param("GUID_OPTIONS"))
-            if not opts & GUID_OPTIONS_THRUST:
-                if not o.configure:
-                    raise FlightError(Phase.CHECKS, f"GUID_OPTIONS = {opts}: bit 3 (8) must be "
-                                      "set so SET_ATTITUDE_TARGET thrust is thrust, not climb "
-                                      "rate; set it or pass --configure")
-                new = await s.write_param("GUID_OPTIONS", opts | GUID_OPTIONS_THRUST, True)
-                self.log(f"GUID_OPTIONS {opts} -> {int(new)} (--configure)")
+            raise FlightError(Phase.CHECKS, f"hover thrust: {exc}") from None
+        self.log(f"autopilot inner loop: {self.inner_loop.describe()}")
         if o.limits is not None:
-            problems = check_feasibility(self.trajectory, o.limits,
-                                         self.thrust_model.max_thrust_n, self.mass_kg)
+            problems = check_feasibility(
+                self.trajectory, o.limits, self.thrust_model.max_thrust_n, self.mass_kg,
+                drag_coefficient_n_s2_m2=o.drag_coefficient_n_s2_m2,
+                thrust_headroom=o.thrust_headroom)
             if problems:
                 raise FlightError(Phase.CHECKS, "trajectory not feasible: "
                                   + "; ".join(problems))
@@ -306,14 +332,80 @@ class FlightManager:
             if breach is not None:
                 raise FlightError(Phase.CHECKS, f"trajectory leaves the geofence at "
                                   f"t = {breach.t_s:.2f} s: {breach.reason}")
-        self.controller = self.make_controller(self.thrust_model)
+        self.controller = self.make_controller(self.thrust_model, self.inner_loop)
+
+    async def _wait_ready(self) -> None:
+        """Until the estimator is ready (``readiness.estimator_waits``), reporting what is
+        awaited when it changes (and every ``startup_report_s``); FlightError after
+        ``startup_timeout_s``."""
+        s = self.session
+        o = self.opt
+        t0 = self.clock()
+        shown: list[str] | None = None
+        shown_at = t0
+        while True:
+            now = self.clock()
+            waits = estimator_waits(s.status, s.intake.position_age_s(now))
+            if not waits:
+                if shown:
+                    self.log(f"estimator ready after {now - t0:.1f} s")
+                return
+            if now - t0 > o.startup_timeout_s:
+                raise FlightError(Phase.CHECKS, f"autopilot not ready after "
+                                  f"{o.startup_timeout_s:.0f} s: " + "; ".join(waits))
+            if waits != shown or now - shown_at >= o.startup_report_s:
+                self.log("waiting for the autopilot: " + "; ".join(waits))
+                shown, shown_at = waits, now
+            await asyncio.sleep(0.2)
+
+    async def _lift_off(self) -> bool:
+        """Leave the ground before the take-off reference starts (phase TAKEOFF, "lift-off").
+
+        A position reference that starts climbing while the motors are still off winds the
+        loop up: ArduPilot keeps its motors stopped for 2 s after arming (ARMING_DELAY_SEC,
+        measured on ArduCopter SITL: motor outputs at 1000 us for 2.0 s with thrust 0.5
+        commanded) and both autopilots spool up; the vehicle then launches at full thrust
+        with metres of error. So, like PX4's own take-off ramp (MPC_TKO_RAMP_T), the law is
+        level with the thrust ramped to ``liftoff_thrust_factor`` x hover until the vehicle
+        has risen ``liftoff_height_m`` or climbs at ``liftoff_speed_m_s``; the controller
+        then starts from where the vehicle is. False when a failsafe or yield ended it."""
+        s = self.session
+        o = self.opt
+        z0 = s.intake.state().position_m[2]
+        self._enter(Phase.TAKEOFF, "lift-off: level, thrust ramp")
+        self._liftoff_t0 = self.clock()
+        while True:
+            if self.phase not in FLYING:
+                return False
+            state = s.intake.state()
+            if z0 - state.position_m[2] >= o.liftoff_height_m \
+                    or -state.velocity_m_s[2] >= o.liftoff_speed_m_s:
+                break
+            if self.clock() - self._liftoff_t0 > o.liftoff_timeout_s:
+                self._liftoff_t0 = None
+                await self._failsafe(f"no lift-off within {o.liftoff_timeout_s:.0f} s", land=True)
+                return False
+            await self._watchdog_tick()
+            await asyncio.sleep(0.01)
+        self._liftoff_t0 = None
+        self.log(f"airborne ({z0 - state.position_m[2]:.2f} m up, climbing "
+                 f"{-state.velocity_m_s[2]:.2f} m/s)")
+        return True
+
+    def _liftoff_thrust(self) -> float:
+        o = self.opt
+        ramp = min(1.0, (self.clock() - self._liftoff_t0) / o.liftoff_ramp_s)
+        return ramp * o.liftoff_thrust_factor * self.thrust_model.hover_thrust
 
     def _fly(self, phase: Phase, ref: Trajectory) -> None:
         if phase is Phase.TAKEOFF:
             self.controller.reset()
         self._ref = ref
         self._ref_t0 = self.clock()
-        self._enter(phase, f"{ref.duration_s:.1f} s")
+        if phase is self.phase:  # TAKEOFF after its lift-off: the same phase goes on
+            self.log(f"[{self._ref_t0:10.3f}] {phase.value} reference {ref.duration_s:.1f} s")
+        else:
+            self._enter(phase, f"{ref.duration_s:.1f} s")
 
     async def _wait_reference_done(self, duration_s: float) -> bool:
         """Until the reference has played out; False if a failsafe/yield ended the flight."""
@@ -404,22 +496,30 @@ class FlightManager:
     def _on_state(self, state: VehicleState, rx_s: float) -> None:
         if not self._streaming:
             return
-        # Rate cap as a token bucket: credit accrues at rate_hz (at most 1.5 updates'
-        # worth), so samples that arrive together (position and attitude of one tick) run
-        # one update, while jittered arrivals still average the full rate.
+        # Rate cap as a token bucket on the samples' own time stamps (jitter-free): credit
+        # accrues at rate_hz, at most 2 updates' worth, so telemetry faster than rate_hz
+        # is thinned to rate_hz on average, and telemetry at rate_hz with an uneven
+        # spacing (ArduPilot's 400 Hz scheduler sends 250 Hz as 2, 3, 5 ms gaps) is kept.
         period = 1.0 / self.opt.rate_hz
-        credit = min(1.5, self._credit + (rx_s - self._last_update_s) * self.opt.rate_hz)
-        if credit < 1.0:
+        t = state.t_s
+        last = self._last_tick_t
+        if last is not None and t <= last:
+            return  # not a new sample
+        self._last_tick_t = t
+        self._credit = min(2.0, self._credit + (period if last is None else t - last)
+                           * self.opt.rate_hz)
+        if self._credit < 0.999:
             self.stats.skipped_rate_cap += 1
             return
-        self._credit = credit - 1.0
-        dt = period if self._last_sample_t is None else state.t_s - self._last_sample_t
+        self._credit -= 1.0
+        dt = period if self._last_sample_t is None else t - self._last_sample_t
         dt = min(max(dt, 0.5 * period), 0.05)  # PX4 mc_pos_control clamps dt likewise
-        self._last_sample_t = state.t_s
-        self._last_update_s = rx_s
+        self._last_sample_t = t
         s = self.session
         if self.phase in (Phase.PRIME, Phase.ARM) or self._ref is None:
             rates, thrust, ref, d_f = (0.0, 0.0, 0.0), 0.0, None, None
+            if self._liftoff_t0 is not None:  # lift-off: level, ramped thrust
+                thrust = self._liftoff_thrust()
         else:
             ref = self._ref.sample(self.clock() - self._ref_t0)
             fence = self.opt.geofence
@@ -432,6 +532,8 @@ class FlightManager:
                 return
             sp = self.controller.update(state, ref, dt)
             rates, thrust, d_f = sp.body_rates_rad_s, sp.thrust_normalized, sp.disturbance_force_n
+        if self.inner_loop is not None and thrust > 0.0:  # undo ArduPilot's angle boost
+            thrust = self.inner_loop.thrust_to_send(thrust, q_body_z(state.attitude_q)[2])
         s.send_rates_thrust(int(state.t_s * 1e3), rates, thrust)
         sent = self.clock()
         self._last_send_s = sent

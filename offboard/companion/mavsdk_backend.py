@@ -95,6 +95,7 @@ MSG_LOCAL_POSITION_NED = 32
 MSG_ATTITUDE_QUATERNION = 31
 MSG_HIGHRES_IMU = 105
 MSG_EXTENDED_SYS_STATE = 245
+MAV_STATE_STANDBY = 3
 # Stream names as offboard.companion.telemetry tracks them: the MAVLink messages MAVSDK decodes.
 POSE = "LOCAL_POSITION_NED"
 ATTITUDE = "ATTITUDE_QUATERNION"
@@ -137,7 +138,7 @@ class MavsdkIntake(TelemetryIntake):
         self._seen(POSE, local_s, local_s)
         self._p, self._v = vals[:3], vals[3:]
         self._t_pose = local_s
-        return self.state()
+        return None  # the attitude stream ticks the loop (offboard.companion.telemetry)
 
     def attitude(self, q, local_s: float) -> VehicleState | None:
         """``Quaternion`` (w, x, y, z; body -> NED), stamped from ``timestamp_us``."""
@@ -225,6 +226,10 @@ class MavsdkSession:
             raise TimeoutError(f"MAVSDK found an autopilot of type {kind}, not PX4/ArduPilot")
         self.status.system_id = await system.get_system_id()
         self.status.last_heartbeat_s = self.clock()
+        # MAVSDK does not pass on HEARTBEAT system_status; first_autopilot has found a
+        # running autopilot, so readiness waits on the local position (and whatever
+        # health streams this backend can request: none).
+        self.status.system_status = MAV_STATE_STANDBY
         self._tel, self._action, self._param = (Telemetry(self._raw), Action(self._raw),
                                                 Param(self._raw))
         self._subscribe()

@@ -102,7 +102,12 @@ class TelemetryIntake:
         return t
 
     def handle(self, msg, local_s: float) -> VehicleState | None:
-        """Consume one decoded message; return a new state on a new pose/attitude sample."""
+        """Consume one decoded message; return a new state on each new attitude sample
+        (ATTITUDE_QUATERNION or ODOMETRY): the loop's tick. Pose samples are stored and
+        used by the next tick: the autopilots stamp a tick's position and attitude alike
+        (ArduCopter SITL: identical time_boot_ms), so ticking on both would run the loop
+        twice per sample and the rate cap would drop updates (170 Hz measured for 300 Hz
+        of telemetry)."""
         kind = msg.get_type()
         if kind == "LOCAL_POSITION_NED":
             vals = (msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz)
@@ -112,6 +117,7 @@ class TelemetryIntake:
             t = self._stamp(kind, msg.time_boot_ms * 1e-3, local_s)
             self._p, self._v = vals[:3], vals[3:]
             self._t_pose = t
+            return None  # the attitude sample of the same tick runs the loop
         elif kind == "ATTITUDE_QUATERNION":
             vals = (msg.q1, msg.q2, msg.q3, msg.q4, msg.rollspeed, msg.pitchspeed, msg.yawspeed)
             if not all(map(math.isfinite, vals)) or abs(sum(x * x for x in vals[:4]) - 1) > 0.1:
@@ -163,6 +169,10 @@ class TelemetryIntake:
     def age_s(self, now_s: float) -> float:
         """Age of the older of the pose and attitude samples (s, local clock)."""
         return now_s - min(self._t_pose, self._t_att)
+
+    def position_age_s(self, now_s: float) -> float:
+        """Age of the newest pose sample (s, local clock; inf before any)."""
+        return now_s - self._t_pose
 
     def rate_hz(self, name: str) -> float:
         s = self.streams.get(name)

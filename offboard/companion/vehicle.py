@@ -70,7 +70,8 @@ class CommandError(RuntimeError):
 
 @dataclass
 class AutopilotStatus:
-    """What the latest HEARTBEAT and EXTENDED_SYS_STATE said."""
+    """What the latest HEARTBEAT, EXTENDED_SYS_STATE and the estimator's health messages
+    said (``offboard.companion.readiness`` reads the latter)."""
 
     flavor: Flavor | None = None
     system_id: int = 0
@@ -79,6 +80,13 @@ class AutopilotStatus:
     armed: bool = False
     landed_state: int = 0
     last_heartbeat_s: float = -math.inf
+    system_status: int = 0  # HEARTBEAT MAV_STATE (1 BOOT, 3 STANDBY, 4 ACTIVE)
+    sensors_present: int | None = None  # SYS_STATUS onboard_control_sensors_* bits
+    sensors_enabled: int = 0
+    sensors_health: int = 0
+    estimator_flags: int | None = None  # EKF_STATUS_REPORT (ArduPilot) / ESTIMATOR_STATUS (PX4)
+    gps_fix_type: int | None = None  # GPS_RAW_INT
+    origin: tuple[float, float, float] | None = None  # GPS_GLOBAL_ORIGIN lat, lon [deg], alt [m]
 
 
 class VehicleSession:
@@ -120,8 +128,19 @@ class VehicleSession:
                     st.mode = decode_mode(flavor, msg.custom_mode)
                     st.armed = bool(msg.base_mode & MAV_MODE_FLAG_SAFETY_ARMED)
                     st.last_heartbeat_s = rx_s
+                    st.system_status = msg.system_status
         elif kind == "EXTENDED_SYS_STATE":
             st.landed_state = msg.landed_state
+        elif kind == "SYS_STATUS":
+            st.sensors_present = msg.onboard_control_sensors_present
+            st.sensors_enabled = msg.onboard_control_sensors_enabled
+            st.sensors_health = msg.onboard_control_sensors_health
+        elif kind in ("EKF_STATUS_REPORT", "ESTIMATOR_STATUS"):
+            st.estimator_flags = msg.flags
+        elif kind == "GPS_RAW_INT":
+            st.gps_fix_type = msg.fix_type
+        elif kind == "GPS_GLOBAL_ORIGIN":
+            st.origin = (msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3)
         elif kind == "STATUSTEXT":
             text = msg.text if isinstance(msg.text, str) else msg.text.decode(errors="replace")
             self.status_texts.append(text.rstrip("\x00"))

@@ -33,12 +33,18 @@ class AttitudeGains:
     k_qy_rad_s2: yaw gain ``k_qy`` (rad/s^2 per unit of q_ey).
     k_w_per_s: rate gains ``k_w`` (1/s), roll, pitch, yaw (the rate loop's bandwidth).
     max_rate_rad_s: limits of the body-rate setpoint, roll, pitch, yaw (rad/s).
+    max_accel_rad_s2: the autopilot's limit on the angular acceleration of its rate
+        target, roll, pitch, yaw (rad/s^2; ArduPilot ``ATC_ACCEL_*_MAX``); infinite when
+        the autopilot passes rate setpoints unshaped. When finite, the attitude feedback
+        of (35) is shaped by :func:`sqrt_controller` so that it never asks for a rate the
+        autopilot cannot reach in time (see :func:`rate_setpoint`).
     """
 
     k_qt_rad_s2: float
     k_qy_rad_s2: float
     k_w_per_s: Vec3
     max_rate_rad_s: Vec3
+    max_accel_rad_s2: Vec3 = (math.inf, math.inf, math.inf)
 
 
 def desired_attitude(thrust_dir: Vec3, yaw_rad: float) -> tuple[Quat, Vec3, Vec3]:
@@ -114,13 +120,46 @@ def tilt_prioritized_error(q: Quat, q_d: Quat) -> tuple[Vec3, float]:
     return (ex, ey, 0.0), eyaw
 
 
+SHAPED_ACCEL_MIN_RAD_S2 = math.radians(40.0)
+SHAPED_ACCEL_MAX_RAD_S2 = math.radians(720.0)
+"""Bounds of the feedback's deceleration limit, ArduPilot's
+``AC_ATTITUDE_ACCEL_RP_CONTROLLER_MIN/MAX_RADSS`` (``AC_AttitudeControl.h``)."""
+
+
+def sqrt_controller(error: float, p: float, accel_max: float) -> float:
+    """ArduPilot's ``sqrt_controller`` (``AP_Math/control.cpp``): ``p * error`` near zero,
+    and beyond ``accel_max / p^2`` the rate ``sqrt(2 accel_max (|e| - accel_max / (2 p^2)))``
+    from which a deceleration of ``accel_max`` stops exactly at zero error. A P law
+    whose rate target is slew-limited (ArduPilot's input shaping) overshoots and, inside
+    a loop, limit-cycles; this one does not (the autopilot's own attitude loop uses it)."""
+    if not math.isfinite(accel_max) or accel_max <= 0.0 or p <= 0.0:
+        return p * error
+    linear = accel_max / (p * p)
+    if error > linear:
+        return math.sqrt(2.0 * accel_max * (error - 0.5 * linear))
+    if error < -linear:
+        return -math.sqrt(2.0 * accel_max * (-error - 0.5 * linear))
+    return p * error
+
+
+def _shaped(error_q: float, k: float, kw: float, accel_max: float) -> float:
+    """The feedback term ``k q_e / k_w`` of (35), shaped when ``accel_max`` is finite: the
+    angle is ``2 q_e`` (small-angle), the P gain ``k / (2 k_w)`` rad/s per rad, and the
+    deceleration limit half the autopilot's, bounded as ArduPilot bounds its own."""
+    if not math.isfinite(accel_max):
+        return k * error_q / kw
+    lim = min(SHAPED_ACCEL_MAX_RAD_S2, max(SHAPED_ACCEL_MIN_RAD_S2, 0.5 * accel_max))
+    return sqrt_controller(2.0 * error_q, 0.5 * k / kw, lim)
+
+
 def rate_setpoint(q: Quat, q_d: Quat, w_r: Vec3, gains: AttitudeGains) -> Vec3:
     """Body-rate setpoint ``w_cmd`` (rad/s, current body frame) of the factored law (35).
 
     ``w_r`` is given in the desired body frame and rotated into the current one by the
     error ``q_e`` (equal at zero error). Each axis is limited to ``max_rate_rad_s``.
     Written out in floats (it runs every tick): ``q_e = q^-1 ⊗ q_d`` (32), the reduced
-    errors (33)-(34) and ``R(q_e) w_r``.
+    errors (33)-(34) and ``R(q_e) w_r``. With a finite ``max_accel_rad_s2`` (the
+    autopilot shapes rate targets) each feedback term goes through :func:`_shaped`.
     """
     aw, ax, ay, az = q[0], -q[1], -q[2], -q[3]
     bw, bx, by, bz = q_d
@@ -143,9 +182,15 @@ def rate_setpoint(q: Quat, q_d: Quat, w_r: Vec3, gains: AttitudeGains) -> Vec3:
     kw = gains.k_w_per_s
     lim = gains.max_rate_rad_s
     kt = gains.k_qt_rad_s2
-    wx = vx + w * tx + (y * tz - z * ty) + kt * ex / kw[0]
-    wy = vy + w * ty + (z * tx - x * tz) + kt * ey / kw[1]
-    wz = vz + w * tz + (x * ty - y * tx) + gains.k_qy_rad_s2 * eyaw / kw[2]
+    am = gains.max_accel_rad_s2
+    if am[0] == math.inf and am[1] == math.inf and am[2] == math.inf:
+        fx, fy, fz = kt * ex / kw[0], kt * ey / kw[1], gains.k_qy_rad_s2 * eyaw / kw[2]
+    else:
+        fx, fy = _shaped(ex, kt, kw[0], am[0]), _shaped(ey, kt, kw[1], am[1])
+        fz = _shaped(eyaw, gains.k_qy_rad_s2, kw[2], am[2])
+    wx = vx + w * tx + (y * tz - z * ty) + fx
+    wy = vy + w * ty + (z * tx - x * tz) + fy
+    wz = vz + w * tz + (x * ty - y * tx) + fz
     lx, ly, lz = lim
     return (
         lx if wx > lx else (-lx if wx < -lx else wx),

@@ -14,6 +14,7 @@ adaptive saturation and dead-zone switched off (``ObserverGains.linear()``).
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -51,6 +52,23 @@ class RateLoop(Protocol):
     def update(self, gyro_rad_s: Vec3, rate_cmd_rad_s: Vec3, dt_s: float) -> Vec3: ...
     @property
     def disturbance_estimate_rad_s2(self) -> Vec3 | None: ...
+
+
+def for_inner_loop(cfg: ControllerConfig, max_rate_rad_s: Vec3,
+                   max_accel_rad_s2: Vec3) -> ControllerConfig:
+    """``cfg`` for an autopilot whose rate loop limits rate targets to ``max_rate_rad_s``
+    and their angular acceleration to ``max_accel_rad_s2`` (inf = no limit): the body-rate
+    setpoint limits become the smaller of ours and the autopilot's, and the attitude
+    feedback is shaped for the acceleration limit (``attitude.sqrt_controller``)."""
+    att = cfg.attitude
+    rate = tuple(min(a, b) for a, b in zip(att.max_rate_rad_s, max_rate_rad_s, strict=True))
+    pid_rate = tuple(min(a, b) for a, b in zip(cfg.pid.max_rate_rad_s, max_rate_rad_s,
+                                                  strict=True))
+    return dataclasses.replace(
+        cfg, attitude=dataclasses.replace(att, max_rate_rad_s=rate,
+                                          max_accel_rad_s2=tuple(max_accel_rad_s2)),
+        pid=dataclasses.replace(cfg.pid, max_rate_rad_s=pid_rate,
+                                max_accel_rad_s2=tuple(max_accel_rad_s2)))
 
 
 def make_position_controller(

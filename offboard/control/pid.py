@@ -25,7 +25,12 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from offboard.control.attitude import desired_attitude
+from offboard.control.attitude import (
+    SHAPED_ACCEL_MAX_RAD_S2,
+    SHAPED_ACCEL_MIN_RAD_S2,
+    desired_attitude,
+    sqrt_controller,
+)
 from offboard.control.rotation import q_body_z, q_conj, q_mul, q_normalize, q_rotate_inv
 from offboard.control.thrust_model import G_M_S2, ThrustModel
 from offboard.types import Quat, Reference, Setpoint, Vec3, VehicleState
@@ -45,6 +50,9 @@ class PidGains:
     min_thrust_fraction: MPC_THR_MIN as a fraction of hover thrust.
     att_p_per_s: MC_ROLL_P, MC_PITCH_P, MC_YAW_P (rad/s per rad).
     max_rate_rad_s: MC_ROLLRATE_MAX, MC_PITCHRATE_MAX, MC_YAWRATE_MAX.
+    max_accel_rad_s2: the autopilot's limit on its rate target's angular acceleration
+        (ArduPilot ATC_ACCEL_*_MAX; inf = none): the attitude P is then shaped by
+        ``attitude.sqrt_controller`` as in the tracking law.
     """
 
     pos_p_per_s: Vec3
@@ -57,6 +65,7 @@ class PidGains:
     min_thrust_fraction: float
     att_p_per_s: Vec3
     max_rate_rad_s: Vec3
+    max_accel_rad_s2: Vec3 = (math.inf, math.inf, math.inf)
 
 
 def _shortest_rotation(src: Vec3, dst: Vec3) -> Quat:
@@ -77,8 +86,10 @@ def _shortest_rotation(src: Vec3, dst: Vec3) -> Quat:
 
 def px4_attitude_rates(
     q: Quat, q_d: Quat, att_p: Vec3, yawspeed_ff_rad_s: float, max_rate: Vec3,
+    max_accel: Vec3 = (math.inf, math.inf, math.inf),
 ) -> Vec3:
-    """PX4 ``AttitudeControl::update``: body-rate setpoint (rad/s) from attitude error."""
+    """PX4 ``AttitudeControl::update``: body-rate setpoint (rad/s) from attitude error;
+    with a finite ``max_accel`` (rad/s^2) the P term is ``sqrt_controller``-shaped."""
     yaw_w = max(0.0, min(1.0, att_p[2] / att_p[0]))
     qd_red = _shortest_rotation(q_body_z(q), q_body_z(q_d))
     if abs(qd_red[1]) > 1.0 - 1e-5 or abs(qd_red[2]) > 1.0 - 1e-5:
@@ -97,7 +108,12 @@ def px4_attitude_rates(
     wz_body = q_rotate_inv(q, (0.0, 0.0, yawspeed_ff_rad_s))
     out = []
     for i in range(3):
-        r = s * qe[i + 1] * att_p[i] + wz_body[i]
+        angle = s * qe[i + 1]  # 2 q_e: the angle error about axis i (small-angle)
+        if max_accel[i] == math.inf:
+            r = angle * att_p[i] + wz_body[i]
+        else:
+            lim = min(SHAPED_ACCEL_MAX_RAD_S2, max(SHAPED_ACCEL_MIN_RAD_S2, 0.5 * max_accel[i]))
+            r = sqrt_controller(angle, att_p[i], lim) + wz_body[i]
         out.append(max(-max_rate[i], min(max_rate[i], r)))
     return (out[0], out[1], out[2])
 
@@ -177,7 +193,7 @@ class PidPositionController:
         zb = (-thr[0] / f_per_m, -thr[1] / f_per_m, -thr[2] / f_per_m)
         q_d, _, _ = desired_attitude(zb, ref.yaw_rad)
         rates = px4_attitude_rates(state.attitude_q, q_d, g.att_p_per_s, ref.yaw_rate_rad_s,
-                                   g.max_rate_rad_s)
+                                   g.max_rate_rad_s, g.max_accel_rad_s2)
         tm = self.thrust_model
         u = tm.to_normalized(f_per_m * self.mass)
         return Setpoint(state.t_s, rates, u, tm.to_newtons(u), q_d,

@@ -84,10 +84,3 @@ def set_mode_params(flavor: Flavor, mode: Mode) -> tuple[float, float, float]:
         return float(MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float(APM_MODES[mode]), 0.0
     main, sub = PX4_MODES[mode]
     return float(MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float(main), float(sub)
-
-
-def thrust_parameters(flavor: Flavor) -> tuple[str, str]:
-    """Names of (hover thrust, thrust-curve factor) parameters of ``flavor``."""
-    if flavor is Flavor.ARDUPILOT:
-        return "MOT_THST_HOVER", "MOT_THST_EXPO"
-    return "MPC_THR_HOVER", "THR_MDL_FAC"

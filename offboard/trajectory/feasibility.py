@@ -64,15 +64,21 @@ def check_feasibility(
     vehicle_max_thrust_n: float | None = None,
     mass_kg: float | None = None,
     dt_s: float = 0.01,
+    drag_coefficient_n_s2_m2: float = 0.0,
+    thrust_headroom: float = 1.0,
 ) -> list[str]:
     """The limits ``trajectory`` breaks, one line each; empty when it is feasible.
 
     Samples ``0, dt_s, ..., duration_s`` (the end included) and compares the peaks of
     speed, acceleration, tilt, jerk (when ``limits.max_jerk_m_s3`` is set) and, when
     both ``vehicle_max_thrust_n`` [N] and ``mass_kg`` [kg] are given, the needed
-    thrust-to-weight ratio ``|g e3 - a| / g`` against ``max_thrust / (m g)``. Each line
-    names the quantity, its peak, the time of the peak and the limit, e.g.
-    ``"peak speed 16.2 m/s at t = 5.30 s > max_speed_m_s = 15 m/s"``.
+    thrust-to-weight ratio against ``thrust_headroom * max_thrust / (m g)``: the thrust
+    vector ``m (a - g e3) + c |v| v`` (NED) with the quadratic drag
+    ``drag_coefficient_n_s2_m2`` (still air), and the fraction of the maximum the mixer
+    leaves for the collective when attitude control needs its share. Each line names the
+    quantity, its peak, the time of the peak and the limit, e.g.
+    ``"peak speed 16.2 m/s at t = 5.30 s > max_speed_m_s = 15 m/s"``; the thrust line
+    also says over which stretch of the trajectory it falls short, and by how much.
     """
     if dt_s <= 0.0 or not math.isfinite(dt_s):
         raise ValueError(f"dt_s = {dt_s:g} s must be > 0")
@@ -86,6 +92,10 @@ def check_feasibility(
             )
     n = max(1, math.ceil(trajectory.duration_s / dt_s))
     speed = accel = tilt = jerk = thrust = (-1.0, 0.0)  # (peak, time of peak)
+    k_drag = drag_coefficient_n_s2_m2 / mass_kg if mass_kg else 0.0
+    available = (thrust_headroom * vehicle_max_thrust_n / (mass_kg * G_M_S2)
+                 if vehicle_max_thrust_n is not None and mass_kg else math.inf)
+    short: list[float] = []  # sample times where the thrust falls short
     for i in range(n + 1):
         t = min(i * dt_s, trajectory.duration_s)
         ref = trajectory.sample(t)
@@ -97,7 +107,11 @@ def check_feasibility(
         j = math.sqrt(jn * jn + je * je + jd * jd)
         horizontal, vertical = math.hypot(an, ae), G_M_S2 - ad
         angle = math.atan2(horizontal, vertical)
-        ratio = math.hypot(horizontal, vertical) / G_M_S2
+        kd = k_drag * s  # drag acceleration per unit velocity [1/s]
+        ratio = math.sqrt((an + kd * vn) ** 2 + (ae + kd * ve) ** 2
+                          + (ad + kd * vd - G_M_S2) ** 2) / G_M_S2
+        if ratio > available:
+            short.append(t)
         if s > speed[0]:
             speed = (s, t)
         if a > accel[0]:
@@ -131,11 +145,14 @@ def check_feasibility(
             f"{limits.max_jerk_m_s3:g} m/s^3"
         )
     if vehicle_max_thrust_n is not None and mass_kg is not None:
-        available = vehicle_max_thrust_n / (mass_kg * G_M_S2)
         if thrust[0] > available:
+            drag = (f", drag {drag_coefficient_n_s2_m2:g} N s^2/m^2"
+                    if drag_coefficient_n_s2_m2 else "")
             problems.append(
                 f"thrust-to-weight needed {thrust[0]:.2f} at t = {thrust[1]:.2f} s > "
-                f"available {available:.2f} (max thrust {vehicle_max_thrust_n:g} N, "
-                f"mass {mass_kg:g} kg)"
+                f"available {available:.2f} (short by {thrust[0] - available:.2f} g over "
+                f"t = {short[0]:.2f} .. {short[-1]:.2f} s; max thrust "
+                f"{vehicle_max_thrust_n:.3g} N x headroom {thrust_headroom:g}, mass "
+                f"{mass_kg:g} kg{drag})"
             )
     return problems

@@ -7,7 +7,7 @@ from __future__ import annotations
 from offboard.config.world import SensorConfig, WindConfig
 from offboard.control.cascade import ControllerConfig
 from offboard.mavlink.dialect import Flavor, Mode
-from sitl_plant.autopilot.ardupilot import ArduPilotAutopilot
+from sitl_plant.autopilot.ardupilot import FAST_STARTUP, ArduPilotAutopilot, Startup
 from sitl_plant.autopilot.base import (
     CMD_DO_SET_MODE,
     ESTIMATOR_INIT_S,
@@ -34,9 +34,15 @@ AUTOPILOTS: dict[Flavor, type[Autopilot]] = {
 
 def make_autopilot(flavor: Flavor | str, vehicle: VehicleParams, cfg: ControllerConfig,
                    seed: int = 0, sensors: SensorConfig | None = None,
-                   wind: WindConfig | None = None) -> Autopilot:
-    """The emulated autopilot of ``flavor`` ("px4" or "ardupilot") flying ``vehicle``."""
-    return AUTOPILOTS[Flavor(flavor)](vehicle, cfg, seed, sensors, wind)
+                   wind: WindConfig | None = None, startup: Startup | None = None
+                   ) -> Autopilot:
+    """The emulated autopilot of ``flavor`` ("px4" or "ardupilot") flying ``vehicle``;
+    ``startup``: ArduPilot's boot/EKF schedule (default ``FAST_STARTUP``)."""
+    flavor = Flavor(flavor)
+    if flavor is Flavor.ARDUPILOT:
+        return ArduPilotAutopilot(vehicle, cfg, seed, sensors, wind,
+                                  startup=startup or FAST_STARTUP)
+    return Px4Autopilot(vehicle, cfg, seed, sensors, wind)
 
 
 __all__ = [

@@ -13,7 +13,7 @@ import math
 from dataclasses import dataclass
 
 from offboard.control.pid import px4_attitude_rates
-from offboard.control.rotation import q_body_z, q_normalize
+from offboard.control.rotation import q_body_z, q_conj, q_mul, q_normalize
 from offboard.control.thrust_model import G_M_S2
 from offboard.mavlink.dialect import APM_MODES, Flavor, Mode
 from offboard.types import ZERO3, Quat, Vec3
@@ -39,6 +39,168 @@ SET_ATTITUDE_TARGET whose used quaternion fails it (``GCS_MAVLink_Copter.cpp``).
 
 _MODES: dict[Mode, int] = dict(APM_MODES)
 _BY_NUMBER = {v: k for k, v in _MODES.items()}
+CDEG = math.radians(0.01)  # centidegrees -> rad
+ACCEL_RP_CONTROLLER_MIN = math.radians(40.0)  # AC_ATTITUDE_ACCEL_RP_CONTROLLER_MIN_RADSS
+ACCEL_RP_CONTROLLER_MAX = math.radians(720.0)
+ACCEL_Y_CONTROLLER_MIN = math.radians(10.0)  # AC_ATTITUDE_ACCEL_Y_CONTROLLER_MIN_RADSS
+ACCEL_Y_CONTROLLER_MAX = math.radians(120.0)
+ARMING_DELAY_S = 2.0
+"""ArduCopter's ARMING_DELAY_SEC: the motors stay stopped this long after arming, whatever
+is commanded (measured on SITL: outputs at 1000 us for 2.0 s with thrust 0.5 in GUIDED)."""
+ARM_FAILED = 4  # MAV_RESULT_FAILED: ArduPilot's answer to an arm its checks refuse
+
+
+@dataclass(frozen=True, slots=True)
+class Startup:
+    """ArduPilot's boot and EKF start-up, in simulated seconds from power-on. Measured on
+    ArduCopter SITL (``../shared/ardupilot-sitl/``, V4.7.0-dev, speedup 1): "ArduPilot
+    Ready" at 2.5 s (HEARTBEAT MAV_STATE_BOOT before), GPS 3-D fix at 10.1 s, EKF origin
+    (GPS_GLOBAL_ORIGIN, HOME_POSITION) at 20.0 s, "EKF3 IMU0 is using GPS" and the first
+    LOCAL_POSITION_NED at 41.7 s, the SYS_STATUS pre-arm bit healthy at 42.5 s; arming
+    ("Arm: Need Position Estimate", MAV_RESULT_FAILED) refused before. :meth:`scaled`
+    keeps these proportions for a shorter start (tests)."""
+
+    boot_s: float = 2.5
+    gps_fix_s: float = 10.1
+    origin_s: float = 20.0
+    position_s: float = 41.7
+
+    @classmethod
+    def scaled(cls, position_s: float) -> Startup:
+        """The measured schedule compressed so the position estimate arrives at
+        ``position_s`` (boot kept at most 2.5 s)."""
+        m = cls()
+        k = position_s / m.position_s
+        return cls(min(m.boot_s, 0.06 * position_s), m.gps_fix_s * k, m.origin_s * k,
+                   position_s)
+
+
+FAST_STARTUP = Startup.scaled(0.5)
+"""The default for in-process use (lockstep tests): position after 0.5 s, as the PX4
+flavour; ``sitl-plant --flavor ardupilot`` defaults to the measured :class:`Startup`."""
+
+
+RATE_PID_DEFAULTS = {  # (P, I, D, IMAX, FLTT, FLTD) as ArduCopter SITL reports them
+    "RLL": (0.135, 0.135, 0.0036, 0.5, 20.0, 20.0),
+    "PIT": (0.135, 0.135, 0.0036, 0.5, 20.0, 20.0),
+    "YAW": (0.3, 0.02, 0.0, 0.5, 20.0, 20.0),
+}
+
+
+class RateController:
+    """ArduPilot's body-rate path (``AC_AttitudeControl::input_rate_bf_roll_pitch_yaw``,
+    ``attitude_controller_run_quat``, ``AC_AttitudeControl_Multi::rate_controller_run``)
+    at the plant's 1 kHz (ArduCopter runs it at 400 Hz):
+
+    1. input shaping: each axis' rate target moves towards the command by at most
+       ``ATC_ACCEL_*_MAX`` dt (a pure slew limit, as with the default time constant 0;
+       0 = no limit) and is clamped to ``ATC_RATE_*_MAX`` (0 = none);
+    2. the shaped rate is integrated into an attitude target, and the attitude error
+       adds ``sqrt_controller(error, ATC_ANG_*_P, clamp(ACCEL/2, ...))``: rate commands are
+       flown with attitude hold;
+    3. rate PIDs (``ATC_RAT_*_P/I/D/IMAX``, target and derivative low-passed at
+       ``ATC_RAT_*_FLTT``/``FLTD``), output -1..1 per axis, which the mixer turns into
+       torque with its factors (+-0.5 per motor): roll/pitch torque ``out * 2 a T_motor``
+       (``a`` the roll/pitch lever), yaw ``out * 2 c_r T_motor``.
+    """
+
+    def __init__(self, vehicle: VehicleParams) -> None:
+        t_motor = vehicle.max_thrust_n / 4.0
+        a = vehicle.arm_moment_m
+        self.torque_scale = (2.0 * a * t_motor, 2.0 * a * t_motor,
+                             2.0 * vehicle.torque_ratio_m * t_motor)
+        self.reset()
+
+    def reset(self, attitude_q: Quat = (1.0, 0.0, 0.0, 0.0)) -> None:
+        self.rate_target: list[float] = [0.0, 0.0, 0.0]
+        self.q_target = attitude_q
+        self._integ = [0.0, 0.0, 0.0]
+        self._tgt_f = [0.0, 0.0, 0.0]
+        self._err_prev = [0.0, 0.0, 0.0]
+        self._d_f = [0.0, 0.0, 0.0]
+
+    def update(self, cmd: Vec3, meas: Measurement, params: dict[str, float],
+               dt: float) -> Vec3:
+        """Body torque [N m] for the body-rate command ``cmd`` [rad/s]."""
+        accel = (params["ATC_ACCEL_R_MAX"] * CDEG, params["ATC_ACCEL_P_MAX"] * CDEG,
+                 params["ATC_ACCEL_Y_MAX"] * CDEG)
+        rmax = (params["ATC_RATE_R_MAX"], params["ATC_RATE_P_MAX"], params["ATC_RATE_Y_MAX"])
+        w_t = self.rate_target
+        for i in range(3):
+            c = cmd[i]
+            if rmax[i] > 0.0:
+                lim = math.radians(rmax[i])
+                c = max(-lim, min(lim, c))
+            if accel[i] > 0.0:
+                step = accel[i] * dt
+                c = w_t[i] + max(-step, min(step, c - w_t[i]))
+            w_t[i] = c
+        # Attitude target integrated with the shaped rates (body frame), then held.
+        qt = q_mul(self.q_target, _q_exp(w_t, dt))
+        self.q_target = q_normalize(qt)
+        qw, qx, qy, qz = q_mul(q_conj(meas.attitude_q), self.q_target)
+        sgn = 2.0 if qw >= 0.0 else -2.0
+        err = (sgn * qx, sgn * qy, sgn * qz)  # small-angle rotation vector, body frame
+        ang_p = (params["ATC_ANG_RLL_P"], params["ATC_ANG_PIT_P"], params["ATC_ANG_YAW_P"])
+        rate_sp = []
+        for i in range(3):
+            lo, hi = ((ACCEL_Y_CONTROLLER_MIN, ACCEL_Y_CONTROLLER_MAX) if i == 2
+                      else (ACCEL_RP_CONTROLLER_MIN, ACCEL_RP_CONTROLLER_MAX))
+            a_lim = min(hi, max(lo, 0.5 * accel[i])) if accel[i] > 0.0 else 0.0
+            rate_sp.append(w_t[i] + sqrt_controller(err[i], ang_p[i], a_lim, dt))
+        # Rate PIDs (AC_PID::update_all): filtered target, derivative on the error.
+        out = []
+        for i, axis in enumerate(("RLL", "PIT", "YAW")):
+            kp, ki, kd = (params[f"ATC_RAT_{axis}_P"], params[f"ATC_RAT_{axis}_I"],
+                          params[f"ATC_RAT_{axis}_D"])
+            imax = params[f"ATC_RAT_{axis}_IMAX"]
+            a_t = _lpf_alpha(params[f"ATC_RAT_{axis}_FLTT"], dt)
+            a_d = _lpf_alpha(params[f"ATC_RAT_{axis}_FLTD"], dt)
+            self._tgt_f[i] += a_t * (rate_sp[i] - self._tgt_f[i])
+            e = self._tgt_f[i] - meas.gyro_rad_s[i]
+            self._d_f[i] += a_d * ((e - self._err_prev[i]) / dt - self._d_f[i])
+            self._err_prev[i] = e
+            self._integ[i] = max(-imax, min(imax, self._integ[i] + ki * e * dt))
+            out.append(max(-1.0, min(1.0, kp * e + self._integ[i] + kd * self._d_f[i])))
+        s = self.torque_scale
+        return (out[0] * s[0], out[1] * s[1], out[2] * s[2])
+
+
+def sqrt_controller(error: float, p: float, second_ord_lim: float, dt: float) -> float:
+    """``AP_Math/control.cpp`` ``sqrt_controller``: P near zero, the square root of the
+    distance beyond ``second_ord_lim / p^2``, and never more than ``|error| / dt``.
+    (The companion has its own copy of this law; the plant keeps ArduPilot's.)"""
+    if second_ord_lim <= 0.0 or p == 0.0:
+        correction = error * p
+    else:
+        linear_dist = second_ord_lim / (p * p)
+        if error > linear_dist:
+            correction = math.sqrt(2.0 * second_ord_lim * (error - linear_dist / 2.0))
+        elif error < -linear_dist:
+            correction = -math.sqrt(2.0 * second_ord_lim * (-error - linear_dist / 2.0))
+        else:
+            correction = error * p
+    if dt > 0.0:
+        bound = abs(error) / dt
+        correction = max(-bound, min(bound, correction))
+    return correction
+
+
+def _lpf_alpha(cutoff_hz: float, dt: float) -> float:
+    if cutoff_hz <= 0.0:
+        return 1.0
+    rc = 1.0 / (2.0 * math.pi * cutoff_hz)
+    return dt / (dt + rc)
+
+
+def _q_exp(w: list[float], dt: float) -> Quat:
+    """The rotation of body rates ``w`` [rad/s] over ``dt`` as a quaternion."""
+    rx, ry, rz = w[0] * dt, w[1] * dt, w[2] * dt
+    angle = math.sqrt(rx * rx + ry * ry + rz * rz)
+    if angle < 1e-12:
+        return (1.0, 0.5 * rx, 0.5 * ry, 0.5 * rz)
+    k = math.sin(0.5 * angle) / angle
+    return (math.cos(0.5 * angle), k * rx, k * ry, k * rz)
 
 
 @dataclass(frozen=True, slots=True)
@@ -63,11 +225,48 @@ class ArduPilotAutopilot(Autopilot):
     initial_mode = Mode.MANUAL
     land_disarm_s = 1.0  # the land detector's disarm delay
 
+    def __init__(self, vehicle: VehicleParams, cfg, seed: int = 0, sensors=None, wind=None,
+                 startup: Startup = FAST_STARTUP) -> None:
+        self.startup = startup
+        self.rate_controller = RateController(vehicle)
+        self._booted = False
+        self._origin_announced = False
+        self._position_announced = False
+        super().__init__(vehicle, cfg, seed, sensors, wind)
+
+    # -- start-up (Startup) -----------------------------------------------------------
+
+    @property
+    def booting(self) -> bool:
+        return self.t_s < self.startup.boot_s
+
+    @property
+    def position_valid(self) -> bool:
+        return self.t_s >= self.startup.position_s
+
+    @property
+    def origin_valid(self) -> bool:
+        return self.t_s >= self.startup.origin_s
+
+    @property
+    def gps_fix_type(self) -> int:
+        return 6 if self.t_s >= self.startup.gps_fix_s else 0  # SITL reports RTK fixed
+
+    @property
+    def estimator_flags(self) -> int:
+        """EKF_STATUS_REPORT flags as ArduCopter SITL reported them: 1024 (uninitialized)
+        before boot, 167 (attitude, velocities, vertical position, constant-position mode)
+        until the position estimate, then 831 (adds relative/absolute horizontal
+        position and their predictions)."""
+        if self.booting:
+            return 1024
+        return 831 if self.position_valid else 167
+
     @classmethod
     def param_specs(cls, vehicle: VehicleParams) -> dict[str, ParamSpec]:
         # MOT_THST_HOVER defaults to the vehicle's true value, as if MOT_HOVER_LEARN had
         # converged.
-        hover = round(vehicle.hover_thrust_normalized, 4)
+        hover = round(vehicle.hover_thrust_linear, 4)
         return {
             "MOT_THST_HOVER": ParamSpec(hover, 0.2, 0.8, False, "hover thrust, normalized"),
             "MOT_THST_EXPO": ParamSpec(vehicle.thrust_curve_factor, -1.0, 1.0, False,
@@ -75,6 +274,25 @@ class ArduPilotAutopilot(Autopilot):
             "GUID_OPTIONS": ParamSpec(0, 0, 1023, True, "guided options bitmask"),
             "GUID_TIMEOUT": ParamSpec(3.0, 0.1, 5.0, False, "guided setpoint timeout in s"),
             "ANGLE_MAX": ParamSpec(3000, 1000, 8000, True, "max lean angle in centidegrees"),
+            # AC_AttitudeControl: defaults as ArduCopter SITL reports them (4.7.0-dev).
+            "ATC_ANGLE_BOOST": ParamSpec(1, 0, 1, True, "angle boost: thrust / cos(tilt)"),
+            "ATC_ACCEL_R_MAX": ParamSpec(110000, 0, 180000, False,
+                                         "roll rate-target accel limit, cdeg/s^2 (0 none)"),
+            "ATC_ACCEL_P_MAX": ParamSpec(110000, 0, 180000, False,
+                                         "pitch rate-target accel limit, cdeg/s^2 (0 none)"),
+            "ATC_ACCEL_Y_MAX": ParamSpec(27000, 0, 72000, False,
+                                         "yaw rate-target accel limit, cdeg/s^2 (0 none)"),
+            "ATC_RATE_R_MAX": ParamSpec(0, 0, 1080, False, "roll rate limit, deg/s (0 none)"),
+            "ATC_RATE_P_MAX": ParamSpec(0, 0, 1080, False, "pitch rate limit, deg/s (0 none)"),
+            "ATC_RATE_Y_MAX": ParamSpec(0, 0, 1080, False, "yaw rate limit, deg/s (0 none)"),
+            "ATC_INPUT_TC": ParamSpec(0.15, 0.0, 1.0, False, "attitude input time constant"),
+            "ATC_ANG_RLL_P": ParamSpec(4.5, 3.0, 12.0, False, "roll angle P"),
+            "ATC_ANG_PIT_P": ParamSpec(4.5, 3.0, 12.0, False, "pitch angle P"),
+            "ATC_ANG_YAW_P": ParamSpec(4.5, 3.0, 12.0, False, "yaw angle P"),
+            **{f"ATC_RAT_{axis}_{k}": ParamSpec(v, 0.0, hi, False, f"{axis} rate PID {k}")
+               for axis, gains in RATE_PID_DEFAULTS.items()
+               for (k, hi), v in zip((("P", 2.0), ("I", 2.0), ("D", 0.1), ("IMAX", 1.0),
+                                      ("FLTT", 100.0), ("FLTD", 100.0)), gains, strict=True)},
         }
 
     @property
@@ -143,6 +361,9 @@ class ArduPilotAutopilot(Autopilot):
     def _attitude_control(self, step: int, meas: Measurement) -> None:
         if step % OUTER_EVERY:
             return
+        if self.motors_held():
+            self._climb_int = 0.0  # nothing flies yet: no climb-rate wind-up
+            self.rate_controller.reset(meas.attitude_q)
         sp = self._attitude_sp
         dt = OUTER_EVERY * PLANT_DT_S
         if self.t_s - sp.t_s > self.params["GUID_TIMEOUT"]:
@@ -180,13 +401,63 @@ class ArduPilotAutopilot(Autopilot):
             r33 = max(0.3, q_body_z(meas.attitude_q)[2])
             thrust_n = self.vehicle.mass_kg * (G_M_S2 - a_down) / r33
             u = self._pos_ctrl.thrust_model.to_normalized(thrust_n)
+        else:  # set_throttle_out(thrust, apply_angle_boost = true): mode_guided.cpp
+            u = min(1.0, u * self.angle_boost(meas))
         self._thrust_u = u
 
 
-    def _builtin_thrust_and_tilt(self) -> tuple[float, float, float]:
-        p = self.params
-        return (p["MOT_THST_HOVER"], min(1.0, max(0.0, p["MOT_THST_EXPO"])),
-                math.radians(p["ANGLE_MAX"] / 100.0))
+    # -- inner loop (RateController), start-up rules --------------------------------------
+
+    no_position_result = ARM_FAILED
+    no_position_text = "Arm: Need Position Estimate"
+
+    def _rate_control(self, meas: Measurement) -> Vec3:
+        return self.rate_controller.update(self._rate_cmd, meas, self.params, PLANT_DT_S)
+
+    def _rate_applied(self, alloc) -> None:
+        pass  # ArduPilot's PIDs take no torque feedback
+
+    def motors_held(self) -> bool:
+        return self.t_s - self.armed_at_s < ARMING_DELAY_S
+
+    def _motor_outputs(self, rotor_speeds_rad_s: tuple[float, ...]) -> tuple[float, ...]:
+        if self.motors_held():
+            return (0.0, 0.0, 0.0, 0.0)  # motors held off after arming
+        return super()._motor_outputs(rotor_speeds_rad_s)
+
+    def _start_flying(self) -> None:
+        super()._start_flying()
+        self.rate_controller.reset(self.measurement.attitude_q)
+
+    def _supervise_setpoints(self, t: float) -> None:
+        if not self._booted and t >= self.startup.boot_s:
+            # init_ardupilot ends by setting the initial mode: a mode set while booting
+            # does not survive it.
+            self._booted = True
+            if self.mode is not self.initial_mode:
+                self.mode = self.initial_mode
+            self._note(6, "ArduPilot Ready")
+        if self.origin_valid and not self._origin_announced:
+            self._origin_announced = True
+            self._note(6, "EKF3 IMU0 origin set")
+        if self.position_valid and not self._position_announced:
+            self._position_announced = True
+            self._note(6, "EKF3 IMU0 is using GPS")
+
+    def angle_boost(self, meas: Measurement) -> float:
+        """``get_throttle_boosted``'s factor: ``clamp(10 c, 0, 1) / clamp(c, 0.1, 1)`` with
+        ``c = cos(roll) cos(pitch)`` measured; 1 when ATC_ANGLE_BOOST is off."""
+        if not self.params["ATC_ANGLE_BOOST"]:
+            return 1.0
+        c = q_body_z(meas.attitude_q)[2]
+        return min(1.0, max(0.0, 10.0 * c)) / min(1.0, max(0.1, c))
+
+    def _builtin_hover_and_tilt(self) -> tuple[float, float]:
+        return self.params["MOT_THST_HOVER"], math.radians(self.params["ANGLE_MAX"] / 100.0)
+
+    def _curve_param(self) -> float:
+        # Thrust_Linearization::thrust_to_actuator, after the mixer
+        return self.params["MOT_THST_EXPO"]
 
     def _takeoff_denial(self) -> CommandResult | None:
         if self.mode is not Mode.OFFBOARD:

@@ -239,6 +239,7 @@ class Autopilot:
         self.params: dict[str, float] = {k: s.default for k, s in self._specs.items()}
         self._pos_ctrl = self._make_pos_ctrl()
         self.armed = False
+        self.armed_at_s = -math.inf
         self.mode = self.initial_mode
         self.airborne = False
         # (MAV_SEVERITY, text), drained by the links; bounded for lockstep use without one
@@ -255,7 +256,6 @@ class Autopilot:
         self._attitude_sp: Any = None  # the flavour's attitude/rate setpoint
         self._position_sp: PositionTarget | None = None
         self._climb_int = 0.0
-        self._stream_start_s: float | None = None
         self._last_sp_s: float | None = None
         self._att_echo: AttitudeTargetEcho | None = None
         self._pos_echo: PositionTargetEcho | None = None
@@ -301,11 +301,13 @@ class Autopilot:
         else:
             fly = False
         if fly:
-            tau = self.rate_loop.update(meas.gyro_rad_s, self._rate_cmd, PLANT_DT_S)
-            thrust_n = self.vehicle.thrust_from_normalized(min(1.0, max(0.0, self._thrust_u)))
+            tau = self._rate_control(meas)
+            # Setpoint thrust is linear thrust, a fraction of the maximum (both autopilots);
+            # the mixer splits it, then the output stage applies the thrust curve per motor.
+            thrust_n = self.vehicle.max_thrust_n * min(1.0, max(0.0, self._thrust_u))
             alloc = self.allocator.allocate(thrust_n, tau)
-            self.rate_loop.applied(alloc.torque_n_m, alloc.saturated)
-            rotor_cmd = alloc.rotor_speeds_rad_s
+            self._rate_applied(alloc)
+            rotor_cmd = self._motor_outputs(alloc.rotor_speeds_rad_s)
         if not self.armed and not self._spun_down:
             self._apply_motor_efficiency()
         self.wind.step(PLANT_DT_S)
@@ -393,15 +395,15 @@ class Autopilot:
         if self.armed:
             return CommandResult(RESULT_ACCEPTED)
         if not force:
-            if self.t_s < ESTIMATOR_INIT_S:
-                return self._refuse(RESULT_TEMPORARILY_REJECTED,
-                                    "Arming denied: no position estimate yet")
+            if not self.position_valid:
+                return self._refuse(self.no_position_result, self.no_position_text)
             if self.mode in (Mode.LAND, Mode.RTL):
                 return self._refuse(RESULT_DENIED, "Arming denied: mode not armable")
             denial = self._arm_denial()
             if denial is not None:
                 return denial
         self.armed = True
+        self.armed_at_s = self.t_s
         self._landed_since = self.t_s
         self._apply_motor_efficiency()
         self._note(6, "Armed")
@@ -524,6 +526,33 @@ class Autopilot:
 
     # -- the flavour's rules (overridden in px4.py / ardupilot.py) ------------------------
 
+    no_position_result: ClassVar[int] = RESULT_TEMPORARILY_REJECTED
+    no_position_text: ClassVar[str] = "Arming denied: no position estimate yet"
+
+    @property
+    def booting(self) -> bool:
+        """HEARTBEAT says MAV_STATE_BOOT."""
+        return False
+
+    @property
+    def position_valid(self) -> bool:
+        """The estimator has a local position (LOCAL_POSITION_NED is sent, arming allowed)."""
+        return self.t_s >= ESTIMATOR_INIT_S
+
+    @property
+    def origin_valid(self) -> bool:
+        """The estimator has a geodetic origin (GPS_GLOBAL_ORIGIN, HOME_POSITION)."""
+        return self.position_valid
+
+    @property
+    def gps_fix_type(self) -> int:
+        return 3  # GPS_FIX_TYPE_3D_FIX
+
+    @property
+    def estimator_flags(self) -> int | None:
+        """EKF_STATUS_REPORT flags, for a flavour that sends it (None: not sent)."""
+        return None
+
     @classmethod
     def param_specs(cls, vehicle: VehicleParams) -> dict[str, ParamSpec]:
         """The parameters this flavour serves, with defaults for ``vehicle``."""
@@ -537,8 +566,12 @@ class Autopilot:
         """Fly ``_attitude_sp`` (set by ``set_attitude_target``) at plant step ``step``."""
         raise NotImplementedError
 
-    def _builtin_thrust_and_tilt(self) -> tuple[float, float, float]:
-        """(hover thrust, thrust-curve factor, max tilt [rad]) of the built-in controller."""
+    def _builtin_hover_and_tilt(self) -> tuple[float, float]:
+        """(hover thrust, max tilt [rad]) of the built-in controller."""
+        raise NotImplementedError
+
+    def _curve_param(self) -> float:
+        """The autopilot's thrust-curve parameter (THR_MDL_FAC / MOT_THST_EXPO)."""
         raise NotImplementedError
 
     def _arm_denial(self) -> CommandResult | None:
@@ -565,10 +598,39 @@ class Autopilot:
     # -- internals -----------------------------------------------------------------------
 
     def _make_pos_ctrl(self) -> PidPositionController:
-        hover, fac, tilt = self._builtin_thrust_and_tilt()
+        # The autopilot's own position controller (takeoff, hold, land) outputs linear
+        # thrust scaled by its hover parameter, as PX4's and ArduPilot's do.
+        hover, tilt = self._builtin_hover_and_tilt()
         gains = dataclasses.replace(self.builtin_cfg.pid, max_tilt_rad=tilt)
         return PidPositionController(self.vehicle.mass_kg,
-                                     ThrustModel(self.vehicle.mass_kg, hover, fac), gains)
+                                     ThrustModel(self.vehicle.mass_kg, hover), gains)
+
+    def _rate_control(self, meas: Measurement) -> Vec3:
+        """The inner loop: body torque [N m] for ``_rate_cmd`` (default: the paper's
+        rotational subsystem, ANESO (31) + (36))."""
+        return self.rate_loop.update(meas.gyro_rad_s, self._rate_cmd, PLANT_DT_S)
+
+    def _rate_applied(self, alloc) -> None:
+        self.rate_loop.applied(alloc.torque_n_m, alloc.saturated)
+
+    def _motor_outputs(self, rotor_speeds_rad_s: tuple[float, ...]) -> tuple[float, ...]:
+        """Output stage and motors: each rotor's share of linear thrust (the mixer's) goes
+        through the autopilot's inverse thrust curve (``_curve_param``) to an actuator
+        command, which the motor turns into thrust by its *true* curve
+        (``VehicleParams.thrust_fraction``). Rotor speeds out [rad/s]; linear when the
+        parameter matches the motors, off by the mismatch when it does not."""
+        p = self._curve_param()
+        v = self.vehicle
+        if p == v.thrust_curve_factor:
+            return rotor_speeds_rad_s
+        w_max = v.rotor_speed_max_rad_s
+        b = 1.0 - p
+        out = []
+        for w in rotor_speeds_rad_s:
+            r = (w / w_max) ** 2  # linear thrust fraction asked of this motor
+            a = 2.0 * r / (b + math.sqrt(max(0.0, b * b + 4.0 * p * r)))  # p a^2 + b a = r
+            out.append(w_max * math.sqrt(max(0.0, v.thrust_fraction(min(1.0, a)))))
+        return tuple(out)
 
     def _note(self, severity: int, text: str) -> None:
         self.status_texts.append((severity, text))
@@ -601,7 +663,15 @@ class Autopilot:
         self._ref_vz = 0.0
         self._target_yaw = yaw_of(m.attitude_q)
 
+    def motors_held(self) -> bool:
+        """The motors are held stopped whatever is commanded (ArduPilot's arming delay)."""
+        return False
+
     def _position_control(self, meas) -> None:
+        if self.motors_held():  # a take-off starts when the motors may run
+            self._pos_ctrl.reset()
+            self._rate_cmd, self._thrust_u = ZERO3, 0.0
+            return
         dt = OUTER_EVERY * PLANT_DT_S
         z = self._ref_z + self._ref_vz * dt
         vz = self._ref_vz

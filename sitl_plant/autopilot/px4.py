@@ -68,7 +68,7 @@ class Px4Autopilot(Autopilot):
     def param_specs(cls, vehicle: VehicleParams) -> dict[str, ParamSpec]:
         # The hover thrust defaults to the vehicle's true value, as if PX4's hover-thrust
         # estimator had converged.
-        hover = round(vehicle.hover_thrust_normalized, 4)
+        hover = round(vehicle.hover_thrust_linear, 4)
         return {
             "MPC_THR_HOVER": ParamSpec(hover, 0.1, 0.8, False, "hover thrust, normalized"),
             "THR_MDL_FAC": ParamSpec(vehicle.thrust_curve_factor, 0.0, 1.0, False,
@@ -76,6 +76,11 @@ class Px4Autopilot(Autopilot):
             "COM_OF_LOSS_T": ParamSpec(1.0, 0.0, 60.0, False, "offboard loss timeout in s"),
             "COM_OBL_RC_ACT": ParamSpec(0, 0, 7, True, "offboard loss action"),
             "MPC_TILTMAX_AIR": ParamSpec(45.0, 20.0, 89.0, False, "max tilt in deg"),
+            # mc_att_control_params.c: bound PX4's own attitude controller, not offboard
+            # body rates (mavlink_receiver.cpp passes those on unclamped).
+            "MC_ROLLRATE_MAX": ParamSpec(220.0, 0.0, 1800.0, False, "max roll rate, deg/s"),
+            "MC_PITCHRATE_MAX": ParamSpec(220.0, 0.0, 1800.0, False, "max pitch rate, deg/s"),
+            "MC_YAWRATE_MAX": ParamSpec(200.0, 0.0, 1800.0, False, "max yaw rate, deg/s"),
         }
 
     @property
@@ -84,10 +89,12 @@ class Px4Autopilot(Autopilot):
 
     @property
     def offboard_stream_ok(self) -> bool:
-        """PX4's proof of life: setpoints at > 2 Hz for more than 1 s."""
-        t = self.t_s
-        return (self._stream_start_s is not None and self._last_sp_s is not None
-                and t - self._last_sp_s < 0.5 and t - self._stream_start_s > 1.0)
+        """Offboard is available while a setpoint newer than COM_OF_LOSS_T exists
+        (``HealthAndArmingChecks/checks/offboardCheck.cpp``: no minimum stream history,
+        whatever the docs' "proof of life" says; MAVSDK's examples start offboard right
+        after the first setpoint)."""
+        return (self._last_sp_s is not None
+                and self.t_s - self._last_sp_s <= self.params["COM_OF_LOSS_T"])
 
     def set_custom_mode(self, custom_mode: int) -> CommandResult:
         main_mode = (custom_mode >> 16) & 0xFF
@@ -137,8 +144,6 @@ class Px4Autopilot(Autopilot):
             if type_mask & 4:
                 rates = (rates[0], rates[1], 0.0)
         t = self.t_s
-        if self._last_sp_s is None or t - self._last_sp_s >= 0.5:  # gap: < 2 Hz
-            self._stream_start_s = t
         self._last_sp_s = t
         u = min(1.0, max(0.0, thrust))
         self._attitude_sp = RateSetpoint(rates, u, t, q_d, type_mask)
@@ -167,9 +172,11 @@ class Px4Autopilot(Autopilot):
         if self._thrust_u > 0.0 and not self.airborne:
             self._start_flying()
 
-    def _builtin_thrust_and_tilt(self) -> tuple[float, float, float]:
-        p = self.params
-        return p["MPC_THR_HOVER"], p["THR_MDL_FAC"], math.radians(p["MPC_TILTMAX_AIR"])
+    def _builtin_hover_and_tilt(self) -> tuple[float, float]:
+        return self.params["MPC_THR_HOVER"], math.radians(self.params["MPC_TILTMAX_AIR"])
+
+    def _curve_param(self) -> float:
+        return self.params["THR_MDL_FAC"]  # inverted in PX4's output stage (mixer_module)
 
     def _arm_denial(self) -> CommandResult | None:
         if self.mode is Mode.OFFBOARD and not self.offboard_stream_ok:
@@ -183,10 +190,7 @@ class Px4Autopilot(Autopilot):
         return None
 
     def _accept_position_target(self) -> bool:
-        t = self.t_s  # a position target is an offboard signal too
-        if self._last_sp_s is None or t - self._last_sp_s >= 0.5:
-            self._stream_start_s = t
-        self._last_sp_s = t
+        self._last_sp_s = self.t_s  # a position target is an offboard signal too
         return True
 
     def _mode_after_disarm(self) -> Mode:

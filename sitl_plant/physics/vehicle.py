@@ -119,9 +119,10 @@ class VehicleParams:
         return math.sqrt(self.weight_n / (4.0 * self.thrust_coeff_n_s2_rad2))
 
     @property
-    def hover_thrust_normalized(self) -> float:
-        """Normalized collective thrust u in 0..1 whose thrust curve gives m g."""
-        return self.normalized_from_thrust(self.weight_n)
+    def hover_thrust_linear(self) -> float:
+        """Hover thrust as a fraction of the maximum, ``m g / T_max``: the linear units of
+        PX4's MPC_THR_HOVER and ArduPilot's MOT_THST_HOVER."""
+        return self.weight_n / self.max_thrust_n
 
     @property
     def arm_moment_m(self) -> float:
@@ -140,21 +141,12 @@ class VehicleParams:
             (c_r, c_r, -c_r, -c_r),
         )
 
-    def thrust_from_normalized(self, u: float) -> float:
-        """Collective thrust [N] for normalized command u in 0..1: T_max (f u^2 + (1-f) u)."""
+    def thrust_fraction(self, actuator: float) -> float:
+        """The motor's true thrust for an actuator command in 0..1, as a fraction of its
+        maximum: ``f a^2 + (1 - f) a`` (the ESC and motor; the autopilot inverts its own
+        model of this curve before it outputs ``a``)."""
         f = self.thrust_curve_factor
-        return self.max_thrust_n * (f * u * u + (1.0 - f) * u)
-
-    def normalized_from_thrust(self, thrust_n: float) -> float:
-        """Inverse of :meth:`thrust_from_normalized`, for thrust in 0..max_thrust_n.
-
-        Solves f u^2 + (1-f) u = h in the cancellation-free form 2h / (b + sqrt(b^2 + 4fh)),
-        b = 1 - f, which also holds for f = 0.
-        """
-        f = self.thrust_curve_factor
-        b = 1.0 - f
-        h = thrust_n / self.max_thrust_n
-        return 2.0 * h / (b + math.sqrt(b * b + 4.0 * f * h))
+        return f * actuator * actuator + (1.0 - f) * actuator
 
 
 def _allowed(key: str) -> str:

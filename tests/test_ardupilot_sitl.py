@@ -1,0 +1,212 @@
+"""``offboard fly`` against real ArduCopter SITL (``make test-ardupilot``; see
+``tests/ardupilot_sitl.py`` for how the binary is found, and the README for the figures).
+
+One SITL process boots per module (about 42 s until its EKF has a position) and every
+test flies it from the ground and lands it again; the order below matters (the first
+test starts the companion before the autopilot boots). SITL runs in real time.
+
+Thresholds (issue 9): the 0.5 g circle with ``--configure`` within 0.08 m RMSE per
+horizontal axis, the 1 g circle within 0.12 m; with ArduPilot's default parameters
+(only GUID_OPTIONS = 8 set beforehand) the 0.5 g circle flown without a crash; never a
+ground contact faster than 1 m/s before the landing; the 2 g circle refused before arming.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import time
+from pathlib import Path
+
+import pytest
+from pymavlink import mavutil
+
+from offboard.companion.app import FlyArgs, fly
+from tests.ardupilot_sitl import ArduPilotSitl, ground_hits, hit_speed_m_s
+
+pytestmark = pytest.mark.ardupilot_sitl
+
+PROFILES = Path(__file__).resolve().parents[1] / "mission_profiles" / "ardupilot_sitl"
+FLIGHT_TIMEOUT_S = 240.0
+
+
+@pytest.fixture(scope="module")
+def sitl(tmp_path_factory):
+    s = ArduPilotSitl(tmp_path_factory.mktemp("arducopter"))
+    yield s
+    s.stop()
+
+
+def _fly(sitl: ArduPilotSitl, profile: str, tmp_path: Path, log: list[str], **kw) -> dict:
+    if sitl.proc is None:  # the first test did not run (selected alone)
+        sitl.start()
+    args = FlyArgs(sitl.url, str(PROFILES / f"{profile}.toml"), log_dir=str(tmp_path / "logs"),
+                   **kw)
+    return asyncio.run(asyncio.wait_for(fly(args, log=log.append), FLIGHT_TIMEOUT_S))
+
+
+def _no_hard_ground_contact(sitl: ArduPilotSitl, summary: dict) -> None:
+    hits = [h for h in ground_hits(summary["tlog"], sitl.output()) if hit_speed_m_s(h) > 1.0]
+    assert not hits, f"ground contact above 1 m/s: {hits}"
+
+
+def _report(name: str, summary: dict) -> None:
+    rmse = summary.get("rmse_m", {})
+    print(f"\n{name}: result {summary.get('result')} rmse x/y/z "
+          + "/".join(f"{rmse.get(a, math.nan):.3f}" for a in "xyz")
+          + f" setpoint rate {summary.get('setpoint_rate_hz', 0):.0f} Hz, params changed "
+          f"{[c['name'] for c in summary.get('params_changed', [])]}")
+
+
+def test_started_before_boot_flies_the_half_g_circle_on_default_parameters(sitl, tmp_path):
+    # GIVEN the companion started before the autopilot (its TCP port not yet open), and
+    # ArduPilot's defaults but GUID_OPTIONS = 8 (angle boost on, rate shaping on)
+    log: list[str] = []
+
+    async def scenario():
+        task = asyncio.create_task(fly(FlyArgs(
+            sitl.url, str(PROFILES / "circle_05g.toml"), log_dir=str(tmp_path / "logs")),
+            log=log.append))
+        await asyncio.sleep(2.0)
+        sitl.start()  # WHEN the autopilot boots
+        return await asyncio.wait_for(task, FLIGHT_TIMEOUT_S)
+
+    s = asyncio.run(scenario())
+    _report("0.5 g circle, default parameters", s)
+    # THEN the companion waited (for the TCP port, then the estimator), saying for what
+    assert any("retrying every 1 s" in line for line in log)
+    assert any("waiting for the autopilot:" in line and "LOCAL_POSITION_NED" in line
+               for line in log)
+    # AND flew the circle stable: completed, nothing changed, no crash
+    assert s["result"] == "done", s.get("error")
+    assert s["params_changed"] == []
+    assert s["max_error_m"] < 2.0
+    _no_hard_ground_contact(sitl, s)
+
+
+def test_half_g_circle_with_configure_within_8_cm(sitl, tmp_path):
+    s = _fly(sitl, "circle_05g", tmp_path, [], configure=True, restore_params=True)
+    _report("0.5 g circle, --configure", s)
+    assert s["result"] == "done", s.get("error")
+    assert {c["name"] for c in s["params_changed"]} == {
+        "ATC_ANGLE_BOOST", "ATC_ACCEL_R_MAX", "ATC_ACCEL_P_MAX"}
+    assert s["params_restored"] is True
+    assert s["rmse_m"]["x"] <= 0.08 and s["rmse_m"]["y"] <= 0.08
+    _no_hard_ground_contact(sitl, s)
+
+
+def test_one_g_circle_with_configure_within_12_cm(sitl, tmp_path):
+    s = _fly(sitl, "circle_1g", tmp_path, [], configure=True, restore_params=True)
+    _report("1 g circle, --configure", s)
+    assert s["result"] == "done", s.get("error")
+    assert s["rmse_m"]["x"] <= 0.12 and s["rmse_m"]["y"] <= 0.12
+    _no_hard_ground_contact(sitl, s)
+
+
+def test_two_g_circle_refused_before_arming(sitl, tmp_path):
+    # GIVEN a 2 g circle at 14.3 m/s: with the quad's drag it needs 2.47 g of thrust,
+    # more than 0.9 x 1 / MOT_THST_HOVER (0.39) = 2.31 g
+    s = _fly(sitl, "circle_2g", tmp_path, [], configure=True, restore_params=True)
+    assert s["result"] == "failed"
+    assert "thrust-to-weight needed" in s["error"] and "short by" in s["error"]
+    assert not any(p == "arm" for _, p, _ in s["transitions"])
+
+
+def test_pilot_mode_change_yields(sitl, tmp_path):
+    # GIVEN a flight in TRACK
+    log: list[str] = []
+
+    async def scenario():
+        task = asyncio.create_task(fly(FlyArgs(
+            sitl.url, str(PROFILES / "circle_05g.toml"), log_dir=str(tmp_path / "logs"),
+            configure=True, restore_params=True), log=log.append))
+        while not any("phase track" in line for line in log):
+            assert not task.done(), task.result()
+            await asyncio.sleep(0.1)
+        await asyncio.sleep(3.0)
+        # WHEN the pilot switches to LOITER from a ground station on serial 1
+        await asyncio.to_thread(_gcs_set_mode, sitl.gcs_port, 5)
+        return await asyncio.wait_for(task, 60.0)
+
+    s = asyncio.run(scenario())
+    # THEN the companion stops streaming and yields; ArduPilot's LOITER holds it
+    assert s["result"] == "yielded", s.get("error")
+    with _gcs(sitl.gcs_port) as gcs:
+        z0 = _altitude(gcs)
+        time.sleep(3.0)
+        assert abs(_altitude(gcs) - z0) < 1.0
+        _land_and_wait(gcs)
+    _no_hard_ground_contact(sitl, s)
+
+
+def test_companion_lost_guided_timeout_levels_and_holds(sitl, tmp_path):
+    # GIVEN a flight in TRACK
+    log: list[str] = []
+
+    async def scenario():
+        task = asyncio.create_task(fly(FlyArgs(
+            sitl.url, str(PROFILES / "circle_05g.toml"), log_dir=str(tmp_path / "logs"),
+            configure=True, restore_params=True), log=log.append))
+        while not any("phase track" in line for line in log):
+            assert not task.done(), task.result()
+            await asyncio.sleep(0.1)
+        await asyncio.sleep(2.0)
+        # WHEN the companion dies (no hold, no land: its setpoints just stop)
+        task.cancel()
+        with pytest.raises(asyncio.CancelledError):
+            await task
+
+    asyncio.run(scenario())
+    # THEN after GUID_TIMEOUT (3 s) ArduPilot levels, zeroes the rates and holds its
+    # altitude on its own (mode_guided.cpp): still GUIDED, airborne, not falling
+    with _gcs(sitl.gcs_port) as gcs:
+        time.sleep(4.0)
+        z0 = _altitude(gcs)
+        time.sleep(3.0)
+        att = gcs.recv_match(type="ATTITUDE", blocking=True, timeout=5)
+        assert att is not None
+        assert abs(math.degrees(att.roll)) < 10 and abs(math.degrees(att.pitch)) < 10
+        assert abs(_altitude(gcs) - z0) < 1.5 and _altitude(gcs) > 3.0
+        _land_and_wait(gcs)
+
+
+# -- the pilot's ground station (serial 1) ------------------------------------------------
+
+class _gcs:
+    def __init__(self, port: int) -> None:
+        self.port = port
+
+    def __enter__(self):
+        self.m = mavutil.mavlink_connection(f"tcp:127.0.0.1:{self.port}", source_system=255,
+                                            source_component=190)
+        assert self.m.wait_heartbeat(timeout=10) is not None
+        for msg_id, hz in ((30, 10), (33, 10)):  # ATTITUDE, GLOBAL_POSITION_INT
+            self.m.mav.command_long_send(1, 1, 511, 0, msg_id, 1e6 / hz, 0, 0, 0, 0, 0)
+        return self.m
+
+    def __exit__(self, *exc) -> None:
+        self.m.close()
+
+
+def _gcs_set_mode(port: int, custom_mode: int) -> None:
+    with _gcs(port) as m:
+        m.mav.command_long_send(1, 1, 176, 0, 1, custom_mode, 0, 0, 0, 0, 0)
+        ack = m.recv_match(type="COMMAND_ACK", blocking=True, timeout=5)
+        assert ack is not None and ack.result == 0
+
+
+def _altitude(m) -> float:
+    gp = m.recv_match(type="GLOBAL_POSITION_INT", blocking=True, timeout=5)
+    assert gp is not None
+    return gp.relative_alt / 1000.0
+
+
+def _land_and_wait(m, timeout_s: float = 60.0) -> None:
+    m.mav.command_long_send(1, 1, 176, 0, 1, 9, 0, 0, 0, 0, 0)  # LAND
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        hb = m.recv_match(type="HEARTBEAT", blocking=True, timeout=2)
+        if hb is not None and hb.get_srcComponent() == 1 and not (
+                hb.base_mode & mavutil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED):
+            return
+    pytest.fail(f"still armed {timeout_s:.0f} s after LAND")
