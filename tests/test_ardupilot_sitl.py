@@ -15,34 +15,64 @@ from __future__ import annotations
 
 import asyncio
 import math
+import subprocess
+import sys
 import time
 from pathlib import Path
 
 import pytest
 from pymavlink import mavutil
 
-from offboard.companion.app import FlyArgs, fly
+from offboard.companion.app import FlyArgs, fly, free_tcp_port
 from tests.ardupilot_sitl import ArduPilotSitl, ground_hits, hit_speed_m_s
 
 pytestmark = pytest.mark.ardupilot_sitl
 
 PROFILES = Path(__file__).resolve().parents[1] / "mission_profiles" / "ardupilot_sitl"
 FLIGHT_TIMEOUT_S = 240.0
+REAL_RMSE: dict[tuple[str, bool], dict] = {}
+"""Horizontal RMSE of each real-SITL flight by (profile, --configure), for the comparison
+with the bundled plant at the end of the module."""
+PLANT_ARGS = ("--flavor", "ardupilot", "--vehicle", "arducopter_sitl_quad",
+              "--ekf-delay-s", "2", "--param", "GUID_OPTIONS=8",
+              # ArduCopter SITL reports MOT_THST_HOVER 0.39 although its quad hovers at
+              # 0.3645 (measured; MOT_HOVER_LEARN did not move it in 6 min of flight)
+              "--param", "MOT_THST_HOVER=0.39")
 
 
 @pytest.fixture(scope="module")
-def sitl(tmp_path_factory):
+def sitl_process(tmp_path_factory):
+    """The module's SITL, not started: the first test starts it after the companion."""
     s = ArduPilotSitl(tmp_path_factory.mktemp("arducopter"))
     yield s
     s.stop()
 
 
+@pytest.fixture
+def sitl(sitl_process):
+    """The module's SITL, running (started here when the first test did not run)."""
+    if sitl_process.proc is None:
+        sitl_process.start()
+    return sitl_process
+
+
 def _fly(sitl: ArduPilotSitl, profile: str, tmp_path: Path, log: list[str], **kw) -> dict:
-    if sitl.proc is None:  # the first test did not run (selected alone)
-        sitl.start()
     args = FlyArgs(sitl.url, str(PROFILES / f"{profile}.toml"), log_dir=str(tmp_path / "logs"),
                    **kw)
     return asyncio.run(asyncio.wait_for(fly(args, log=log.append), FLIGHT_TIMEOUT_S))
+
+
+async def _in_track(sitl: ArduPilotSitl, tmp_path: Path, after_s: float) -> asyncio.Task:
+    """``offboard fly`` of the 0.5 g circle with --configure, ``after_s`` into TRACK."""
+    log: list[str] = []
+    task = asyncio.create_task(fly(FlyArgs(
+        sitl.url, str(PROFILES / "circle_05g.toml"), log_dir=str(tmp_path / "logs"),
+        configure=True, restore_params=True), log=log.append))
+    while not any("phase track" in line for line in log):
+        assert not task.done(), task.result()
+        await asyncio.sleep(0.1)
+    await asyncio.sleep(after_s)
+    return task
 
 
 def _no_hard_ground_contact(sitl: ArduPilotSitl, summary: dict) -> None:
@@ -58,21 +88,23 @@ def _report(name: str, summary: dict) -> None:
           f"{[c['name'] for c in summary.get('params_changed', [])]}")
 
 
-def test_started_before_boot_flies_the_half_g_circle_on_default_parameters(sitl, tmp_path):
+def test_started_before_boot_flies_the_half_g_circle_on_default_parameters(sitl_process,
+                                                                          tmp_path):
     # GIVEN the companion started before the autopilot (its TCP port not yet open), and
     # ArduPilot's defaults but GUID_OPTIONS = 8 (angle boost on, rate shaping on)
     log: list[str] = []
 
     async def scenario():
         task = asyncio.create_task(fly(FlyArgs(
-            sitl.url, str(PROFILES / "circle_05g.toml"), log_dir=str(tmp_path / "logs")),
+            sitl_process.url, str(PROFILES / "circle_05g.toml"), log_dir=str(tmp_path / "logs")),
             log=log.append))
         await asyncio.sleep(2.0)
-        sitl.start()  # WHEN the autopilot boots
+        sitl_process.start()  # WHEN the autopilot boots
         return await asyncio.wait_for(task, FLIGHT_TIMEOUT_S)
 
     s = asyncio.run(scenario())
     _report("0.5 g circle, default parameters", s)
+    REAL_RMSE[("circle_05g", False)] = s.get("rmse_m")
     # THEN the companion waited (for the TCP port, then the estimator), saying for what
     assert any("retrying every 1 s" in line for line in log)
     assert any("waiting for the autopilot:" in line and "LOCAL_POSITION_NED" in line
@@ -81,15 +113,16 @@ def test_started_before_boot_flies_the_half_g_circle_on_default_parameters(sitl,
     assert s["result"] == "done", s.get("error")
     assert s["params_changed"] == []
     assert s["max_error_m"] < 2.0
-    _no_hard_ground_contact(sitl, s)
+    _no_hard_ground_contact(sitl_process, s)
 
 
 def test_half_g_circle_with_configure_within_8_cm(sitl, tmp_path):
     s = _fly(sitl, "circle_05g", tmp_path, [], configure=True, restore_params=True)
     _report("0.5 g circle, --configure", s)
+    REAL_RMSE[("circle_05g", True)] = s.get("rmse_m")
     assert s["result"] == "done", s.get("error")
     assert {c["name"] for c in s["params_changed"]} == {
-        "ATC_ANGLE_BOOST", "ATC_ACCEL_R_MAX", "ATC_ACCEL_P_MAX"}
+        "GUID_TIMEOUT", "ATC_ANGLE_BOOST", "ATC_ACCEL_R_MAX", "ATC_ACCEL_P_MAX"}
     assert s["params_restored"] is True
     assert s["rmse_m"]["x"] <= 0.08 and s["rmse_m"]["y"] <= 0.08
     _no_hard_ground_contact(sitl, s)
@@ -98,6 +131,7 @@ def test_half_g_circle_with_configure_within_8_cm(sitl, tmp_path):
 def test_one_g_circle_with_configure_within_12_cm(sitl, tmp_path):
     s = _fly(sitl, "circle_1g", tmp_path, [], configure=True, restore_params=True)
     _report("1 g circle, --configure", s)
+    REAL_RMSE[("circle_1g", True)] = s.get("rmse_m")
     assert s["result"] == "done", s.get("error")
     assert s["rmse_m"]["x"] <= 0.12 and s["rmse_m"]["y"] <= 0.12
     _no_hard_ground_contact(sitl, s)
@@ -114,60 +148,87 @@ def test_two_g_circle_refused_before_arming(sitl, tmp_path):
 
 def test_pilot_mode_change_yields(sitl, tmp_path):
     # GIVEN a flight in TRACK
-    log: list[str] = []
-
     async def scenario():
-        task = asyncio.create_task(fly(FlyArgs(
-            sitl.url, str(PROFILES / "circle_05g.toml"), log_dir=str(tmp_path / "logs"),
-            configure=True, restore_params=True), log=log.append))
-        while not any("phase track" in line for line in log):
-            assert not task.done(), task.result()
-            await asyncio.sleep(0.1)
-        await asyncio.sleep(3.0)
-        # WHEN the pilot switches to LOITER from a ground station on serial 1
-        await asyncio.to_thread(_gcs_set_mode, sitl.gcs_port, 5)
+        task = await _in_track(sitl, tmp_path, 3.0)
+        # WHEN the pilot switches to BRAKE from a ground station on serial 1 (a mode that
+        # holds without sticks: SITL's throttle channel rests low, so LOITER descends)
+        await asyncio.to_thread(_gcs_set_mode, sitl.gcs_port, 17)
         return await asyncio.wait_for(task, 60.0)
 
     s = asyncio.run(scenario())
-    # THEN the companion stops streaming and yields; ArduPilot's LOITER holds it
+    # THEN the companion stops streaming and yields; ArduPilot's BRAKE holds it
     assert s["result"] == "yielded", s.get("error")
     with _gcs(sitl.gcs_port) as gcs:
         z0 = _altitude(gcs)
         time.sleep(3.0)
         assert abs(_altitude(gcs) - z0) < 1.0
         _land_and_wait(gcs)
+        _restore_defaults(gcs)
+    assert s["params_restored"] is False  # still armed (BRAKE) when the companion left
     _no_hard_ground_contact(sitl, s)
 
 
 def test_companion_lost_guided_timeout_levels_and_holds(sitl, tmp_path):
-    # GIVEN a flight in TRACK
-    log: list[str] = []
-
+    # GIVEN a flight in TRACK with --configure (GUID_TIMEOUT 0.3 s; with the default 3 s
+    # ArduPilot flies the last roll-rate setpoint for 3 s: measured, it rolled past 90 deg
+    # and hit the ground at 11 m/s; the companion warns about that default)
     async def scenario():
-        task = asyncio.create_task(fly(FlyArgs(
-            sitl.url, str(PROFILES / "circle_05g.toml"), log_dir=str(tmp_path / "logs"),
-            configure=True, restore_params=True), log=log.append))
-        while not any("phase track" in line for line in log):
-            assert not task.done(), task.result()
-            await asyncio.sleep(0.1)
-        await asyncio.sleep(2.0)
+        task = await _in_track(sitl, tmp_path, 2.0)
         # WHEN the companion dies (no hold, no land: its setpoints just stop)
         task.cancel()
         with pytest.raises(asyncio.CancelledError):
             await task
 
     asyncio.run(scenario())
-    # THEN after GUID_TIMEOUT (3 s) ArduPilot levels, zeroes the rates and holds its
-    # altitude on its own (mode_guided.cpp): still GUIDED, airborne, not falling
+    # THEN after GUID_TIMEOUT ArduPilot levels, zeroes the rates and holds its altitude on
+    # its own (mode_guided.cpp): still GUIDED, airborne, not falling, the parameters left
+    # as they are (restoring GUID_TIMEOUT 3 s in flight would be the hazard above)
     with _gcs(sitl.gcs_port) as gcs:
-        time.sleep(4.0)
+        time.sleep(1.0)
         z0 = _altitude(gcs)
         time.sleep(3.0)
-        att = gcs.recv_match(type="ATTITUDE", blocking=True, timeout=5)
-        assert att is not None
+        att = _fresh(gcs, "ATTITUDE")
         assert abs(math.degrees(att.roll)) < 10 and abs(math.degrees(att.pitch)) < 10
         assert abs(_altitude(gcs) - z0) < 1.5 and _altitude(gcs) > 3.0
         _land_and_wait(gcs)
+        _restore_defaults(gcs)
+
+
+@pytest.mark.parametrize(("profile", "configure"), [
+    ("circle_05g", False), ("circle_05g", True),
+    pytest.param("circle_1g", True, marks=pytest.mark.xfail(strict=True, reason=(
+        "known disagreement: on the 1 g circle the plant tracks better than real SITL "
+        "(measured RMSE x/y 0.030/0.031 vs 0.045/0.054 m, ratio 0.67/0.59 < 1/1.5); the "
+        "plant lacks SITL's rotor inflow thrust loss and momentum drag at 10 m/s"))),
+])
+def test_bundled_plant_agrees_with_real_sitl(sitl, tmp_path, profile, configure):
+    # GIVEN the same flight on real SITL (flown above, or now) and on sitl-plant's model of
+    # that quad with ArduPilot's inner loop (tests run in file order)
+    real = REAL_RMSE.get((profile, configure))
+    if real is None:
+        real = _fly(sitl, profile, tmp_path / "real", [], configure=configure,
+                    restore_params=True)["rmse_m"]
+    port = free_tcp_port()
+    plant = subprocess.Popen(
+        [sys.executable, "-m", "sitl_plant.cli", *PLANT_ARGS, "--status-period", "0",
+         "--profile", str(PROFILES / f"{profile}.toml"),
+         "--mavlink", f"tcpin://127.0.0.1:{port}"],
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        args = FlyArgs(f"tcp://127.0.0.1:{port}", str(PROFILES / f"{profile}.toml"),
+                       log_dir=str(tmp_path / "plant"), configure=configure,
+                       startup_timeout_s=30.0)
+        s = asyncio.run(asyncio.wait_for(fly(args, log=lambda _line: None), FLIGHT_TIMEOUT_S))
+    finally:
+        plant.terminate()
+        plant.wait(10)
+    assert s["result"] == "done", s.get("error")
+    ratios = {a: s["rmse_m"][a] / real[a] for a in "xy"}
+    print(f"\n{profile} configure={configure}: real SITL rmse x/y {real['x']:.3f}/"
+          f"{real['y']:.3f}, plant {s['rmse_m']['x']:.3f}/{s['rmse_m']['y']:.3f}, ratio "
+          f"{ratios['x']:.2f}/{ratios['y']:.2f}")
+    # THEN the plant's tracking error is within 1.5 x of the real autopilot's, either way
+    assert all(1 / 1.5 <= r <= 1.5 for r in ratios.values()), ratios
 
 
 # -- the pilot's ground station (serial 1) ------------------------------------------------
@@ -195,10 +256,37 @@ def _gcs_set_mode(port: int, custom_mode: int) -> None:
         assert ack is not None and ack.result == 0
 
 
+def _fresh(m, kind: str):
+    """The newest ``kind`` message: what the socket buffered is drained first (mavutil
+    returns messages oldest first), then the next one is waited for."""
+    while m.recv_match(type=kind, blocking=False) is not None:
+        pass
+    msg = m.recv_match(type=kind, blocking=True, timeout=5)
+    assert msg is not None, f"no {kind}"
+    return msg
+
+
 def _altitude(m) -> float:
-    gp = m.recv_match(type="GLOBAL_POSITION_INT", blocking=True, timeout=5)
-    assert gp is not None
-    return gp.relative_alt / 1000.0
+    return _fresh(m, "GLOBAL_POSITION_INT").relative_alt / 1000.0
+
+
+ARDUPILOT_DEFAULTS = {"GUID_TIMEOUT": 3.0, "ATC_ANGLE_BOOST": 1.0, "ATC_ACCEL_R_MAX": 110000.0,
+                      "ATC_ACCEL_P_MAX": 110000.0}
+"""What --configure changes, as ArduCopter SITL has it (the summary's params_changed)."""
+
+
+def _restore_defaults(m) -> None:
+    """After a flight that ended armed (--restore-params then refuses, rightly)."""
+    for name, value in ARDUPILOT_DEFAULTS.items():
+        m.mav.param_set_send(1, 1, name.encode(), value, mavutil.mavlink.MAV_PARAM_TYPE_REAL32)
+        deadline = time.monotonic() + 5.0
+        while time.monotonic() < deadline:
+            v = m.recv_match(type="PARAM_VALUE", blocking=True, timeout=1)
+            if v is not None and v.param_id == name:
+                assert v.param_value == value
+                break
+        else:
+            pytest.fail(f"no PARAM_VALUE for {name}")
 
 
 def _land_and_wait(m, timeout_s: float = 60.0) -> None:

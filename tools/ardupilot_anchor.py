@@ -41,6 +41,7 @@ STREAM_HZ = 50.0
 RAISED = {"WPNAV_SPEED": 2000.0, "WPNAV_ACCEL": 500.0, "ANGLE_MAX": 8000.0}
 MAV_FRAME_LOCAL_NED = 1
 IGNORE_YAW = 0x400 | 0x800
+IGNORE_ACCEL = 0x1C0
 TAKEOFF = 22
 
 
@@ -63,14 +64,15 @@ async def _hold_until(s: VehicleSession, target, tol_m: float, timeout_s: float)
         await asyncio.sleep(0.1)
 
 
-def _send_target(s: VehicleSession, t_boot_ms: int, ref) -> None:
+def _send_target(s: VehicleSession, t_boot_ms: int, ref, accel: bool = True) -> None:
     sys_id, comp_id = s.target
+    mask = IGNORE_YAW if accel else IGNORE_YAW | IGNORE_ACCEL
     s.send(s.mav.set_position_target_local_ned_encode(
-        t_boot_ms, sys_id, comp_id, MAV_FRAME_LOCAL_NED, IGNORE_YAW, *ref.position_m,
+        t_boot_ms, sys_id, comp_id, MAV_FRAME_LOCAL_NED, mask, *ref.position_m,
         *ref.velocity_m_s, *ref.acceleration_m_s2, 0.0, 0.0))
 
 
-async def fly_anchor(url: str, profile_path: str, log=print) -> dict:
+async def fly_anchor(url: str, profile_path: str, accel: bool = True, log=print) -> dict:
     profile = load_profile(profile_path)
     traj = profile.trajectory
     holder: dict = {}
@@ -105,7 +107,7 @@ async def fly_anchor(url: str, profile_path: str, log=print) -> dict:
         t0 = time.monotonic()
         while (t := time.monotonic() - t0) <= traj.duration_s:
             ref = traj.sample(t)
-            _send_target(s, int(t * 1e3), ref)
+            _send_target(s, int(t * 1e3), ref, accel)
             state = s.intake.state()
             rows.append((t, ref.position_m, state.position_m))
             await asyncio.sleep(max(0.0, t0 + len(rows) / STREAM_HZ - time.monotonic()))
@@ -125,7 +127,7 @@ async def fly_anchor(url: str, profile_path: str, log=print) -> dict:
     sc = metrics.tracking_score(t, ref, pos, profile.score.response_tolerance_m,
                                 profile.score.response_hold_s)
     return {"profile": profile.name, "controller": "ardupilot_guided_position",
-            "stream_hz": STREAM_HZ, "params": RAISED,
+            "stream_hz": STREAM_HZ, "params": RAISED, "acceleration_targets": accel,
             "rmse_m": dict(zip("xyz", sc.rmse_m, strict=True)),
             "md_m": dict(zip("xyz", sc.md_m, strict=True)),
             "max_error_m": float(np.max(np.linalg.norm(pos - ref, axis=1)))}
@@ -135,9 +137,11 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--connect", required=True, help="e.g. tcp://127.0.0.1:5760")
     ap.add_argument("--profile", required=True)
+    ap.add_argument("--no-accel", action="store_true",
+                    help="position and velocity targets only (acceleration ignored)")
     ap.add_argument("--json", metavar="OUT")
     args = ap.parse_args(argv)
-    result = asyncio.run(fly_anchor(args.connect, args.profile))
+    result = asyncio.run(fly_anchor(args.connect, args.profile, not args.no_accel))
     text = json.dumps(result, indent=2)
     print(text)
     if args.json:

@@ -200,10 +200,15 @@ async def fly(args: FlyArgs, log=print) -> dict[str, Any]:
             summary["params_changed"] = [
                 {"name": c.name, "old": c.old, "new": c.new} for c in changes]
             if changes and args.restore_params and session is not None:
-                failed = await restore_params(session, changes, log)
-                summary["params_restored"] = not failed
-                if failed:
-                    summary["params_restore_errors"] = failed
+                if session.status.armed:
+                    # e.g. GUID_TIMEOUT back to 3 s while the vehicle flies on: unsafe
+                    log("parameters not restored: the vehicle is still armed")
+                    summary["params_restored"] = False
+                else:
+                    failed = await restore_params(session, changes, log)
+                    summary["params_restored"] = not failed
+                    if failed:
+                        summary["params_restore_errors"] = failed
         if session is not None:
             session.close()
             summary["backend"] = args.backend
@@ -295,6 +300,12 @@ def format_summary(s: dict[str, Any]) -> str:
 
 def free_udp_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def free_tcp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
         sock.bind(("127.0.0.1", 0))
         return sock.getsockname()[1]
 

@@ -18,7 +18,9 @@ controller, and this app keeps its setpoints within them too.
 
 :func:`prepare_inner_loop` reads these, and with ``configure`` sets what gives the paper's
 law full performance (ArduPilot: ``GUID_OPTIONS`` bit 3, ``ATC_ANGLE_BOOST 0``,
-``ATC_ACCEL_R_MAX 0``, ``ATC_ACCEL_P_MAX 0``). Without ``configure`` the app adapts
+``ATC_ACCEL_R_MAX 0``, ``ATC_ACCEL_P_MAX 0``; both autopilots: the setpoint timeout
+``GUID_TIMEOUT`` / ``COM_OF_LOSS_T`` down to ``SETPOINT_TIMEOUT_S``, which it otherwise
+warns about). Without ``configure`` the app adapts
 instead: angle boost is divided out of the thrust it sends (:meth:`InnerLoop.thrust_to_send`)
 and the attitude feedback is shaped for the acceleration limits
 (``offboard.control.cascade.for_inner_loop``), so the slower inner loop is never driven into
@@ -38,6 +40,13 @@ from offboard.mavlink.dialect import Flavor
 from offboard.types import Vec3
 
 GUID_OPTIONS_THRUST = 8  # ArduPilot GUID_OPTIONS bit 3: SET_ATTITUDE_TARGET thrust is thrust
+SETPOINT_TIMEOUT_S = 0.3
+"""What ``--configure`` sets ArduPilot's GUID_TIMEOUT and PX4's COM_OF_LOSS_T to, and the
+most either may be without a warning. Until the timeout the autopilot flies the *last*
+body-rate setpoint: measured on ArduCopter SITL with the default GUID_TIMEOUT 3 s, a
+companion that died mid-circle (0.7 rad/s roll rate) left the vehicle rolling past 90 deg
+into the ground at 11 m/s. 0.3 s is 75 setpoints at 250 Hz, three times the companion's
+own stale-telemetry limit."""
 INF3: Vec3 = (math.inf, math.inf, math.inf)
 BOOST_MIN_COS = 0.1  # get_throttle_boosted: cos_tilt clamped to 0.1 .. 1
 
@@ -112,12 +121,23 @@ async def prepare_inner_loop(session: ParamAccess, flavor: Flavor, configure: bo
         log(f"parameter {name} {old:g} -> {got:g} (--configure)")
         return got
 
+    async def setpoint_timeout(name: str) -> None:
+        value = await session.read_param(name)
+        if value > SETPOINT_TIMEOUT_S:
+            if configure:
+                await write(name, value, SETPOINT_TIMEOUT_S, False)
+            else:
+                log(f"WARNING: {name} = {value:g} s: if this companion stops, the autopilot "
+                    f"flies its last body-rate setpoint for {value:g} s (it can roll the "
+                    f"vehicle over); set {name} <= {SETPOINT_TIMEOUT_S:g} or pass --configure")
+
     if flavor is Flavor.PX4:
+        await setpoint_timeout("COM_OF_LOSS_T")
         hover = await session.read_param("MPC_THR_HOVER")
         deg = math.pi / 180.0
         rates = tuple([_limit(await session.read_param(n), deg) for n in
                        ("MC_ROLLRATE_MAX", "MC_PITCHRATE_MAX", "MC_YAWRATE_MAX")])
-        return InnerLoop(hover, False, rates, INF3, ())
+        return InnerLoop(hover, False, rates, INF3, tuple(changes))
 
     hover = await session.read_param("MOT_THST_HOVER")
     opts = int(await session.read_param("GUID_OPTIONS"))
@@ -127,6 +147,7 @@ async def prepare_inner_loop(session: ParamAccess, flavor: Flavor, configure: bo
                 f"GUID_OPTIONS = {opts}: bit 3 (8) must be set so SET_ATTITUDE_TARGET thrust "
                 "is thrust, not climb rate; set it or pass --configure")
         await write("GUID_OPTIONS", opts, opts | GUID_OPTIONS_THRUST, True)
+    await setpoint_timeout("GUID_TIMEOUT")
     boost = await session.read_param("ATC_ANGLE_BOOST")
     if boost and configure:
         boost = await write("ATC_ANGLE_BOOST", boost, 0, True)
