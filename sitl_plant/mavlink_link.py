@@ -64,10 +64,12 @@ ATTITUDE_TARGET = mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET
 POSITION_TARGET_LOCAL_NED = mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED
 GPS_GLOBAL_ORIGIN = mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN
 EKF_STATUS_REPORT = mavlink.MAVLINK_MSG_ID_EKF_STATUS_REPORT
+ESTIMATOR_STATUS = mavlink.MAVLINK_MSG_ID_ESTIMATOR_STATUS
 STREAMABLE = (HEARTBEAT, SYS_STATUS, EXTENDED_SYS_STATE, ATTITUDE_QUATERNION,
               LOCAL_POSITION_NED, HIGHRES_IMU, ODOMETRY, ATTITUDE, GLOBAL_POSITION_INT,
               GPS_RAW_INT, HOME_POSITION, BATTERY_STATUS, VFR_HUD, SYSTEM_TIME,
-              ATTITUDE_TARGET, POSITION_TARGET_LOCAL_NED, GPS_GLOBAL_ORIGIN, EKF_STATUS_REPORT)
+              ATTITUDE_TARGET, POSITION_TARGET_LOCAL_NED, GPS_GLOBAL_ORIGIN, EKF_STATUS_REPORT,
+              ESTIMATOR_STATUS)
 ESTIMATE_GATED = (LOCAL_POSITION_NED, ODOMETRY, GLOBAL_POSITION_INT)
 """Sent only while the autopilot's estimator has a position (``Autopilot.position_valid``):
 ArduPilot sends no LOCAL_POSITION_NED before its EKF has an origin and a position, PX4 none
@@ -235,6 +237,7 @@ class MavlinkServer:
             ATTITUDE_TARGET: self._attitude_target,
             POSITION_TARGET_LOCAL_NED: self._position_target_local_ned,
             GPS_GLOBAL_ORIGIN: self._gps_global_origin, EKF_STATUS_REPORT: self._ekf_status_report,
+            ESTIMATOR_STATUS: self._estimator_status,
         }
         assert set(self._encoders) == set(STREAMABLE)
 
@@ -726,10 +729,16 @@ class MavlinkServer:
             int(HOME_ALT_AMSL_M * 1000), self._t_us)
 
     def _ekf_status_report(self):
-        flags = self.ap.estimator_flags
-        if flags is None:  # a flavour without it (PX4 sends ESTIMATOR_STATUS instead)
+        if self.ap.estimator_message != "EKF_STATUS_REPORT":  # PX4 sends ESTIMATOR_STATUS
             return None
-        return mavlink.MAVLink_ekf_status_report_message(flags, 0.1, 0.1, 0.1, 0.1, 0.0)
+        return mavlink.MAVLink_ekf_status_report_message(self.ap.estimator_flags, 0.1, 0.1,
+                                                         0.1, 0.1, 0.0)
+
+    def _estimator_status(self):
+        if self.ap.estimator_message != "ESTIMATOR_STATUS":  # ArduPilot: EKF_STATUS_REPORT
+            return None
+        return mavlink.MAVLink_estimator_status_message(
+            self._t_us, self.ap.estimator_flags, 0.1, 0.1, 0.1, 0.1, 0.0, 0.0, 0.02, 0.02)
 
     def _battery_status(self):
         return mavlink.MAVLink_battery_status_message(

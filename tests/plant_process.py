@@ -34,6 +34,7 @@ the estimator runs in every ArduPilot end-to-end test."""
 
 class Plant:
     def __init__(self, flavor: str, tmp_path, extra: tuple[str, ...] = ()) -> None:
+        self.flavor = flavor
         self.plant_port, self.companion_port = free_udp_port(), free_udp_port()
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "sitl_plant.cli", "--flavor", flavor, "--mavlink",

@@ -52,6 +52,10 @@ def test_full_flight(plant):
                                                     "track", "hover", "land", "done"]
     assert max(s["rmse_m"].values()) < 0.1
     assert s["setpoint_rate_hz"] > 150.0
+    # ArduPilot's EKF (2 s here, tests/plant_process.py) was waited for and reported;
+    # with --configure the setpoint timeout was shortened and listed
+    assert plant.flavor == "px4" or plant.saw("waiting for the autopilot: LOCAL_POSITION_NED")
+    assert {"COM_OF_LOSS_T", "GUID_TIMEOUT"} & {c["name"] for c in s["params_changed"]}
     conn = mavutil.mavlink_connection(s["tlog"])
     kinds = set()
     while (m := conn.recv_match(blocking=False)) is not None:

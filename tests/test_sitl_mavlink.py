@@ -335,23 +335,27 @@ def test_udp_ardupilot_params_are_c_cast():
         h.close()
 
 
-def test_udp_offboard_refused_then_accepted_after_stream(px4):
+def test_udp_offboard_refused_without_setpoint_then_accepted(px4):
     px4.wait_for("HEARTBEAT")
     # WHEN OFFBOARD is requested with no setpoints: refused
     assert px4.command(176, 1, 6, 0) == RESULT_TEMPORARILY_REJECTED
     px4.wait_for("STATUSTEXT", lambda m: "Offboard" in m.text)
-    # WHEN SET_ATTITUDE_TARGET (rates + thrust, type_mask 128) streams at 50 Hz for 1.2 s
-    t_end = time.monotonic() + 1.2
-    next_send = time.monotonic()
-    while time.monotonic() < t_end:
+    # WHEN one SET_ATTITUDE_TARGET (rates + thrust, type_mask 128) has arrived
+    px4.send(mavlink.MAVLink_set_attitude_target_message(
+        0, 1, 1, 128, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, 0.0))
+    px4.wait_for("HEARTBEAT")  # the plant has read it
+    # THEN OFFBOARD is accepted and, while setpoints go on, the HEARTBEAT says so
+    assert px4.command(176, 1, 6, 0) == RESULT_ACCEPTED
+    deadline = time.monotonic() + 5.0
+    while True:
         px4.send(mavlink.MAVLink_set_attitude_target_message(
             0, 1, 1, 128, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, 0.0))
-        next_send += 0.02
-        px4.drain()
-        time.sleep(max(0.0, next_send - time.monotonic()))
-    # THEN OFFBOARD is accepted and the HEARTBEAT says so
-    assert px4.command(176, 1, 6, 0) == RESULT_ACCEPTED
-    hb = px4.wait_for("HEARTBEAT", lambda m: mavutil.mode_string_v10(m) == "OFFBOARD")
+        try:
+            hb = px4.wait_for("HEARTBEAT", lambda m: mavutil.mode_string_v10(m) == "OFFBOARD",
+                              0.05)
+            break
+        except AssertionError:
+            assert time.monotonic() < deadline, "no OFFBOARD HEARTBEAT within 5 s"
     assert hb.custom_mode == 6 << 16
     # and with the stream stopped it falls back to POSCTL after COM_OF_LOSS_T
     px4.wait_for("HEARTBEAT", lambda m: mavutil.mode_string_v10(m) == "POSCTL", 3.0)
@@ -572,9 +576,9 @@ def test_mavsdk_connect_arm_offboard_rates_climb_stop_hold_land_disarm():
                 await until(tel.health, lambda h: h.is_armable and h.is_local_position_ok
                             and h.is_global_position_ok and h.is_home_position_ok, WAIT_S)
                 await act.arm()
-                # MAVSDK re-sends the setpoint at 20 Hz; PX4 wants > 1 s of it first
+                # As MAVSDK's own offboard examples do: start() right after the first
+                # setpoint (PX4's offboardCheck.cpp needs no stream history)
                 await off.set_attitude_rate(AttitudeRate(0.0, 0.0, 0.0, 0.6))
-                await asyncio.sleep(0.8)  # 1.6 s simulated at x2
                 await off.start()
                 await until(tel.position, lambda p: p.relative_altitude_m > 2.0, WAIT_S)
                 await off.stop()

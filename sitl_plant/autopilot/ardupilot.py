@@ -252,6 +252,8 @@ class ArduPilotAutopilot(Autopilot):
     def gps_fix_type(self) -> int:
         return 6 if self.t_s >= self.startup.gps_fix_s else 0  # SITL reports RTK fixed
 
+    estimator_message = "EKF_STATUS_REPORT"
+
     @property
     def estimator_flags(self) -> int:
         """EKF_STATUS_REPORT flags as ArduCopter SITL reported them: 1024 (uninitialized)

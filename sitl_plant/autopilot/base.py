@@ -548,10 +548,16 @@ class Autopilot:
     def gps_fix_type(self) -> int:
         return 3  # GPS_FIX_TYPE_3D_FIX
 
+    estimator_message: ClassVar[str] = "ESTIMATOR_STATUS"
+    """The message that carries ``estimator_flags`` (PX4 ESTIMATOR_STATUS, ArduPilot
+    EKF_STATUS_REPORT)."""
+
     @property
-    def estimator_flags(self) -> int | None:
-        """EKF_STATUS_REPORT flags, for a flavour that sends it (None: not sent)."""
-        return None
+    def estimator_flags(self) -> int:
+        """Estimator flags (ESTIMATOR_STATUS_FLAGS, whose low bits EKF_STATUS_FLAGS share):
+        attitude, velocities and vertical position in constant-position mode (167) until
+        the position estimate, then with horizontal position and its prediction (831)."""
+        return 831 if self.position_valid else 167
 
     @classmethod
     def param_specs(cls, vehicle: VehicleParams) -> dict[str, ParamSpec]:
