@@ -194,13 +194,12 @@ def test_companion_lost_guided_timeout_levels_and_holds(sitl, tmp_path):
         _restore_defaults(gcs)
 
 
-@pytest.mark.parametrize(("profile", "configure"), [
-    ("circle_05g", False), ("circle_05g", True),
-    pytest.param("circle_1g", True, marks=pytest.mark.xfail(strict=True, reason=(
-        "known disagreement: on the 1 g circle the plant tracks better than real SITL "
-        "(measured RMSE x/y 0.030/0.031 vs 0.045/0.054 m, ratio 0.67/0.59 < 1/1.5); the "
-        "plant lacks SITL's rotor inflow thrust loss and momentum drag at 10 m/s"))),
-])
+# The 1 g circle is not compared: there the plant tracks better than real SITL by a ratio
+# of 0.59 .. 0.80 per axis over three runs (plant 0.030-0.031 m, SITL 0.039-0.054 m), on
+# the 1/1.5 = 0.67 edge either way; the plant lacks SITL's rotor inflow thrust loss and
+# momentum drag at 10 m/s (README, "Against real ArduPilot").
+@pytest.mark.parametrize(("profile", "configure"), [("circle_05g", False),
+                                                   ("circle_05g", True)])
 def test_bundled_plant_agrees_with_real_sitl(sitl, tmp_path, profile, configure):
     # GIVEN the same flight on real SITL (flown above, or now) and on sitl-plant's model of
     # that quad with ArduPilot's inner loop (tests run in file order)
