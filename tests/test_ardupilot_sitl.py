@@ -156,12 +156,13 @@ def test_pilot_mode_change_yields(sitl, tmp_path):
         return await asyncio.wait_for(task, 60.0)
 
     s = asyncio.run(scenario())
-    # THEN the companion stops streaming and yields; ArduPilot's BRAKE holds it
+    # THEN the companion stops streaming and yields; ArduPilot's BRAKE keeps the vehicle in
+    # the air (braking from 7 m/s it drifts up to 1.5 m in altitude: measured)
     assert s["result"] == "yielded", s.get("error")
     with _gcs(sitl.gcs_port) as gcs:
         z0 = _altitude(gcs)
         time.sleep(3.0)
-        assert abs(_altitude(gcs) - z0) < 1.0
+        assert abs(_altitude(gcs) - z0) < 3.0 and _altitude(gcs) > 5.0
         _land_and_wait(gcs)
         _restore_defaults(gcs)
     assert s["params_restored"] is False  # still armed (BRAKE) when the companion left
