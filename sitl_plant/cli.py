@@ -97,7 +97,7 @@ def _startup(ekf_delay_s: float | None) -> Startup:
     if ekf_delay_s is None:
         return Startup()
     if not 0.1 <= ekf_delay_s <= 600.0:
-        raise SystemExit(f"sitl-plant: --ekf-delay-s {ekf_delay_s} is out of range (0.1 .. 600)")
+        raise ValueError(f"--ekf-delay-s {ekf_delay_s} is out of range (0.1 .. 600)")
     return Startup.scaled(ekf_delay_s)
 
 
@@ -110,6 +110,7 @@ async def _run(args: argparse.Namespace) -> int:
             allow = (lambda _msg_id: True) if args.allow_unsigned else None
             signing = SigningConfig(load_signing_key(args.signing_key), allow_unsigned=allow)
         faults = [parse_fault(spec) for spec in args.fault]
+        startup = _startup(args.ekf_delay_s)
         profile = None
         if args.profile:
             from offboard.config.profile import load_profile
@@ -123,7 +124,7 @@ async def _run(args: argparse.Namespace) -> int:
     ap = make_autopilot(args.flavor, vehicle, load_controller_config(), args.seed,
                         sensors=profile.sensors if profile else None,
                         wind=profile.wind if profile else None,
-                        startup=_startup(args.ekf_delay_s))
+                        startup=startup)
     for spec in args.param:
         name, _, value = spec.partition("=")
         try:

@@ -160,8 +160,7 @@ async def prepare_inner_loop(session: ParamAccess, flavor: Flavor, configure: bo
         accel.append(_limit(value, math.radians(0.01)))  # centideg/s^2 -> rad/s^2
     rates = [_limit(await session.read_param(f"ATC_RATE_{axis}_MAX"), math.radians(1.0))
              for axis in "RPY"]
-    loop = InnerLoop(hover, bool(boost), tuple(rates), tuple(accel), tuple(changes))
-    return loop
+    return InnerLoop(hover, bool(boost), tuple(rates), tuple(accel), tuple(changes))
 
 
 async def restore_params(session: ParamAccess, changes: tuple[ParamChange, ...],
