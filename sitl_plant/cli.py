@@ -55,7 +55,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--profile", metavar="TOML",
                    help="a mission profile: its [wind], [sensors] and [[faults]] apply")
     p.add_argument("--fault", action="append", default=[], metavar="SPEC",
-                   help="inject a fault (repeatable): " + "; ".join(FAULT_SPEC_FORMS))
+                   help="inject a fault (repeatable): " + FAULT_SPEC_FORMS)
     p.add_argument("--status-period", type=float, default=5.0,
                    help="simulated seconds between status lines (0: none)")
     p.add_argument("--bench", action="store_true",

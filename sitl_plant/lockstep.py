@@ -155,7 +155,8 @@ def run_closed_loop(
             meas = sens.measure()
         if outer:
             ref = trajectory.sample(t)
-            sp = pos_ctrl.update(measured_state(meas), ref, dt_out)
+            seen = sens.measure_reported() if sens.telemetry_delay_steps else meas
+            sp = pos_ctrl.update(measured_state(seen), ref, dt_out)
             rate_cmd, u = sp.body_rates_rad_s, sp.thrust_normalized
             f_cmd = ctrl_tm.to_newtons(u)
             out_t.append(t)

@@ -633,25 +633,25 @@ class MavlinkServer:
             mavlink.MAV_TYPE_QUADROTOR, self._autopilot_type, base, ap.custom_mode, status, 3)
 
     def _attitude_quaternion(self):
-        m = self.ap.measurement
+        m = self.ap.reported
         q, w = m.attitude_q, m.gyro_rad_s
         return mavlink.MAVLink_attitude_quaternion_message(
             self._t_ms, q[0], q[1], q[2], q[3], w[0], w[1], w[2], [0.0, 0.0, 0.0, 0.0])
 
     def _local_position_ned(self):
-        m = self.ap.measurement
+        m = self.ap.reported
         return mavlink.MAVLink_local_position_ned_message(self._t_ms, *m.position_m,
                                                           *m.velocity_m_s)
 
     def _highres_imu(self):
-        m = self.ap.measurement
+        m = self.ap.reported
         return mavlink.MAVLink_highres_imu_message(
             self._t_us, *m.accel_body_m_s2, *m.gyro_rad_s, 0.0, 0.0, 0.0, 1013.25, 0.0,
             -m.position_m[2], 25.0, 0b111111, 0)
 
     def _odometry(self):
         # PX4: pose in LOCAL_NED, velocity and rates in BODY_FRD (child frame).
-        m = self.ap.measurement
+        m = self.ap.reported
         p, q, w = m.position_m, m.attitude_q, m.gyro_rad_s
         vb = q_rotate_inv(q, m.velocity_m_s)
         nan21 = [math.nan] * 21
@@ -672,7 +672,7 @@ class MavlinkServer:
         return mavlink.MAVLink_extended_sys_state_message(0, self.ap.landed_state)
 
     def _attitude(self):
-        m = self.ap.measurement
+        m = self.ap.reported
         qw, qx, qy, qz = m.attitude_q
         roll = math.atan2(2.0 * (qw * qx + qy * qz), 1.0 - 2.0 * (qx * qx + qy * qy))
         pitch = math.asin(max(-1.0, min(1.0, 2.0 * (qw * qy - qz * qx))))
@@ -681,8 +681,8 @@ class MavlinkServer:
 
     def _geodetic(self) -> tuple[int, int, int, float, float]:
         """(lat degE7, lon degE7, alt AMSL mm, ground speed m/s, course deg) now."""
-        n, e, d = self.ap.measurement.position_m
-        vn, ve, _ = self.ap.measurement.velocity_m_s
+        n, e, d = self.ap.reported.position_m
+        vn, ve, _ = self.ap.reported.velocity_m_s
         lat = int(round((ORIGIN_LAT_DEG + math.degrees(n / EARTH_RADIUS_M)) * 1e7))
         lon = int(round((ORIGIN_LON_DEG + math.degrees(
             e / (EARTH_RADIUS_M * math.cos(math.radians(ORIGIN_LAT_DEG))))) * 1e7))
@@ -691,8 +691,8 @@ class MavlinkServer:
 
     def _global_position_int(self):
         lat, lon, alt_mm, _, _ = self._geodetic()
-        _, _, d = self.ap.measurement.position_m
-        vn, ve, vd = self.ap.measurement.velocity_m_s
+        _, _, d = self.ap.reported.position_m
+        vn, ve, vd = self.ap.reported.velocity_m_s
         return mavlink.MAVLink_global_position_int_message(
             self._t_ms, lat, lon, alt_mm, int(round(-d * 1000.0)), int(vn * 100),
             int(ve * 100), int(vd * 100), 65535)
@@ -707,11 +707,11 @@ class MavlinkServer:
     def _vfr_hud(self):
         ap = self.ap
         _, _, _, ground, cog = self._geodetic()
-        _, _, d = ap.measurement.position_m
+        _, _, d = ap.reported.position_m
         throttle = int(round(100.0 * ap._thrust_u)) if ap.armed else 0
         return mavlink.MAVLink_vfr_hud_message(ground, ground, int(cog), throttle,
                                               HOME_ALT_AMSL_M - d,
-                                              -ap.measurement.velocity_m_s[2])
+                                              -ap.reported.velocity_m_s[2])
 
     def _home_position(self):
         if not self.ap.origin_valid:

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import asyncio
 import csv
+import dataclasses
+import math
 import os
 import random
 import signal
@@ -188,3 +190,47 @@ max_m = [5.0, 5.0, 1.0]
     assert s["result"] == "failsafe", s
     assert "geofence" in s["transitions"][-1][2]
     assert plant.saw("autopilot hold commanded")
+
+
+NOISY_HOVER = """
+[profile]
+name = "noisy_hover"
+description = "6 s hover at 5 m with twice the plant's default position/velocity noise"
+[trajectory]
+type = "hover"
+position_m = [0.0, 0.0, -5.0]
+duration_s = 6.0
+[airframe]
+mass_kg = 3.0
+[sensors]
+position_noise_m = 0.04
+velocity_noise_m_s = 0.1
+"""
+
+
+def test_noisy_estimate_on_arducopters_default_shaping_does_not_limit_cycle(tmp_path):
+    # GIVEN the ArduCopter SITL quad on ArduPilot's default rate shaping (ATC_ACCEL_R/P_MAX
+    # 19.2 rad/s^2: the companion is not allowed to --configure it away) and a noisy
+    # estimate (0.04 m / 0.1 m/s white at 250 Hz). Without the attitude-command low-pass
+    # this hover limit-cycled at +-45 deg of pitch (std 44-48 deg in two runs): the noise
+    # keeps ArduPilot's rate-target slew limiter saturated.
+    profile = tmp_path / "noisy_hover.toml"
+    profile.write_text(NOISY_HOVER)
+    p = Plant("ardupilot", tmp_path, ("--vehicle", "arducopter_sitl_quad", "--param",
+                                      "GUID_OPTIONS=8", "--profile", str(profile)))
+    try:
+        args = dataclasses.replace(p.args(), profile=str(profile), configure=False)
+        s = _run(fly(args, log=lambda _line: None))
+    finally:
+        p.stop()
+    assert s["result"] == "done", s.get("error")
+    # THEN the hover holds level: every sample within 15 deg of level (the noise alone
+    # tilts it by a few degrees) and the position within 0.2 m
+    (trace,) = (tmp_path / "logs").glob("*.csv")
+    rows = [r for r in csv.DictReader(trace.open()) if r["phase"] == "track"]
+    assert len(rows) > 1000
+    tilt = [math.degrees(math.acos(max(-1.0, min(1.0, 1.0 - 2.0 * (float(r["qx"]) ** 2
+                                                                  + float(r["qy"]) ** 2)))))
+            for r in rows]
+    assert max(tilt) < 15.0, max(tilt)
+    assert max(s["rmse_m"].values()) < 0.2, s["rmse_m"]

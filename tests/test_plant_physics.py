@@ -587,3 +587,20 @@ def test_measurements_are_delayed_by_whole_plant_steps():
     assert m.velocity_m_s == velocity
     assert m.position_m[2] == pytest.approx(-50.0 + 0.5 * G * 0.08**2)
     assert not m.outlier
+
+
+def test_telemetry_delay_ages_what_is_reported_not_what_the_autopilot_flies_on():
+    from offboard.config.controller import load_controller_config
+    from sitl_plant.autopilot import make_autopilot
+
+    # GIVEN 2 ms of sensing delay and 4 ms more of telemetry age, 1 ms plant steps
+    sensors = SensorConfig(position_noise_m=0.0, velocity_noise_m_s=0.0,
+                           attitude_noise_rad=0.0, gyro_noise_rad_s=0.0,
+                           accel_noise_m_s2=0.0, delay_s=0.002, telemetry_delay_s=0.004)
+    ap = make_autopilot("px4", load_vehicle("x390"), load_controller_config(),
+                        sensors=sensors)
+    ap.run_for(0.1)
+    # THEN the autopilot's own loops see the truth of 2 steps ago, telemetry 6 steps ago
+    now = ap.plant.t_s - 0.001  # measured at the start of the last 1 ms step
+    assert ap.measurement.t_s == pytest.approx(now - 0.002, abs=1e-9)
+    assert ap.reported.t_s == pytest.approx(now - 0.006, abs=1e-9)

@@ -142,3 +142,38 @@ def test_plant_output_stage_inverts_the_autopilots_curve_not_the_true_one():
     assert ap.set_param("THR_MDL_FAC", 0.0)
     out = ap._motor_outputs((w,) * 4)[0]
     assert (out / 1400.0) ** 2 == pytest.approx(0.65 * 0.2832**2 + 0.35 * 0.2832, rel=1e-9)
+
+
+def test_command_low_pass_is_two_equal_first_order_stages():
+    from offboard.control.attitude import CommandLowPass
+
+    # GIVEN a 10 Hz filter at 250 Hz: each stage y += a (x - y), a = 1 - exp(-2 pi 10 / 250)
+    a = 1.0 - math.exp(-2.0 * math.pi * 10.0 / 250.0)
+    b = 1.0 - a
+    f = CommandLowPass(10.0)
+    assert f.update((0.0, 0.0, 0.0), 0.004) == (0.0, 0.0, 0.0)  # first sample passes
+    # WHEN a unit step follows, THEN the cascade's closed form: y1[n] = 1 - b^n and
+    # y2[n] = sum_k a b^(n-k) (1 - b^k) = 1 - b^n - n a b^n
+    for n in range(1, 40):
+        y = f.update((1.0, -2.0, 0.5), 0.004)
+        expect = 1.0 - b**n - n * a * b**n
+        assert y == pytest.approx((expect, -2.0 * expect, 0.5 * expect), rel=1e-9)
+    # an infinite cut-off is no filter (the paper's law, unshaped autopilots)
+    g = CommandLowPass(math.inf)
+    assert g.update((3.0, 1.0, 2.0), 0.004) == (3.0, 1.0, 2.0)
+    assert g.update((-3.0, 0.0, 9.0), 0.004) == (-3.0, 0.0, 9.0)
+
+
+def test_shaped_inner_loop_turns_the_command_filter_on_for_every_controller():
+    from offboard.config.controller import load_controller_config
+    from offboard.control.attitude import SHAPED_COMMAND_LPF_HZ
+    from offboard.control.cascade import for_inner_loop
+
+    cfg = load_controller_config()
+    assert cfg.attitude.command_lpf_hz == math.inf and cfg.pid.command_lpf_hz == math.inf
+    inf3 = (math.inf,) * 3
+    px4 = for_inner_loop(cfg, (3.0, 3.0, 1.0), inf3)  # PX4: rate limits, no shaping
+    assert px4.attitude.command_lpf_hz == math.inf and px4.pid.command_lpf_hz == math.inf
+    ap = for_inner_loop(cfg, inf3, (19.2, 19.2, 4.7))  # ArduPilot defaults
+    assert ap.attitude.command_lpf_hz == SHAPED_COMMAND_LPF_HZ == ap.pid.command_lpf_hz
+    assert ap.attitude.max_accel_rad_s2 == (19.2, 19.2, 4.7)

@@ -521,7 +521,11 @@ class FlightManager:
             if self._liftoff_t0 is not None:  # lift-off: level, ramped thrust
                 thrust = self._liftoff_thrust()
         else:
-            ref = self._ref.sample(self.clock() - self._ref_t0)
+            # The reference at the sample's own time (the intake maps the autopilot's
+            # time stamps onto our clock), not at its arrival: telemetry that arrives
+            # unevenly late (ArduCopter SITL: 0-9 ms, median 3 ms above the least) would
+            # otherwise read as a tracking error of speed x lateness.
+            ref = self._ref.sample(state.t_s - self._ref_t0)
             fence = self.opt.geofence
             if fence is not None and fence.violation(state.position_m) is not None:
                 self._streaming = False

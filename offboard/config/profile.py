@@ -129,6 +129,7 @@ key ends in ``_deg``. Vectors are NED ``[north, east, down]`` (altitude 20 m is
     ``outlier_probability``   [-] per sample per sensor, 0 .. 1
     ``outlier_scale``         [sigma] outlier size in noise std, 1 .. 1000
     ``delay_s``               [s] measurement latency, 0 .. 1
+    ``telemetry_delay_s``     [s] further age of what the autopilot reports, 0 .. 1
 
 ``[controller]``     free-form; passed through to the controller's own loader, which
                      validates it (default empty)
@@ -371,6 +372,7 @@ _SENSOR_RANGES = {  # key: (min, max, unit, doc); defaults are SensorConfig's ow
     "outlier_probability": (0.0, 1.0, "", "outlier chance per sample per sensor"),
     "outlier_scale": (1.0, 1000.0, "sigma", "outlier size in noise std"),
     "delay_s": (0.0, 1.0, "s", "measurement latency"),
+    "telemetry_delay_s": (0.0, 1.0, "s", "further age of the autopilot's reported state"),
 }
 SENSOR_FIELDS = tuple(
     Field(key, float, _SENSOR_DEFAULTS[key], low, high, unit, doc=doc)

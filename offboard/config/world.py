@@ -25,6 +25,10 @@ class SensorConfig:
     outlier_probability: float = 0.0  # per sample per sensor
     outlier_scale: float = 10.0  # spike size as a multiple of that sensor's sigma
     delay_s: float = 0.0  # age of every measurement, rounded to whole plant steps
+    # Further age of the state the autopilot reports over MAVLink (its scheduler and
+    # link), beyond delay_s; the autopilot's own loops use the fresher measurement. In the
+    # lab it ages what the outer loop (the companion) sees.
+    telemetry_delay_s: float = 0.0
 
     def __post_init__(self) -> None:
         for spec in fields(self):

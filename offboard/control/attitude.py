@@ -38,6 +38,9 @@ class AttitudeGains:
         the autopilot passes rate setpoints unshaped. When finite, the attitude feedback
         of (35) is shaped by :func:`sqrt_controller` so that it never asks for a rate the
         autopilot cannot reach in time (see :func:`rate_setpoint`).
+    command_lpf_hz: cut-off of :class:`CommandLowPass` on the thrust vector of (26), from
+        which the attitude command (27)-(29) follows (Hz; inf = none, the paper's law).
+        Set with a finite ``max_accel_rad_s2`` (``cascade.for_inner_loop``).
     """
 
     k_qt_rad_s2: float
@@ -45,6 +48,7 @@ class AttitudeGains:
     k_w_per_s: Vec3
     max_rate_rad_s: Vec3
     max_accel_rad_s2: Vec3 = (math.inf, math.inf, math.inf)
+    command_lpf_hz: float = math.inf
 
 
 def desired_attitude(thrust_dir: Vec3, yaw_rad: float) -> tuple[Quat, Vec3, Vec3]:
@@ -124,6 +128,55 @@ SHAPED_ACCEL_MIN_RAD_S2 = math.radians(40.0)
 SHAPED_ACCEL_MAX_RAD_S2 = math.radians(720.0)
 """Bounds of the feedback's deceleration limit, ArduPilot's
 ``AC_ATTITUDE_ACCEL_RP_CONTROLLER_MIN/MAX_RADSS`` (``AC_AttitudeControl.h``)."""
+
+
+SHAPED_COMMAND_LPF_HZ = 10.0
+"""Cut-off of the attitude-command low-pass used when the autopilot slew-limits rate
+targets (:class:`CommandLowPass`). Measured on sitl-plant's ArduPilot flavour with
+ArduPilot's default 19.2 rad/s^2 (circle_05g, position/velocity noise 0.04 m / 0.1 m/s
+white at 250 Hz, twice the plant's default): unfiltered, 92 % of 250 Hz rate-setpoint
+steps exceed the slew limit even at the default noise, and at twice it the vehicle
+limit-cycles at +-45 deg in hover (RMSE 1.3 m); with 8 or 15 Hz it flies the circle at
+0.043 m, and at the default noise 0.025 m either way."""
+
+
+class CommandLowPass:
+    """Critically damped second-order low-pass (two equal first-order stages) on a
+    3-vector, for the attitude command when the autopilot shapes rate targets.
+
+    ArduPilot slews its rate target at ``ATC_ACCEL_*_MAX`` (19.2 rad/s^2 by default,
+    0.08 rad/s per 4 ms tick). Sensor noise that the position loop turns into tilt
+    commands arrives as rate-setpoint steps far beyond that, so the slew limiter is
+    saturated nearly all the time and acts as extra lag inside the position loop, which
+    then limit-cycles. Filtering the *command* (the thrust vector, before the attitude
+    law) removes that noise without putting lag inside the attitude loop; filtering the
+    rate setpoint instead was measured to limit-cycle too (+-15 deg). A first sample
+    passes through."""
+
+    __slots__ = ("cutoff_hz", "_y1", "_y2")
+
+    def __init__(self, cutoff_hz: float) -> None:
+        self.cutoff_hz = cutoff_hz
+        self._y1: Vec3 | None = None
+        self._y2: Vec3 = (0.0, 0.0, 0.0)
+
+    def reset(self) -> None:
+        self._y1 = None
+
+    def update(self, x: Vec3, dt_s: float) -> Vec3:
+        if not math.isfinite(self.cutoff_hz):
+            return x
+        y1 = self._y1
+        if y1 is None:
+            self._y1 = self._y2 = x
+            return x
+        a = 1.0 - math.exp(-2.0 * math.pi * self.cutoff_hz * dt_s)
+        y1 = (y1[0] + a * (x[0] - y1[0]), y1[1] + a * (x[1] - y1[1]), y1[2] + a * (x[2] - y1[2]))
+        y2 = self._y2
+        y2 = (y2[0] + a * (y1[0] - y2[0]), y2[1] + a * (y1[1] - y2[1]),
+              y2[2] + a * (y1[2] - y2[2]))
+        self._y1, self._y2 = y1, y2
+        return y2
 
 
 def sqrt_controller(error: float, p: float, accel_max: float) -> float:

@@ -15,11 +15,12 @@ adaptive saturation and dead-zone switched off (``ObserverGains.linear()``).
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 from typing import Protocol
 
 from offboard.control.aneso import ObserverGains
-from offboard.control.attitude import AttitudeGains
+from offboard.control.attitude import SHAPED_COMMAND_LPF_HZ, AttitudeGains
 from offboard.control.pid import PidGains, PidPositionController
 from offboard.control.rate_loop import ObserverRateLoop, PidRateGains, PidRateLoop
 from offboard.control.thrust_model import ThrustModel
@@ -59,16 +60,20 @@ def for_inner_loop(cfg: ControllerConfig, max_rate_rad_s: Vec3,
     """``cfg`` for an autopilot whose rate loop limits rate targets to ``max_rate_rad_s``
     and their angular acceleration to ``max_accel_rad_s2`` (inf = no limit): the body-rate
     setpoint limits become the smaller of ours and the autopilot's, and the attitude
-    feedback is shaped for the acceleration limit (``attitude.sqrt_controller``)."""
+    feedback is shaped for the acceleration limit (``attitude.sqrt_controller``) and the
+    attitude command low-passed (``attitude.CommandLowPass``, ``SHAPED_COMMAND_LPF_HZ``)."""
     att = cfg.attitude
+    shaped = any(math.isfinite(a) for a in max_accel_rad_s2)
+    lpf = SHAPED_COMMAND_LPF_HZ if shaped else math.inf
     rate = tuple(min(a, b) for a, b in zip(att.max_rate_rad_s, max_rate_rad_s, strict=True))
     pid_rate = tuple(min(a, b) for a, b in zip(cfg.pid.max_rate_rad_s, max_rate_rad_s,
                                                   strict=True))
     return dataclasses.replace(
         cfg, attitude=dataclasses.replace(att, max_rate_rad_s=rate,
-                                          max_accel_rad_s2=tuple(max_accel_rad_s2)),
+                                          max_accel_rad_s2=tuple(max_accel_rad_s2),
+                                          command_lpf_hz=lpf),
         pid=dataclasses.replace(cfg.pid, max_rate_rad_s=pid_rate,
-                                max_accel_rad_s2=tuple(max_accel_rad_s2)))
+                                max_accel_rad_s2=tuple(max_accel_rad_s2), command_lpf_hz=lpf))
 
 
 def make_position_controller(

@@ -28,6 +28,7 @@ from dataclasses import dataclass
 from offboard.control.attitude import (
     SHAPED_ACCEL_MAX_RAD_S2,
     SHAPED_ACCEL_MIN_RAD_S2,
+    CommandLowPass,
     desired_attitude,
     sqrt_controller,
 )
@@ -53,6 +54,8 @@ class PidGains:
     max_accel_rad_s2: the autopilot's limit on its rate target's angular acceleration
         (ArduPilot ATC_ACCEL_*_MAX; inf = none): the attitude P is then shaped by
         ``attitude.sqrt_controller`` as in the tracking law.
+    command_lpf_hz: ``attitude.CommandLowPass`` on the thrust vector (Hz; inf = none), as
+        in the tracking law: set with a finite ``max_accel_rad_s2``.
     """
 
     pos_p_per_s: Vec3
@@ -66,6 +69,7 @@ class PidGains:
     att_p_per_s: Vec3
     max_rate_rad_s: Vec3
     max_accel_rad_s2: Vec3 = (math.inf, math.inf, math.inf)
+    command_lpf_hz: float = math.inf
 
 
 def _shortest_rotation(src: Vec3, dst: Vec3) -> Quat:
@@ -121,18 +125,20 @@ def px4_attitude_rates(
 class PidPositionController:
     """PX4-style position -> velocity -> acceleration -> attitude -> rate cascade."""
 
-    __slots__ = ("mass", "thrust_model", "g", "_vel_int", "_a_f", "_fresh")
+    __slots__ = ("mass", "thrust_model", "g", "_vel_int", "_a_f", "_fresh", "_cmd_lpf")
 
     def __init__(self, mass_kg: float, thrust_model: ThrustModel, gains: PidGains) -> None:
         self.mass = mass_kg
         self.thrust_model = thrust_model
         self.g = gains
+        self._cmd_lpf = CommandLowPass(gains.command_lpf_hz)
         self.reset()
 
     def reset(self) -> None:
         self._vel_int = [0.0, 0.0, 0.0]
         self._a_f = (0.0, 0.0, 0.0)
         self._fresh = True
+        self._cmd_lpf.reset()
 
     def update(self, state: VehicleState, ref: Reference, dt_s: float) -> Setpoint:
         g = self.g
@@ -189,6 +195,7 @@ class PidPositionController:
         for i in range(3):
             vi[i] += ve[i] * g.vel_i_per_s2[i] * dt_s
         # Thrust vector -> attitude and normalized thrust.
+        thr = self._cmd_lpf.update((thr[0], thr[1], thr[2]), dt_s)
         f_per_m = math.sqrt(thr[0] * thr[0] + thr[1] * thr[1] + thr[2] * thr[2])
         zb = (-thr[0] / f_per_m, -thr[1] / f_per_m, -thr[2] / f_per_m)
         q_d, _, _ = desired_attitude(zb, ref.yaw_rad)

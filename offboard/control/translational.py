@@ -9,7 +9,9 @@ One ``update(state, reference, dt)`` per new position sample (250 Hz default):
 2. tracking law (25): ``a_d = k_eta e_eta + k_v e_v + k_a e_a + a_r``, ``e_a`` on the
    measured acceleration after a first-order low-pass (``accel_lpf_hz``);
 3. thrust vector (26): ``f_d z_Bd = m (g e3 - a_d) + d_f_hat``, the tilt of ``z_Bd``
-   limited to ``max_tilt_rad`` and ``f_d`` to the thrust model's range;
+   limited to ``max_tilt_rad`` and ``f_d`` to the thrust model's range; when the
+   autopilot slew-limits rate targets (ArduPilot), the vector is first low-passed
+   (``attitude.CommandLowPass``: not in the paper, whose inner loop is unshaped);
 4. desired attitude (27)-(29) from ``z_Bd`` and the reference heading;
 5. reference body rates ``w_r`` from the reference jerk (flatness);
 6. tilt-prioritized rate setpoint (32)-(35) (``attitude.rate_setpoint``).
@@ -23,6 +25,7 @@ from dataclasses import dataclass
 from offboard.control.aneso import Aneso3, ObserverGains
 from offboard.control.attitude import (
     AttitudeGains,
+    CommandLowPass,
     desired_attitude,
     flatness_rates,
     rate_setpoint,
@@ -83,6 +86,7 @@ class TrackingController:
 
     __slots__ = (
         "mass", "thrust_model", "gains", "att", "observer", "_a_f", "_f_applied", "_fresh",
+        "_cmd_lpf",
     )
 
     def __init__(
@@ -98,12 +102,14 @@ class TrackingController:
         self.gains = gains
         self.att = attitude
         self.observer = Aneso3(observer, input_gain=1.0 / mass_kg)
+        self._cmd_lpf = CommandLowPass(attitude.command_lpf_hz)
         self.reset()
 
     def reset(self) -> None:
         self._fresh = True
         self._a_f = (0.0, 0.0, 0.0)
         self._f_applied = self.mass * G_M_S2
+        self._cmd_lpf.reset()
 
     def update(self, state: VehicleState, ref: Reference, dt_s: float) -> Setpoint:
         m = self.mass
@@ -134,10 +140,9 @@ class TrackingController:
         # (26)
         tm = self.thrust_model
         f_min = g.min_thrust_fraction * m * G_M_S2
-        f_d, zx, zy, zz = limit_thrust_vector(
-            -m * adx + d_f[0], -m * ady + d_f[1], m * (G_M_S2 - adz) + d_f[2],
-            g.max_tilt_rad, f_min, tm.max_thrust_n,
-        )
+        tx, ty, tz = self._cmd_lpf.update(
+            (-m * adx + d_f[0], -m * ady + d_f[1], m * (G_M_S2 - adz) + d_f[2]), dt_s)
+        f_d, zx, zy, zz = limit_thrust_vector(tx, ty, tz, g.max_tilt_rad, f_min, tm.max_thrust_n)
         z_bd = (zx, zy, zz)
         q_d, xb, yb = desired_attitude(z_bd, ref.yaw_rad)  # (27)-(29)
         w_r = flatness_rates(f_d, m, ref.jerk_m_s3, ref.yaw_rate_rad_s, xb, yb, z_bd, ref.yaw_rad)

@@ -231,6 +231,8 @@ class Autopilot:
         self.sensors = Sensors(sensors or SensorConfig(), seed, PLANT_DT_S)
         self.sensors.record(self.plant)
         self.measurement = self.sensors.measure()
+        self.reported = self.measurement  # what telemetry reports (``[sensors]
+        # telemetry_delay_s`` older than what the autopilot's own loops use)
         self.rate_loop = make_rate_loop("proposed", cfg, vehicle.inertia_kg_m2,
                                         vehicle.motor_time_constant_s)
         self.allocator = Allocator(rotor_geometry(vehicle))
@@ -283,9 +285,12 @@ class Autopilot:
         k = self._steps
         self._supervise()
         meas = self.sensors.measure()
+        rep = self.sensors.measure_reported() if self.sensors.telemetry_delay_steps else None
         if self._spike is not None:
             meas = self._spiked(meas)
+            rep = None if rep is None else self._spiked(rep)
         self.measurement = meas
+        self.reported = meas if rep is None else rep
         rotor_cmd: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0)  # clamped to idle by the plant
         if self.armed and self.mode is Mode.OFFBOARD and self._position_sp is not None:
             if k % OUTER_EVERY == 0:

@@ -75,7 +75,9 @@ class Sensors:
 
     Call :meth:`record` after every plant step and :meth:`measure` whenever a sample is
     due. The delay is ``round(delay_s / plant_dt_s)`` plant steps; until that many steps
-    are recorded, the oldest recorded sample is returned. The random stream is seeded
+    are recorded, the oldest recorded sample is returned. :meth:`measure_reported` is
+    the same, ``round(telemetry_delay_s / plant_dt_s)`` steps older still (what the
+    autopilot reports, as opposed to what its own loops use). The random stream is seeded
     by ``[seed, 1]``, independent of the wind's ``[seed, 0]``: same seed -> the same
     measurements for the same truth.
     """
@@ -85,8 +87,9 @@ class Sensors:
             raise ValueError(f"plant_dt_s = {plant_dt_s} must be > 0 s")
         self.config = config
         self.delay_steps = round(config.delay_s / plant_dt_s)
+        self.telemetry_delay_steps = round(config.telemetry_delay_s / plant_dt_s)
         self._buffer: deque[tuple[float, Vec3, Vec3, Quat, Vec3, Vec3]] = deque(
-            maxlen=self.delay_steps + 1
+            maxlen=self.delay_steps + self.telemetry_delay_steps + 1
         )
         self._rng = np.random.default_rng([seed, 1])
         self._errors: list[list[float]] = []  # per sample: 15 errors, see _draw_block
@@ -114,12 +117,22 @@ class Sensors:
 
     def measure(self) -> Measurement:
         """The truth recorded ``delay_steps`` steps ago, with noise and outliers."""
+        return self._measure(self.delay_steps)
+
+    def measure_reported(self) -> Measurement:
+        """The truth recorded ``delay_steps + telemetry_delay_steps`` steps ago, with its
+        own noise and outliers (a separate draw from :meth:`measure`'s)."""
+        return self._measure(self.delay_steps + self.telemetry_delay_steps)
+
+    def _measure(self, age_steps: int) -> Measurement:
         if not self._buffer:
             raise RuntimeError("Sensors.measure() before any Sensors.record(plant)")
         if not self._errors:
             self._draw_block()
         e = self._errors.pop()
-        t_s, (px, py, pz), (vx, vy, vz), q, (gx, gy, gz), (ax, ay, az) = self._buffer[0]
+        buf = self._buffer
+        t_s, (px, py, pz), (vx, vy, vz), q, (gx, gy, gz), (ax, ay, az) = buf[
+            max(0, len(buf) - 1 - age_steps)]
         return Measurement(
             t_s=t_s,
             position_m=(px + e[0], py + e[1], pz + e[2]),
