@@ -1,4 +1,5 @@
-"""``offboard`` command line: evaluate, bench (more subcommands follow the MAVLink app).
+"""``offboard`` command line: fly and demo (the companion), upload (a ground station's
+mission), evaluate, plot and bench (the lab).
 
 Exit codes: 0 success, 2 bad input (a message names the file, key or option), 1 other
 failures.

@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import asyncio
 import math
+import os
+import signal
 import subprocess
 import sys
 import time
@@ -62,15 +64,17 @@ def _fly(sitl: ArduPilotSitl, profile: str, tmp_path: Path, log: list[str], **kw
     return asyncio.run(asyncio.wait_for(fly(args, log=log.append), FLIGHT_TIMEOUT_S))
 
 
-async def _in_track(sitl: ArduPilotSitl, tmp_path: Path, after_s: float) -> asyncio.Task:
-    """``offboard fly`` of the 0.5 g circle with --configure, ``after_s`` into TRACK."""
+async def _in_track(sitl: ArduPilotSitl, tmp_path: Path, after_s: float,
+                    marker: str = "phase track") -> asyncio.Task:
+    """``offboard fly`` of the 0.5 g circle with --configure, ``after_s`` after the log
+    line ``marker`` (default: into TRACK)."""
     log: list[str] = []
     task = asyncio.create_task(fly(FlyArgs(
         sitl.url, str(PROFILES / "circle_05g.toml"), log_dir=str(tmp_path / "logs"),
         configure=True, restore_params=True), log=log.append))
-    while not any("phase track" in line for line in log):
+    while not any(marker in line for line in log):
         assert not task.done(), task.result()
-        await asyncio.sleep(0.1)
+        await asyncio.sleep(0.05)
     await asyncio.sleep(after_s)
     return task
 
@@ -167,6 +171,30 @@ def test_pilot_mode_change_yields(sitl, tmp_path):
         _restore_defaults(gcs)
     assert s["params_restored"] is False  # still armed (BRAKE) when the companion left
     _no_hard_ground_contact(sitl, s)
+
+
+@pytest.mark.parametrize(("marker", "after_s"), [("takeoff reference", 1.5),
+                                               ("phase track", 2.0)])
+def test_ctrl_c_brakes_hovers_and_lands(sitl, tmp_path, marker, after_s):
+    # GIVEN the 0.5 g circle on real ArduPilot, climbing (1.5 s into the take-off leg) or
+    # at 7 m/s on the circle
+    async def scenario():
+        task = await _in_track(sitl, tmp_path, after_s, marker)
+        # WHEN the operator presses Ctrl-C once
+        os.kill(os.getpid(), signal.SIGINT)
+        pressed = time.monotonic()
+        return pressed, await task
+
+    pressed, s = asyncio.run(asyncio.wait_for(scenario(), FLIGHT_TIMEOUT_S))
+    phases = [p for _, p, _ in s["transitions"]]
+    # THEN within 0.5 s the leg ends and the vehicle brakes to rest from where it is,
+    # hovers, and ArduPilot lands it: DONE, no hard ground contact
+    assert s["result"] == "done", s["transitions"]
+    assert phases[-3:] == ["hover", "land", "done"]
+    stop = next((t, w) for t, p, w in s["transitions"] if t >= pressed)
+    assert stop[1].startswith("operator stop: braking from"), stop
+    assert stop[0] - pressed < 0.5, stop[0] - pressed
+    _no_hard_ground_contact(sitl, s)  # (landed and disarmed: --restore-params restored)
 
 
 def test_companion_lost_guided_timeout_levels_and_holds(sitl, tmp_path):

@@ -6,7 +6,6 @@ with the pymavlink backend on the same short hover profile in one session."""
 from __future__ import annotations
 
 import asyncio
-import json
 import socket
 import time
 
@@ -68,12 +67,9 @@ def flights(tmp_path_factory):
         tmp = tmp_path_factory.mktemp(backend)
         plant = Plant("px4", tmp)
         try:
-            if backend == "pymavlink":
-                out[backend] = _run(fly(FlyArgs(plant.url, str(plant.profile),
-                                                log_dir=str(plant.log_dir), configure=True),
-                                        log=plant.log))
-            else:
-                out[backend] = _run(fly_mavsdk(plant))
+            out[backend] = _run(fly(FlyArgs(plant.url, str(plant.profile),
+                                            log_dir=str(plant.log_dir), configure=True,
+                                            backend=backend), log=plant.log))
             out[backend]["log_tail"] = plant.lines[-3:]
         finally:
             plant.stop()
@@ -108,17 +104,26 @@ def test_mavsdk_backend_full_flight_ardupilot(tmp_path):
     assert max(s["rmse_m"].values()) < 0.1, s["rmse_m"]
 
 
-def test_backends_side_by_side(flights, capsys):
-    # GIVEN one flight per backend on the same profile in this session
-    # THEN both reach DONE; the setpoint rate and e2e latency of each are reported.
-    rows = {}
+def test_both_backends_write_the_documented_summary(flights):
+    # GIVEN one flight per backend on the same profile
+    # THEN each summary has the keys and types the README's schema lists
     for name, s in flights.items():
         assert s["result"] == "done", (name, s)
-        rows[name] = {k: s[k] for k in ("updates", "setpoint_rate_hz", "e2e_latency_us_p50",
-                                        "e2e_latency_us_p99")}
-        rows[name]["rmse_m"] = s["rmse_m"]
-    with capsys.disabled():
-        print("\nbackend comparison (250 Hz requested):\n" + json.dumps(rows, indent=2))
+        assert s["backend"] == name
+        for key in ("profile", "tlog", "trace"):
+            assert isinstance(s[key], str), (name, key)
+        assert all(len(t) == 3 and isinstance(t[0], float) for t in s["transitions"])
+        for key in ("md_m", "rmse_m"):
+            assert set(s[key]) == {"x", "y", "z"}, (name, key)
+        assert set(s["response_time_s"]) == {"x", "y"}
+        assert set(s["e2e_latency_us"]) == {"p50", "p99"}
+        assert 0.0 < s["e2e_latency_us"]["p50"] <= s["e2e_latency_us"]["p99"]
+        assert isinstance(s["updates"], int) and s["updates"] > 0
+        for key in ("setpoint_rate_hz", "requested_rate_hz", "max_error_m"):
+            assert isinstance(s[key], float), (name, key)
+        assert all(set(c) == {"name", "old", "new"} for c in s["params_changed"])
+        assert isinstance(s["link"], dict)
+        assert not any(k.startswith("e2e_latency_us_") for k in s)  # the old flat keys
 
 
 # -- the guard against MAVSDK's setpoint re-sending, against a fake autopilot -----------------

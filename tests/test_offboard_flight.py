@@ -11,6 +11,7 @@ import os
 import random
 import signal
 import socket
+import time
 
 import pytest
 from pymavlink import mavutil
@@ -152,22 +153,74 @@ def test_telemetry_dropout_triggers_hold_then_land(tmp_path):
     assert plant.saw("autopilot hold commanded") and plant.saw("autopilot land commanded")
 
 
-def test_ctrl_c_returns_to_hover_and_lands(px4_plant):
-    # GIVEN a flight in TRACK
-    # WHEN the operator presses Ctrl-C once (SIGINT to this process)
-    # THEN the companion cuts the track short, hovers, lands with the autopilot and ends
-    #      DONE; the second-Ctrl-C path (hold at once) is the failsafe path tested above.
+# (log line that marks the phase, the phases that must end the flight)
+CTRL_C_CASES = {
+    "prime": ("phase prime", ["prime", "aborted"]),
+    "lift-off": ("lift-off: level", ["takeoff", "land", "done"]),
+    "take-off climb": ("takeoff reference", ["takeoff", "hover", "land", "done"]),
+    "track": ("phase track", ["track", "hover", "land", "done"]),
+    "final hover": ("phase hover", ["hover", "hover", "land", "done"]),
+}
+
+
+@pytest.mark.parametrize("case", list(CTRL_C_CASES))
+def test_ctrl_c_answers_in_every_phase(plant, case):
+    # GIVEN a flight (PX4 and ArduPilot flavours) in the phase of ``case``
+    marker, tail = CTRL_C_CASES[case]
+
+    async def scenario():
+        task = asyncio.create_task(fly(plant.args(), log=plant.log))
+        await _when(plant, marker)
+        # WHEN the operator presses Ctrl-C once (SIGINT to this process)
+        os.kill(os.getpid(), signal.SIGINT)
+        pressed = time.monotonic()
+        return pressed, await task
+
+    pressed, s = _run(scenario())
+    assert plant.saw("Ctrl-C: stopping"), plant.lines[-5:]
+    phases = [p for _, p, _ in s["transitions"]]
+    # THEN the flight ends the way that phase must: before lift-off nothing flies (ABORTED,
+    # never armed in PRIME); in the air the current leg ends, the vehicle brakes to rest
+    # where it is, hovers and lands
+    assert phases[-len(tail):] == tail, s["transitions"]
+    assert s["result"] == tail[-1]
+    # and it answered within 0.5 s: the first transition after the press
+    answer = min(t for t, _, _ in s["transitions"] if t >= pressed)
+    assert answer - pressed < 0.5, (answer - pressed, s["transitions"])
+    if case == "prime":
+        assert "arm" not in phases
+    if tail[1] == "hover":  # the stop leg holds near where the vehicle was
+        why = [w for _, p, w in s["transitions"] if w.startswith("operator stop")]
+        assert why and "braking from" in why[0], s["transitions"]
+
+
+def test_second_ctrl_c_hands_over_to_the_autopilots_hold(px4_plant):
+    # GIVEN a flight in TRACK, stopped by a first Ctrl-C (braking to hover)
     async def scenario():
         task = asyncio.create_task(fly(px4_plant.args(), log=px4_plant.log))
         await _when(px4_plant, "phase track")
         os.kill(os.getpid(), signal.SIGINT)
+        await _when(px4_plant, "operator stop")
+        # WHEN the operator presses Ctrl-C again
+        os.kill(os.getpid(), signal.SIGINT)
         return await task
 
     s = _run(scenario())
-    assert px4_plant.saw("Ctrl-C: returning to hover and landing")
-    assert s["result"] == "done", s
-    phases = [p for _, p, _ in s["transitions"]]
-    assert phases[-3:] == ["hover", "land", "done"]
+    # THEN the companion stops streaming and commands the autopilot's hold (no landing:
+    # the operator takes over), and the autopilot reports that mode
+    assert s["result"] == "failsafe", s["transitions"]
+    assert s["transitions"][-1][2] == "operator asked for hold"
+    assert px4_plant.saw("autopilot hold commanded")
+    assert not px4_plant.saw("autopilot land commanded")
+    with mavutil.mavlink_connection(f"udpout:127.0.0.1:{px4_plant.plant_port}",
+                                    source_system=250) as gcs:
+        deadline = time.monotonic() + 5.0
+        mode = None
+        while time.monotonic() < deadline and mode != "LOITER":
+            gcs.mav.heartbeat_send(6, 8, 0, 0, 0)
+            hb = gcs.recv_match(type="HEARTBEAT", blocking=True, timeout=0.5)
+            mode = hb and mavutil.mode_string_v10(hb)
+        assert mode == "LOITER", mode  # PX4's AUTO.LOITER: its hold
 
 
 def test_geofence_breach_in_flight_holds(tmp_path):
@@ -234,3 +287,52 @@ def test_noisy_estimate_on_arducopters_default_shaping_does_not_limit_cycle(tmp_
             for r in rows]
     assert max(tilt) < 15.0, max(tilt)
     assert max(s["rmse_m"].values()) < 0.2, s["rmse_m"]
+
+
+class _FailingController:
+    """The real controller until ``after`` updates into TRACK, then ``fault``."""
+
+    def __init__(self, inner, fault: str) -> None:
+        self.inner, self.fault, self.track_updates = inner, fault, 0
+
+    def reset(self) -> None:
+        self.inner.reset()
+
+    def update(self, state, ref, dt_s):
+        sp = self.inner.update(state, ref, dt_s)
+        if ref.t_s > 1.0 and abs(ref.position_m[2] + 5.0) < 0.5:  # hovering at 5 m
+            self.track_updates += 1
+            if self.track_updates > 250:
+                if self.fault == "nan":
+                    return dataclasses.replace(sp, thrust_normalized=math.nan)
+                raise ZeroDivisionError("injected")
+        return sp
+
+
+@pytest.mark.parametrize("fault", ["nan", "exception"])
+def test_bad_controller_output_is_never_sent_and_holds(px4_plant, monkeypatch, fault):
+    # GIVEN a controller that, once hovering, returns a NaN thrust or raises
+    import offboard.companion.app as app
+
+    real = app.controller_factory
+
+    def factory(name, cfg, mass):
+        make = real(name, cfg, mass)
+        return lambda tm, inner: _FailingController(make(tm, inner), fault)
+
+    monkeypatch.setattr(app, "controller_factory", factory)
+    s = _run(fly(px4_plant.args(), log=px4_plant.log))
+    # THEN the companion stops streaming and hands over to the autopilot's hold (and land),
+    # naming the reason, and no SET_ATTITUDE_TARGET with a non-finite field left it
+    assert s["result"] == "failsafe", s["transitions"]
+    why = s["transitions"][-1][2]
+    assert ("non-finite setpoint" in why) if fault == "nan" else \
+        ("controller update failed: ZeroDivisionError: injected" in why), why
+    assert px4_plant.saw("autopilot hold commanded")
+    tlog = mavutil.mavlink_connection(s["tlog"])
+    sent = 0
+    while (m := tlog.recv_match(type="SET_ATTITUDE_TARGET")) is not None:
+        sent += 1
+        assert all(map(math.isfinite, (m.body_roll_rate, m.body_pitch_rate,
+                                       m.body_yaw_rate, m.thrust)))
+    assert sent > 250

@@ -171,7 +171,8 @@ async def fly(args: FlyArgs, log=print) -> dict[str, Any]:
             nonlocal interrupts
             interrupts += 1
             if interrupts == 1:
-                log("Ctrl-C: returning to hover and landing (again: autopilot hold now)")
+                log("Ctrl-C: stopping: hover where the vehicle is and land (again: autopilot "
+                    "hold now)")
                 manager.request_land()
             else:
                 log("Ctrl-C again: handing over to the autopilot's hold")
@@ -293,7 +294,7 @@ def format_summary(s: dict[str, Any]) -> str:
     if "setpoint_rate_hz" in s:
         rows.append(f"setpoints: {s['updates']} at {s['setpoint_rate_hz']:.1f} Hz (requested "
                     f"{s['requested_rate_hz']:.0f}); e2e latency p50 "
-                    f"{s['e2e_latency_us_p50']:.0f} us, p99 {s['e2e_latency_us_p99']:.0f} us")
+                    f"{s['e2e_latency_us']['p50']:.0f} us, p99 {s['e2e_latency_us']['p99']:.0f} us")
     rows.append(f"logs: {s.get('tlog')}, {s.get('trace')}")
     return "\n".join(rows)
 

@@ -6,8 +6,19 @@ Phases, each transition logged (``FlightManager.transitions``):
 
 and the exits ``FAILSAFE`` (stale telemetry, a stalled loop or a geofence breach: stop
 streaming, command the autopilot's hold, then land if configured), ``YIELDED`` (someone
-else changed the mode: stop streaming at once, do nothing else) and ``FAILED`` (a check
-or command refused; nothing was armed, or the vehicle is handed to the autopilot's hold).
+else changed the mode: stop streaming at once, do nothing else), ``FAILED`` (a check
+or command refused; nothing was armed, or the vehicle is handed to the autopilot's hold)
+and ``ABORTED`` (the operator stopped before lift-off: disarmed if it was armed).
+
+The operator's stop (:meth:`FlightManager.request_land`, the first Ctrl-C) is answered in
+every phase within one 10 ms poll: before arming the flight ends ABORTED; armed on the
+ground it disarms; during lift-off the autopilot lands; in a take-off leg, the track or
+the final hover the current leg ends and the vehicle brakes to rest from where it is
+(:class:`~offboard.trajectory.transfer.Brake`), hovers there and lands. The second Ctrl-C
+(:meth:`FlightManager.request_hold`) hands over to the autopilot's hold at once.
+
+A guard task owns the watchdog from PRIME to the end (stale telemetry, stalled loop,
+someone else's mode change), whatever the main sequence is awaiting.
 
 Control loop: each new pose/attitude sample (``VehicleSession.on_state``, called in the
 receive path) triggers one controller update, capped at ``rate_hz``; ``dt`` comes from
@@ -25,6 +36,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import StrEnum
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -32,14 +44,14 @@ from offboard import metrics
 from offboard.companion.inner_loop import InnerLoop, InnerLoopError, prepare_inner_loop
 from offboard.companion.readiness import estimator_waits
 from offboard.companion.trace import TraceWriter
-from offboard.companion.vehicle import CommandError, VehicleSession
+from offboard.companion.vehicle import CommandError, ParamError, VehicleSession
 from offboard.config.geofence import Geofence
 from offboard.control.cascade import PositionController
 from offboard.control.rotation import q_body_z
 from offboard.control.thrust_model import ThrustModel
 from offboard.mavlink.dialect import Flavor, Mode
 from offboard.trajectory import Hover, Limits, Trajectory, check_feasibility
-from offboard.trajectory.transfer import Chain, Transfer
+from offboard.trajectory.transfer import Brake, Chain, Transfer
 from offboard.types import VehicleState
 
 MSG_LOCAL_POSITION_NED = 32
@@ -67,8 +79,10 @@ class Phase(StrEnum):
     FAILSAFE = "failsafe"
     YIELDED = "yielded"
     FAILED = "failed"
+    ABORTED = "aborted"
 
 
+ENDED = (Phase.DONE, Phase.FAILSAFE, Phase.YIELDED, Phase.FAILED, Phase.ABORTED)
 FLYING = (Phase.OFFBOARD, Phase.TAKEOFF, Phase.TRACK, Phase.HOVER)
 TRACE_COLUMNS = (
     "t_s", "phase",
@@ -92,6 +106,7 @@ class FlightError(RuntimeError):
 class FlightOptions:
     rate_hz: float = 250.0
     stale_s: float = 0.1
+    imu_stale_s: float = 0.2  # HIGHRES_IMU: the acceleration of e_a (watchdog from PRIME)
     min_telemetry_hz: float = 100.0
     land_on_failsafe: bool = True
     configure: bool = False
@@ -104,6 +119,7 @@ class FlightOptions:
     liftoff_speed_m_s: float = 0.3
     liftoff_timeout_s: float = 10.0
     hover_s: float = 2.0
+    brake_accel_m_s2: float = 6.0  # an operator's stop: peak deceleration to rest
     connect_timeout_s: float = 180.0  # waiting for the autopilot's first HEARTBEAT
     startup_timeout_s: float = 180.0  # waiting for its estimator (readiness)
     startup_report_s: float = 10.0  # how often the wait is reported when nothing changes
@@ -125,13 +141,13 @@ class LoopStats:
     latency_us: list[float] = field(default_factory=list)
     send_times_s: list[float] = field(default_factory=list)
 
-    def summary(self) -> dict[str, float]:
+    def summary(self) -> dict[str, Any]:
         lat = np.asarray(self.latency_us) if self.latency_us else np.zeros(1)
         st = np.asarray(self.send_times_s)
         rate = float((len(st) - 1) / (st[-1] - st[0])) if len(st) > 2 else 0.0
         return {"updates": self.updates, "setpoint_rate_hz": rate,
-                "e2e_latency_us_p50": float(np.percentile(lat, 50)),
-                "e2e_latency_us_p99": float(np.percentile(lat, 99))}
+                "e2e_latency_us": {"p50": float(np.percentile(lat, 50)),
+                                   "p99": float(np.percentile(lat, 99))}}
 
 
 class FlightManager:
@@ -171,6 +187,7 @@ class FlightManager:
         self._last_send_s = -math.inf
         self._stop_reason: str | None = None
         self._land_requested = False
+        self._guard_task: asyncio.Task | None = None
         self._track_rows: list[tuple[float, tuple, tuple]] = []
         session.on_state = self._on_state
 
@@ -183,7 +200,8 @@ class FlightManager:
         self.log(f"[{t:10.3f}] phase {phase.value}{': ' + why if why else ''}")
 
     def request_land(self) -> None:
-        """First Ctrl-C: finish by returning to hover and landing."""
+        """First Ctrl-C: stop the current leg, hover where the vehicle is, land (see the
+        module docstring for each phase)."""
         self._land_requested = True
 
     async def request_hold(self) -> None:
@@ -192,6 +210,17 @@ class FlightManager:
 
     async def run(self) -> Phase:
         """Fly; return the final phase (DONE on success)."""
+        try:
+            return await self._run()
+        finally:
+            guard = self._guard_task
+            if guard is not None and not guard.done():
+                if self.phase in ENDED:  # let its failsafe (hold, land) finish: it exits then
+                    await guard
+                else:
+                    guard.cancel()
+
+    async def _run(self) -> Phase:
         s = self.session
         try:
             st = await s.wait_heartbeat(min(2.0, self.opt.connect_timeout_s))
@@ -206,21 +235,34 @@ class FlightManager:
         self._enter(Phase.CHECKS, f"{st.flavor.value} system {st.system_id}, mode "
                     f"{st.mode.value if st.mode else st.custom_mode}")
         await self._checks()
+        if self._land_requested:
+            return await self._abort("before streaming")
         self._enter(Phase.PRIME, f"streaming setpoints for {self.opt.prime_s:.1f} s")
         self._streaming = True
-        await asyncio.sleep(self.opt.prime_s)
+        self._last_send_s = self.clock()  # the stall check counts from here
+        self._guard_task = asyncio.get_running_loop().create_task(self._guard())
+        if not await self._watched_sleep(self.opt.prime_s):
+            return await self._abort("in prime") if self.phase is Phase.PRIME else self.phase
         self._check_stream_alive(Phase.PRIME)
         if st.flavor is Flavor.ARDUPILOT:
             await self._enter_offboard()
+            if self._land_requested:
+                return await self._abort("before arming")
             self._enter(Phase.ARM)
             await self._cmd(Phase.ARM, s.arm(True))
         else:
             self._enter(Phase.ARM)
             await self._cmd(Phase.ARM, s.arm(True))
+            if self.phase in ENDED or self._land_requested:
+                return await self._abort("armed, on the ground")
             self._enter(Phase.OFFBOARD)
             await self._enter_offboard()
+        if self.phase in ENDED or self._land_requested:
+            return await self._abort("armed, on the ground")
         if not await self._lift_off():
             return self.phase
+        if self._land_requested:  # stopped during lift-off: the autopilot lands
+            return await self._land("operator stop during lift-off")
         state = s.intake.state()
         start = self.trajectory.sample(0.0)
         climb = (state.position_m[0], state.position_m[1], start.position_m[2])
@@ -231,22 +273,67 @@ class FlightManager:
                      self.opt.takeoff_accel_m_s2, start.yaw_rad),
             Hover(start.position_m, 1.0, start.yaw_rad),
         ])
-        for phase, ref in ((Phase.TAKEOFF, takeoff), (Phase.TRACK, self.trajectory)):
-            if self._land_requested and phase is Phase.TRACK:
-                break
+        end = self.trajectory.sample(self.trajectory.duration_s + 1.0)
+        for phase, ref in ((Phase.TAKEOFF, takeoff), (Phase.TRACK, self.trajectory),
+                           (Phase.HOVER, Hover(end.position_m, self.opt.hover_s,
+                                               end.yaw_rad))):
             self._fly(phase, ref)
             if not await self._wait_reference_done(ref.duration_s):
                 return self.phase
-        end = self.trajectory.sample(self.trajectory.duration_s + 1.0)
-        self._fly(Phase.HOVER, Hover(end.position_m, self.opt.hover_s, end.yaw_rad))
-        if not await self._wait_reference_done(self.opt.hover_s):
-            return self.phase
-        self._streaming = False
-        self._enter(Phase.LAND, "autopilot LAND")
-        await self._cmd(Phase.LAND, s.set_mode(Mode.LAND))
+            if self._land_requested:
+                await self._operator_stop()
+                if self.phase not in FLYING:
+                    return self.phase
+                break
+        return await self._land("autopilot LAND")
+
+    async def _land(self, why: str) -> Phase:
+        self._stop_streaming()
+        self._enter(Phase.LAND, why)
+        await self._cmd(Phase.LAND, self.session.set_mode(Mode.LAND))
         await self._wait_landed()
         self._enter(Phase.DONE)
         return self.phase
+
+    async def _abort(self, where: str) -> Phase:
+        """The operator's stop before lift-off (or a guard exit there): no flight."""
+        if self.phase in ENDED:
+            return self.phase
+        self._stop_streaming()
+        if self.session.status.armed:
+            await self._cmd(self.phase, self.session.arm(False))
+            self.log("disarmed")
+        self._enter(Phase.ABORTED, f"operator stop {where}")
+        return self.phase
+
+    async def _operator_stop(self) -> None:
+        """Brake to rest from the vehicle's current position and velocity, hover, return."""
+        state = self.session.intake.state()
+        yaw = self._ref.sample(self.clock() - self._ref_t0).yaw_rad
+        brake = Brake(state.position_m, state.velocity_m_s, self.opt.brake_accel_m_s2, yaw)
+        stop = brake.stop_m
+        hold = Chain([brake, Hover(stop, self.opt.hover_s, yaw)])
+        self._land_requested = False  # this leg is the answer; a second Ctrl-C holds
+        speed = math.sqrt(sum(v * v for v in state.velocity_m_s))
+        self._fly(Phase.HOVER, hold, f"operator stop: braking from {speed:.1f} m/s, "
+                  f"hover {math.dist(stop, state.position_m):.1f} m ahead, then land")
+        await self._wait_reference_done(hold.duration_s)
+
+    async def _guard(self) -> None:
+        """The watchdog, from PRIME until the flight ends."""
+        while self.phase not in ENDED:
+            await self._watchdog_tick()
+            await asyncio.sleep(0.01)
+
+    async def _watched_sleep(self, duration_s: float) -> bool:
+        """Sleep, polling every 10 ms; False as soon as the operator stops or the flight
+        ended (the guard)."""
+        deadline = self.clock() + duration_s
+        while self.clock() < deadline:
+            if self._land_requested or self.phase in ENDED:
+                return False
+            await asyncio.sleep(0.01)
+        return True
 
     async def _cmd(self, phase: Phase, coro) -> None:
         try:
@@ -314,7 +401,7 @@ class FlightManager:
         try:
             self.inner_loop = await prepare_inner_loop(s, s.status.flavor, o.configure, self.log)
             self.thrust_model = ThrustModel(self.mass_kg, self.inner_loop.hover_thrust)
-        except (TimeoutError, InnerLoopError) as exc:
+        except (TimeoutError, InnerLoopError, ParamError) as exc:
             raise FlightError(Phase.CHECKS, str(exc)) from None
         except ValueError as exc:
             raise FlightError(Phase.CHECKS, f"hover thrust: {exc}") from None
@@ -381,11 +468,13 @@ class FlightManager:
             if z0 - state.position_m[2] >= o.liftoff_height_m \
                     or -state.velocity_m_s[2] >= o.liftoff_speed_m_s:
                 break
+            if self._land_requested:
+                self._liftoff_t0 = None
+                return True  # run() hands the landing to the autopilot
             if self.clock() - self._liftoff_t0 > o.liftoff_timeout_s:
                 self._liftoff_t0 = None
                 await self._failsafe(f"no lift-off within {o.liftoff_timeout_s:.0f} s", land=True)
                 return False
-            await self._watchdog_tick()
             await asyncio.sleep(0.01)
         self._liftoff_t0 = None
         self.log(f"airborne ({z0 - state.position_m[2]:.2f} m up, climbing "
@@ -397,27 +486,27 @@ class FlightManager:
         ramp = min(1.0, (self.clock() - self._liftoff_t0) / o.liftoff_ramp_s)
         return ramp * o.liftoff_thrust_factor * self.thrust_model.hover_thrust
 
-    def _fly(self, phase: Phase, ref: Trajectory) -> None:
+    def _fly(self, phase: Phase, ref: Trajectory, why: str = "") -> None:
         if phase is Phase.TAKEOFF:
             self.controller.reset()
         self._ref = ref
         self._ref_t0 = self.clock()
-        if phase is self.phase:  # TAKEOFF after its lift-off: the same phase goes on
+        if phase is self.phase and not why:  # TAKEOFF after its lift-off: it goes on
             self.log(f"[{self._ref_t0:10.3f}] {phase.value} reference {ref.duration_s:.1f} s")
         else:
-            self._enter(phase, f"{ref.duration_s:.1f} s")
+            self._enter(phase, why or f"{ref.duration_s:.1f} s")
 
     async def _wait_reference_done(self, duration_s: float) -> bool:
-        """Until the reference has played out; False if a failsafe/yield ended the flight."""
+        """Until the reference has played out or the operator stops it (True); False if a
+        failsafe/yield ended the flight."""
         deadline = self._ref_t0 + duration_s
         next_status = self.clock() + self.opt.status_period_s
         updates_at_status = self.stats.updates
         while self.clock() < deadline:
             if self.phase not in FLYING:
                 return False
-            if self._land_requested and self.phase is Phase.TRACK:
+            if self._land_requested:
                 return True
-            await self._watchdog_tick()
             now = self.clock()
             if self.opt.status_period_s > 0 and now >= next_status:
                 rate = (self.stats.updates - updates_at_status) / self.opt.status_period_s
@@ -448,8 +537,12 @@ class FlightManager:
                             f"{mode.value if mode else s.status.custom_mode} by someone else")
                 return
         age = s.intake.age_s(now)
+        imu_age = s.intake.imu_age_s(now)
         if age > self.opt.stale_s:
             await self._failsafe(f"telemetry stale ({age * 1e3:.0f} ms)")
+        elif imu_age > self.opt.imu_stale_s:
+            await self._failsafe(f"IMU stale ({imu_age * 1e3:.0f} ms): the tracking law's "
+                                 "acceleration feedback would run on an old sample")
         elif now - self._last_send_s > self.opt.stale_s and self._streaming:
             await self._failsafe(f"control loop stalled ({(now - self._last_send_s) * 1e3:.0f} ms)")
 
@@ -470,6 +563,9 @@ class FlightManager:
             return
         self._stop_streaming()
         self._enter(Phase.FAILSAFE, why)
+        if not self.session.status.armed:
+            self.log("not armed: nothing to hold")
+            return
         await self._safe_hold(self.opt.land_on_failsafe if land is None else land)
 
     async def _safe_hold(self, land: bool = False) -> None:
@@ -529,13 +625,23 @@ class FlightManager:
             fence = self.opt.geofence
             if fence is not None and fence.violation(state.position_m) is not None:
                 self._streaming = False
-                task = asyncio.get_running_loop().create_task(
-                    self._failsafe(f"geofence: {fence.violation(state.position_m)}"))
-                self._tasks.add(task)  # keep a reference until it is done
-                task.add_done_callback(self._tasks.discard)
+                self._spawn(self._failsafe(f"geofence: {fence.violation(state.position_m)}"))
                 return
-            sp = self.controller.update(state, ref, dt)
-            rates, thrust, d_f = sp.body_rates_rad_s, sp.thrust_normalized, sp.disturbance_force_n
+            try:
+                sp = self.controller.update(state, ref, dt)
+                rates, thrust, d_f = (sp.body_rates_rad_s, sp.thrust_normalized,
+                                      sp.disturbance_force_n)
+                bad = not all(map(math.isfinite, (*rates, thrust)))
+            except Exception as exc:  # any controller fault ends streaming
+                bad, rates, thrust = True, (math.nan,) * 3, math.nan
+                why = f"controller update failed: {type(exc).__name__}: {exc}"
+            else:
+                why = (f"non-finite setpoint (rates {rates}, thrust {thrust}) from state "
+                       f"{state.position_m}, {state.velocity_m_s}")
+            if bad:  # never send it: stop streaming, the autopilot holds
+                self._streaming = False
+                self._spawn(self._failsafe(why))
+                return
         if self.inner_loop is not None and thrust > 0.0:  # undo ArduPilot's angle boost
             thrust = self.inner_loop.thrust_to_send(thrust, q_body_z(state.attitude_q)[2])
         s.send_rates_thrust(int(state.t_s * 1e3), rates, thrust)
@@ -553,6 +659,12 @@ class FlightManager:
                 self.trace.write((state.t_s, self.phase.value, *ref.position_m, *ref.velocity_m_s,
                                   *ref.acceleration_m_s2, *state.position_m, *state.velocity_m_s,
                                   *state.acceleration_m_s2, *state.attitude_q, *d, *rates, thrust))
+
+    def _spawn(self, coro) -> None:
+        """Run ``coro`` from the receive path, keeping a reference until it is done."""
+        task = asyncio.get_running_loop().create_task(coro)
+        self._tasks.add(task)
+        task.add_done_callback(self._tasks.discard)
 
     # -- summary ------------------------------------------------------------------------------
 

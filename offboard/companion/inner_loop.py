@@ -171,6 +171,6 @@ async def restore_params(session: ParamAccess, changes: tuple[ParamChange, ...],
         try:
             got = await session.write_param(c.name, c.old, c.integer)
             log(f"parameter {c.name} restored to {got:g}")
-        except (TimeoutError, OSError) as exc:
+        except (TimeoutError, OSError, RuntimeError) as exc:  # RuntimeError: ParamError
             failed.append(f"{c.name}: {exc}")
     return failed

@@ -167,7 +167,9 @@ class MavsdkIntake(TelemetryIntake):
         if not all(map(math.isfinite, vals)):
             self.rejected += 1
             return
-        self._seen(IMU, local_s, self._mapped(imu.timestamp_us, local_s))
+        t = self._mapped(imu.timestamp_us, local_s)
+        self._seen(IMU, local_s, t)
+        self._t_imu = t
         self._f_body = vals
 
 

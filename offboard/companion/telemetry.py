@@ -93,6 +93,7 @@ class TelemetryIntake:
         self._f_body: Vec3 | None = None
         self._t_pose = -math.inf
         self._t_att = -math.inf
+        self._t_imu = -math.inf
         self.rejected = 0
 
     def _stamp(self, name: str, remote_s: float, local_s: float) -> float:
@@ -147,7 +148,7 @@ class TelemetryIntake:
             if not all(map(math.isfinite, vals)):
                 self.rejected += 1
                 return None
-            self._stamp(kind, msg.time_usec * 1e-6, local_s)
+            self._t_imu = self._stamp(kind, msg.time_usec * 1e-6, local_s)
             self._f_body = vals[:3]
             return None
         else:
@@ -169,6 +170,11 @@ class TelemetryIntake:
     def age_s(self, now_s: float) -> float:
         """Age of the older of the pose and attitude samples (s, local clock)."""
         return now_s - min(self._t_pose, self._t_att)
+
+    def imu_age_s(self, now_s: float) -> float:
+        """Age of the newest IMU sample (s, local clock; inf before any): the acceleration
+        of every state comes from it (the tracking law's ``e_a``)."""
+        return now_s - self._t_imu
 
     def position_age_s(self, now_s: float) -> float:
         """Age of the newest pose sample (s, local clock; inf before any)."""

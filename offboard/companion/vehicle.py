@@ -58,6 +58,10 @@ MAV_RESULT_NAMES = {0: "ACCEPTED", 1: "TEMPORARILY_REJECTED", 2: "DENIED", 3: "U
                     4: "FAILED", 5: "IN_PROGRESS", 6: "CANCELLED"}
 
 
+class ParamError(RuntimeError):
+    """The autopilot answered a PARAM_SET with a different value."""
+
+
 class CommandError(RuntimeError):
     """A command the autopilot refused or never acknowledged; carries the result code."""
 
@@ -198,19 +202,30 @@ class VehicleSession:
         return self.status.system_id or 1, MAV_COMP_ID_AUTOPILOT1
 
     async def command(self, command: int, params: tuple[float, ...] = (), timeout_s: float = 1.0,
-                      retries: int = 3) -> int:
-        """COMMAND_LONG until its COMMAND_ACK; raises CommandError unless ACCEPTED."""
+                      retries: int = 3, progress_timeout_s: float = 10.0) -> int:
+        """COMMAND_LONG until its final COMMAND_ACK (MAVLink command protocol): re-sent with
+        the confirmation field counting up while no ACK comes; after MAV_RESULT_IN_PROGRESS
+        not re-sent but waited for, up to ``progress_timeout_s`` since the last progress
+        ACK. Raises CommandError unless the final result is ACCEPTED."""
         p = tuple(params) + (0.0,) * (7 - len(params))
         sys_id, comp_id = self.target
+
+        def is_ack(m) -> bool:
+            return m.get_type() == "COMMAND_ACK" and m.command == command
+
         for attempt in range(retries):
             self.send(self.mav.command_long_encode(sys_id, comp_id, command, attempt, *p))
             try:
-                ack = await self.wait_for(lambda m: m.get_type() == "COMMAND_ACK"
-                                          and m.command == command, timeout_s)
+                ack = await self.wait_for(is_ack, timeout_s)
             except TimeoutError:
                 continue
-            if ack.result == MAV_RESULT_IN_PROGRESS:
-                continue
+            while ack.result == MAV_RESULT_IN_PROGRESS:
+                try:
+                    ack = await self.wait_for(is_ack, progress_timeout_s)
+                except TimeoutError:
+                    raise CommandError(command, MAV_RESULT_IN_PROGRESS,
+                                       f"in progress, no final ACK within "
+                                       f"{progress_timeout_s:.0f} s") from None
             if ack.result != MAV_RESULT_ACCEPTED:
                 detail = self.status_texts[-1] if self.status_texts else ""
                 raise CommandError(command, ack.result, detail)
@@ -241,14 +256,26 @@ class VehicleSession:
         raise TimeoutError(f"parameter {name}: no PARAM_VALUE after {retries} requests")
 
     async def write_param(self, name: str, value: float, integer: bool,
-                          timeout_s: float = 1.0) -> float:
+                          timeout_s: float = 1.0, retries: int = 3) -> float:
+        """PARAM_SET until the autopilot echoes the parameter (PARAM_VALUE), re-sent up to
+        ``retries`` times; returns the value it now has. ParamError when it kept another
+        value (out of range, read-only), TimeoutError when it never answered."""
         ptype = MAV_PARAM_TYPE_INT32 if integer else MAV_PARAM_TYPE_REAL32
         wire = self._encode_param(value, ptype)
         sys_id, comp_id = self.target
-        self.send(self.mav.param_set_encode(sys_id, comp_id, name.encode(), wire, ptype))
-        msg = await self.wait_for(lambda m: m.get_type() == "PARAM_VALUE"
-                                  and _param_id(m) == name, timeout_s)
-        return self._decode_param(msg.param_value, msg.param_type)
+        for _ in range(retries):
+            self.send(self.mav.param_set_encode(sys_id, comp_id, name.encode(), wire, ptype))
+            try:
+                msg = await self.wait_for(lambda m: m.get_type() == "PARAM_VALUE"
+                                          and _param_id(m) == name, timeout_s)
+            except TimeoutError:
+                continue
+            got = self._decode_param(msg.param_value, msg.param_type)
+            if not math.isclose(got, value, rel_tol=1e-6, abs_tol=1e-6):
+                raise ParamError(f"parameter {name}: set to {value:g}, the autopilot kept "
+                                 f"{got:g}")
+            return got
+        raise TimeoutError(f"parameter {name}: no PARAM_VALUE after {retries} PARAM_SETs")
 
     def _decode_param(self, value: float, ptype: int) -> float:
         # PX4 sends integers byte-wise in the float field; ArduPilot casts them.

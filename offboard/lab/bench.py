@@ -167,8 +167,7 @@ def run_mavlink_bench(profile: str | Path = PROFILE.parent / "hover.toml",
             "requested_rate_hz": s.get("requested_rate_hz"),
             "setpoint_rate_fraction": (s.get("setpoint_rate_hz", 0.0)
                                        / s.get("requested_rate_hz", 250.0)),
-            "e2e_latency_us": {"p50": s.get("e2e_latency_us_p50"),
-                               "p99": s.get("e2e_latency_us_p99")},
+            "e2e_latency_us": s.get("e2e_latency_us", {"p50": None, "p99": None}),
             "rmse_m": s.get("rmse_m"),
         }
     out["targets"] = {"e2e_latency_us_p50": 300.0, "e2e_latency_us_p99": 2000.0,

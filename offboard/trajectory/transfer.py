@@ -6,6 +6,11 @@ end at zero: a take-off or a return that a flatness-based controller can follow)
 is the shortest time respecting both limits: peak speed ``s'(1/2) D / T = 2.1875 D / T``
 and peak acceleration ``max|s''| D / T^2 = 7.513 D / T^2``.
 
+``Brake(position, velocity, max_accel)``: from a moving state to rest, ``v = v0 (1 - s(u))``
+with the same smoothstep (acceleration starts and ends at zero), ``T = 2.1875 |v0| /
+max_accel``, stopping ``v0 T / 2`` ahead; then the point is held. What an operator's stop
+flies: hold where the vehicle is, as fast as the vehicle may brake.
+
 ``Chain(parts)`` plays trajectories one after the other (each should start where the
 previous ended, at rest).
 """
@@ -58,6 +63,46 @@ class Transfer(Trajectory):
             (d[0] * k2, d[1] * k2, d[2] * k2),
             (d[0] * k3, d[1] * k3, d[2] * k3),
             (d[0] * k4, d[1] * k4, d[2] * k4),
+            yaw_rad=self.yaw_rad,
+        )
+
+
+def _smoothstep7_integral(u: float) -> float:
+    """The integral of s from 0 to u (1/2 at u = 1)."""
+    u5 = u ** 5
+    return u5 * (7.0 + u * (-14.0 + u * (10.0 - 2.5 * u)))
+
+
+class Brake(Trajectory):
+    def __init__(self, position_m: Vec3, velocity_m_s: Vec3, max_accel_m_s2: float,
+                 yaw_rad: float = 0.0, min_duration_s: float = 0.5) -> None:
+        if max_accel_m_s2 <= 0.0:
+            raise ValueError(f"max_accel_m_s2 = {max_accel_m_s2} must be > 0")
+        self.start_m = tuple(position_m)
+        self.v0 = tuple(velocity_m_s)
+        speed = math.sqrt(sum(v * v for v in self.v0))
+        self.duration_s = max(min_duration_s, _PEAK_S1 * speed / max_accel_m_s2)
+        self.yaw_rad = yaw_rad
+
+    @property
+    def stop_m(self) -> Vec3:
+        """Where the vehicle comes to rest."""
+        return self.sample(self.duration_s).position_m
+
+    def _evaluate(self, t_s: float, tau_s: float) -> Reference:
+        T = self.duration_s
+        u = tau_s / T
+        s, s1, s2, s3, _ = _smoothstep7_derivs(u)
+        k0, k1, k2, k3, k4 = T * (u - _smoothstep7_integral(u)), 1.0 - s, -s1 / T, \
+            -s2 / T ** 2, -s3 / T ** 3
+        a, v = self.start_m, self.v0
+        return Reference(
+            t_s,
+            (a[0] + v[0] * k0, a[1] + v[1] * k0, a[2] + v[2] * k0),
+            (v[0] * k1, v[1] * k1, v[2] * k1),
+            (v[0] * k2, v[1] * k2, v[2] * k2),
+            (v[0] * k3, v[1] * k3, v[2] * k3),
+            (v[0] * k4, v[1] * k4, v[2] * k4),
             yaw_rad=self.yaw_rad,
         )
 
