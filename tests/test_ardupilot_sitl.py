@@ -14,6 +14,7 @@ ground contact faster than 1 m/s before the landing; the 2 g circle refused befo
 from __future__ import annotations
 
 import asyncio
+import csv
 import math
 import os
 import signal
@@ -25,12 +26,14 @@ from pathlib import Path
 import pytest
 from pymavlink import mavutil
 
-from offboard.companion.app import FlyArgs, fly, free_tcp_port
+from offboard.companion.app import FlyArgs, fly, free_tcp_port, free_udp_port
+from offboard.mission.upload import upload_file
 from tests.ardupilot_sitl import ArduPilotSitl, ground_hits, hit_speed_m_s
 
 pytestmark = pytest.mark.ardupilot_sitl
 
 PROFILES = Path(__file__).resolve().parents[1] / "mission_profiles" / "ardupilot_sitl"
+DATA = Path(__file__).resolve().parent / "data"
 FLIGHT_TIMEOUT_S = 240.0
 REAL_RMSE: dict[tuple[str, bool], dict] = {}
 """Horizontal RMSE of each real-SITL flight by (profile, --configure), for the comparison
@@ -221,6 +224,54 @@ def test_companion_lost_guided_timeout_levels_and_holds(sitl, tmp_path):
         assert abs(_altitude(gcs) - z0) < 1.5 and _altitude(gcs) > 3.0
         _land_and_wait(gcs)
         _restore_defaults(gcs)
+
+
+# cmac_desk.plan was planned "at the desk": its home is 84 m north and 70 m east of
+# ArduCopter SITL's default location (CMAC, -35.363261 149.165230, 584 m AMSL), where the
+# vehicle stands and its EKF sets its origin. Its waypoints, 10 m above home, as the
+# vehicle must fly them relative to that origin, by hand: at 35.3633 S one degree of
+# latitude is 110947.2 m and one of longitude 90882.9 m (WGS84 meridian and parallel radii
+# there: 6356809 m, 6385300 m x cos 35.3633); 0.0001803 deg lat = 20.00 m, 0.0002201 deg
+# lon = 20.00 m. The take-off item (no position) climbs where the vehicle is.
+CMAC = (-35.363261, 149.165230)
+CMAC_DESK_NED_M = [(0.0, 0.0, -10.0), (20.00, 0.0, -10.0), (20.00, 20.00, -10.0),
+                   (0.0, 20.00, -10.0)]
+
+
+def test_uploaded_plan_is_flown_where_it_is_on_the_map(sitl, tmp_path):
+    # GIVEN the companion on real ArduPilot, waiting for an upload on its ground-station
+    # link, and a QGC .plan whose planned home is 108 m from the vehicle
+    gcs_port = free_udp_port()
+    log: list[str] = []
+
+    async def scenario():
+        args = FlyArgs(sitl.url, str(PROFILES / "circle_05g.toml"),
+                       log_dir=str(tmp_path / "logs"), configure=True, restore_params=True,
+                       await_upload=True, start_on_upload=True,
+                       gcs_connect=f"udpin://127.0.0.1:{gcs_port}", upload_timeout_s=60.0)
+        task = asyncio.create_task(fly(args, log=log.append))
+        while not any("vehicle origin" in line for line in log):
+            assert not task.done(), task.result()
+            await asyncio.sleep(0.1)
+        # WHEN a ground station uploads it (accepted) and the companion flies it at once
+        result = await upload_file(f"udpout://127.0.0.1:{gcs_port}", DATA / "cmac_desk.plan")
+        assert result.ok, result
+        return await task
+
+    s = asyncio.run(asyncio.wait_for(scenario(), FLIGHT_TIMEOUT_S))
+    _report("uploaded .plan", s)
+    assert s["result"] == "done", (s.get("error"), log[-5:])
+    # THEN the companion used ArduPilot's own origin (CMAC) and the vehicle passed within
+    # 0.5 m of every waypoint at its place on the map (the plan's home would put them
+    # 64-84 m south-west)
+    origin = next(line for line in log if "vehicle origin" in line).split()[2:4]
+    assert [float(x) for x in origin] == pytest.approx(CMAC, abs=1e-6)
+    with open(s["trace"]) as f:
+        pos = [(float(r["x_m"]), float(r["y_m"]), float(r["z_m"])) for r in csv.DictReader(f)]
+    for w in CMAC_DESK_NED_M:
+        miss = min(math.dist(w, p) for p in pos)
+        assert miss < 0.5, (w, miss)
+    _no_hard_ground_contact(sitl, s)
 
 
 # Open (issue 9): once the plant's sensors are what SITL's estimate delivers (the

@@ -163,10 +163,14 @@ CTRL_C_CASES = {
 }
 
 
-@pytest.mark.parametrize("case", list(CTRL_C_CASES))
-def test_ctrl_c_answers_in_every_phase(plant, case):
-    # GIVEN a flight (PX4 and ArduPilot flavours) in the phase of ``case``
+@pytest.mark.parametrize(("flavor", "case"), [
+    *(("px4", c) for c in CTRL_C_CASES),
+    # ArduPilot differs before the legs: GUIDED before arming, motors 2 s after arming
+    ("ardupilot", "prime"), ("ardupilot", "lift-off"), ("ardupilot", "take-off climb")])
+def test_ctrl_c_answers_in_every_phase(tmp_path, flavor, case):
+    # GIVEN a flight in the phase of ``case``
     marker, tail = CTRL_C_CASES[case]
+    plant = Plant(flavor, tmp_path)
 
     async def scenario():
         task = asyncio.create_task(fly(plant.args(), log=plant.log))
@@ -176,7 +180,10 @@ def test_ctrl_c_answers_in_every_phase(plant, case):
         pressed = time.monotonic()
         return pressed, await task
 
-    pressed, s = _run(scenario())
+    try:
+        pressed, s = _run(scenario())
+    finally:
+        plant.stop()
     assert plant.saw("Ctrl-C: stopping"), plant.lines[-5:]
     phases = [p for _, p, _ in s["transitions"]]
     # THEN the flight ends the way that phase must: before lift-off nothing flies (ABORTED,

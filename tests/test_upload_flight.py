@@ -9,7 +9,6 @@ import math
 from pathlib import Path
 
 from offboard.companion.app import fly, free_udp_port
-from offboard.mission.plan_import import load_mission_file, to_ned
 from offboard.mission.upload import upload_file
 from tests.plant_process import Plant, _run, _when
 
@@ -17,20 +16,35 @@ DATA = Path(__file__).parent / "data"
 TOLERANCE_M = 0.5  # stated pass-through tolerance of a waypoint (m)
 
 
-def test_uploaded_waypoints_are_flown_through(tmp_path):
-    # GIVEN the plant, a companion waiting for an upload on its ground-station link, and
-    #       QGC WPL 110 file: take off to 10 m, a 20 m x 20 m dog-leg at 6 m/s
+# The plant's estimator origin: PX4 SITL's default location at 0 m AMSL (sitl_plant's
+# ORIGIN_LAT_DEG/LON_DEG, HOME_ALT_AMSL_M); its home is there too.
+# desk_triangle.waypoints was "planned at the desk": its home (item 0) is 47.398500 N,
+# 8.546500 E, 2 m AMSL, 84 m north and 68 m east of where the vehicle stands. Its
+# waypoints as the vehicle must fly them, relative to the origin, by hand: at 47.3977 N
+# one degree of latitude is 111178.6 m and one of longitude 75489.7 m (WGS84 meridian and
+# parallel radii there: 6370064 m, 6389735 m x cos 47.3977). 0.000180 deg lat = 20.01 m,
+# 0.000266 deg lon = 20.08 m. Items 3 and 4 are 10 and 12 m above home (relative frame),
+# item 5 is 12 m AMSL (home at 0 m AMSL: 12 m up). Take-off (item 1) climbs at home.
+DESK_TRIANGLE_NED_M = [(0.0, 0.0, -10.0), (20.01, 0.0, -10.0), (20.01, 20.08, -12.0),
+                       (0.0, 20.08, -12.0)]
+
+
+def test_uploaded_waypoints_are_flown_where_they_are_on_the_map(tmp_path):
+    # GIVEN the plant, a companion waiting for an upload on its ground-station link, and a
+    #       QGC WPL 110 file whose planned home is 108 m from the vehicle: take off to 10 m,
+    #       a 20 m x 20 m dog-leg at 6 m/s
     # WHEN `offboard upload` sends it (accepted) and the companion flies it at once
-    # THEN the flight completes and the vehicle passes within 0.5 m of every waypoint.
+    # THEN the flight completes and the vehicle passes within 0.5 m of every waypoint at
+    #      its place relative to the vehicle's own origin (not the plan's home).
     plant = Plant("px4", tmp_path)
     gcs_port = free_udp_port()
-    path = DATA / "triangle.waypoints"
+    path = DATA / "desk_triangle.waypoints"
 
     async def scenario():
         args = plant.args(await_upload=True, start_on_upload=True,
                           gcs_connect=f"udpin://127.0.0.1:{gcs_port}", upload_timeout_s=30.0)
         task = asyncio.create_task(fly(args, log=plant.log))
-        await _when(plant, "waiting for a mission upload")
+        await _when(plant, "vehicle origin")
         result = await upload_file(f"udpout://127.0.0.1:{gcs_port}", path)
         assert result.ok, result
         return await task
@@ -40,11 +54,8 @@ def test_uploaded_waypoints_are_flown_through(tmp_path):
     finally:
         plant.stop()
     assert s["result"] == "done", s
-    wps = to_ned(load_mission_file(path).items).waypoints
     with open(s["trace"]) as f:
         pos = [(float(r["x_m"]), float(r["y_m"]), float(r["z_m"])) for r in csv.DictReader(f)]
-    for w in wps:
-        if w.down_m > -0.5:  # home, on the ground: the take-off and landing handle it
-            continue
-        miss = min(math.dist((w.north_m, w.east_m, w.down_m), p) for p in pos)
+    for w in DESK_TRIANGLE_NED_M:
+        miss = min(math.dist(w, p) for p in pos)
         assert miss < TOLERANCE_M, (w, miss)

@@ -30,7 +30,11 @@ from offboard.companion.flight import (
 )
 from offboard.companion.inner_loop import InnerLoop, restore_params
 from offboard.companion.trace import TraceWriter
-from offboard.companion.vehicle import MAV_COMP_ID_ONBOARD_COMPUTER, VehicleSession
+from offboard.companion.vehicle import (
+    MAV_COMP_ID_ONBOARD_COMPUTER,
+    VehicleSession,
+    vehicle_frame,
+)
 from offboard.config.airframe import Airframe, load_airframe
 from offboard.config.controller import load_controller_config
 from offboard.config.profile import Profile, load_profile
@@ -136,7 +140,9 @@ async def fly(args: FlyArgs, log=print) -> dict[str, Any]:
         session.start_heartbeat()
         trajectory = profile.trajectory
         if args.await_upload:
-            server, gcs_link, check = await _open_mission_server(args, profile, signing, link)
+            server, gcs_link, check = await _open_mission_server(args, profile, signing, link,
+                                                                 session)
+            origin_task = asyncio.get_running_loop().create_task(_request_origin(session, log))
             if link is not None and gcs_link is None:
                 holder["m"] = server
             starts = server.start_count
@@ -150,6 +156,8 @@ async def fly(args: FlyArgs, log=print) -> dict[str, Any]:
             except TimeoutError:
                 raise FlightError(Phase.CONNECT, "no mission uploaded and started within "
                                   f"{args.upload_timeout_s} s") from None
+            finally:
+                origin_task.cancel()
             trajectory = check.trajectory
             summary["mission_items"] = len(server.mission)
             server.flying = True
@@ -253,13 +261,14 @@ async def _open_vehicle_link(url: str, timeout_s: float, log, **kwargs):
 
 
 async def _open_mission_server(args: FlyArgs, profile: Profile,
-                               signing: SigningConfig | None, link):
+                               signing: SigningConfig | None, link, session):
     """The mission server (on ``args.gcs_connect``, else on the vehicle link ``link``) and
     its validator: the uploaded mission must make a trajectory feasible under the
     profile's limits, inside its geofence (if it has one)."""
     from offboard.mission.server import FlightCheck, MissionServer, MissionServerConfig
 
-    check = FlightCheck(profile.limits, profile.geofence, args.default_speed_m_s)
+    check = FlightCheck(profile.limits, profile.geofence, args.default_speed_m_s,
+                        frame=lambda: vehicle_frame(session.status))
     config = MissionServerConfig(system_id=args.system_id,
                                  allowed_systems=frozenset(args.gcs_systems),
                                  require_signed=signing is not None,
@@ -276,6 +285,22 @@ async def _open_mission_server(args: FlyArgs, profile: Profile,
         raise FlightError(Phase.CONNECT, "--await-upload with --backend mavsdk needs "
                           "--gcs-connect")
     return MissionServer(link.send, config, validate=check), None, check
+
+
+async def _request_origin(session, log, period_s: float = 2.0) -> None:
+    """Until the autopilot has told its origin (ArduPilot announces it unasked when its
+    EKF sets it; PX4 streams it rarely), ask for it and HOME_POSITION every ``period_s``:
+    an uploaded mission is placed in that frame."""
+    told = False
+    while session.status.origin is None:
+        try:
+            await session.request_origin()
+        except Exception as exc:  # CommandError, TimeoutError, MAVSDK's TelemetryError
+            if not told:
+                log(f"vehicle origin not available yet ({exc}); asking every {period_s:g} s")
+                told = True
+        await asyncio.sleep(period_s)
+    log("vehicle origin {:.7f} {:.7f} {:.1f} m".format(*session.status.origin))
 
 
 def write_summary(summary: dict[str, Any], path: str) -> None:

@@ -219,6 +219,8 @@ class FlightManager:
                     await guard
                 else:
                     guard.cancel()
+            if self._tasks:  # failsafes started from the receive path (geofence, bad setpoint)
+                await asyncio.gather(*self._tasks, return_exceptions=True)
 
     async def _run(self) -> Phase:
         s = self.session

@@ -264,6 +264,7 @@ class MavsdkSession:
         tel.subscribe_armed(relay(self._on_armed))
         tel.subscribe_landed_state(relay(self._on_landed_state))
         tel.subscribe_status_text(relay(lambda t, _rx: self.status_texts.append(t.text)))
+        tel.subscribe_home(relay(self._on_home))
 
     def _emit(self, state: VehicleState | None, rx_s: float) -> None:
         if state is not None and self.on_state is not None:
@@ -284,6 +285,15 @@ class MavsdkSession:
     def _on_armed(self, armed: bool, rx_s: float) -> None:
         self.status.armed = bool(armed)
         self.status.last_heartbeat_s = rx_s
+
+    def _on_home(self, p, _rx_s: float) -> None:
+        self.status.home = (p.latitude_deg, p.longitude_deg, p.absolute_altitude_m)
+
+    async def request_origin(self) -> None:
+        """GPS_GLOBAL_ORIGIN through MAVSDK (Telemetry.get_gps_global_origin); HOME_POSITION
+        arrives through the home subscription."""
+        o = await self._blocking(self._tel.get_gps_global_origin)
+        self.status.origin = (o.latitude_deg, o.longitude_deg, o.altitude_m)
 
     def _on_landed_state(self, ls, _rx_s: float) -> None:
         self.status.landed_state = int(ls)

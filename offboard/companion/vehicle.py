@@ -58,6 +58,22 @@ MAV_RESULT_NAMES = {0: "ACCEPTED", 1: "TEMPORARILY_REJECTED", 2: "DENIED", 3: "U
                     4: "FAILED", 5: "IN_PROGRESS", 6: "CANCELLED"}
 
 
+MAV_CMD_REQUEST_MESSAGE = 512
+MSG_GPS_GLOBAL_ORIGIN = 49
+MSG_HOME_POSITION = 242
+
+
+def vehicle_frame(status: AutopilotStatus):
+    """The vehicle's :class:`~offboard.mission.plan_import.LocalFrame` from its reported
+    origin and home (home = origin until HOME_POSITION arrives), None without an origin."""
+    from offboard.mission.plan_import import GeoPoint, LocalFrame
+
+    if status.origin is None:
+        return None
+    origin = GeoPoint(*status.origin)
+    return LocalFrame(origin, GeoPoint(*status.home) if status.home else origin)
+
+
 class ParamError(RuntimeError):
     """The autopilot answered a PARAM_SET with a different value."""
 
@@ -91,6 +107,7 @@ class AutopilotStatus:
     estimator_flags: int | None = None  # EKF_STATUS_REPORT (ArduPilot) / ESTIMATOR_STATUS (PX4)
     gps_fix_type: int | None = None  # GPS_RAW_INT
     origin: tuple[float, float, float] | None = None  # GPS_GLOBAL_ORIGIN lat, lon [deg], alt [m]
+    home: tuple[float, float, float] | None = None  # HOME_POSITION lat, lon [deg], alt AMSL [m]
 
 
 class VehicleSession:
@@ -145,6 +162,8 @@ class VehicleSession:
             st.gps_fix_type = msg.fix_type
         elif kind == "GPS_GLOBAL_ORIGIN":
             st.origin = (msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3)
+        elif kind == "HOME_POSITION":
+            st.home = (msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3)
         elif kind == "STATUSTEXT":
             text = msg.text if isinstance(msg.text, str) else msg.text.decode(errors="replace")
             self.status_texts.append(text.rstrip("\x00"))
@@ -242,6 +261,12 @@ class VehicleSession:
 
     async def set_message_interval(self, msg_id: int, rate_hz: float) -> None:
         await self.command(MAV_CMD_SET_MESSAGE_INTERVAL, (float(msg_id), 1e6 / rate_hz))
+
+    async def request_origin(self) -> None:
+        """Ask for GPS_GLOBAL_ORIGIN and HOME_POSITION (MAV_CMD_REQUEST_MESSAGE): the
+        frame of LOCAL_POSITION_NED and of relative altitudes (``status.origin/home``)."""
+        for msg_id in (MSG_GPS_GLOBAL_ORIGIN, MSG_HOME_POSITION):
+            await self.command(MAV_CMD_REQUEST_MESSAGE, (float(msg_id),))
 
     async def read_param(self, name: str, timeout_s: float = 1.0, retries: int = 3) -> float:
         sys_id, comp_id = self.target

@@ -169,6 +169,16 @@ class GeoPoint:
 
 
 @dataclass(frozen=True, slots=True)
+class LocalFrame:
+    """The vehicle's own frame for global coordinates: its LOCAL_POSITION_NED is relative
+    to ``origin`` (the estimator's GPS_GLOBAL_ORIGIN, AMSL altitude), and relative
+    altitudes (MAV_FRAME_GLOBAL_RELATIVE_ALT) are above ``home`` (HOME_POSITION)."""
+
+    origin: GeoPoint
+    home: GeoPoint
+
+
+@dataclass(frozen=True, slots=True)
 class Mission:
     """What a file holds: the items to upload (seq 0 is home) and the home position."""
 
@@ -218,9 +228,16 @@ def geodetic_to_ned(lat_deg: float, lon_deg: float, alt_amsl_m: float,
 
 
 def to_ned(items: Sequence[MissionItem], home: GeoPoint | None = None,
-           file: str = "mission") -> NedPath:
+           file: str = "mission", frame: LocalFrame | None = None) -> NedPath:
     """The path an uploaded mission describes, relative to ``home`` (default: item 0,
     which both file formats and MAVProxy's upload make the home position).
+
+    With ``frame`` (what a vehicle flies: its estimator's origin and home) item 0 is the
+    plan's home and is not used: latitude/longitude and AMSL altitudes are placed
+    relative to ``frame.origin``, relative altitudes above ``frame.home``, and the path
+    starts (and RETURN_TO_LAUNCH returns) at ``frame.home``. A plan saved at the desk,
+    whose planned home is not where the vehicle stands, is then flown where its
+    waypoints are on the map.
 
     NAV_WAYPOINT and NAV_TAKEOFF add a waypoint (a takeoff without lat/lon climbs above
     the previous point); NAV_LAND adds the point at ground level; RETURN_TO_LAUNCH goes
@@ -233,9 +250,14 @@ def to_ned(items: Sequence[MissionItem], home: GeoPoint | None = None,
             raise PlanError(file, "the mission is empty (no home item 0)")
         home = _home_from_item(body[0], file)
         body = body[1:]
-    position = (0.0, 0.0, 0.0)
+    if frame is None:
+        origin, home_alt, start = home, home.alt_amsl_m, (0.0, 0.0, 0.0)
+    else:
+        origin, home_alt = frame.origin, frame.home.alt_amsl_m
+        start = geodetic_to_ned(frame.home.lat_deg, frame.home.lon_deg, home_alt, origin)
+    position = start
     speed: float | None = None
-    points = [Waypoint(0.0, 0.0, 0.0, None, -1, 0)]
+    points = [Waypoint(*start, None, -1, 0)]
     for item in body:
         where = f"item {item.seq}"
         if item.command not in SUPPORTED_COMMANDS:
@@ -256,11 +278,11 @@ def to_ned(items: Sequence[MissionItem], home: GeoPoint | None = None,
                 speed = value
             continue
         if item.command == MAV_CMD_NAV_RETURN_TO_LAUNCH:
-            position = (0.0, 0.0, position[2])
+            position = (start[0], start[1], position[2])
         else:
-            position = _item_ned(item, home, position, file)
+            position = _item_ned(item, origin, home_alt, position, file)
             if item.command == MAV_CMD_NAV_LAND:
-                position = (position[0], position[1], 0.0)
+                position = (position[0], position[1], start[2])
         points.append(Waypoint(*position, speed, item.seq, item.command))
     return NedPath(home, tuple(points))
 
@@ -302,8 +324,9 @@ def _home_from_item(item: MissionItem, file: str) -> GeoPoint:
     return GeoPoint(item.lat_deg, item.lon_deg, item.z)
 
 
-def _item_ned(item: MissionItem, home: GeoPoint, previous: tuple[float, float, float],
-              file: str) -> tuple[float, float, float]:
+def _item_ned(item: MissionItem, origin: GeoPoint, home_alt_amsl_m: float,
+              previous: tuple[float, float, float], file: str) -> tuple[float, float, float]:
+    """NED of ``item`` relative to ``origin``; relative altitudes above ``home_alt_amsl_m``."""
     where = f"item {item.seq}"
     if item.frame in TERRAIN_FRAMES or item.frame not in GLOBAL_FRAMES | {MAV_FRAME_LOCAL_NED}:
         raise PlanError(file, f"{where}: frame {FRAME_NAMES.get(item.frame, item.frame)} is not "
@@ -318,9 +341,9 @@ def _item_ned(item: MissionItem, home: GeoPoint, previous: tuple[float, float, f
                             f"{where}.x")
         north, east = previous[0], previous[1]  # vertical takeoff from where it is
     else:
-        north, east, _ = geodetic_to_ned(item.lat_deg, item.lon_deg, home.alt_amsl_m, home)
-    down = -item.z if item.frame in RELATIVE_ALT_FRAMES else home.alt_amsl_m - item.z
-    return north, east, down
+        north, east, _ = geodetic_to_ned(item.lat_deg, item.lon_deg, origin.alt_amsl_m, origin)
+    amsl = home_alt_amsl_m + item.z if item.frame in RELATIVE_ALT_FRAMES else item.z
+    return north, east, origin.alt_amsl_m - amsl
 
 
 # -- files -----------------------------------------------------------------------------------

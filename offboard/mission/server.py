@@ -229,7 +229,11 @@ class FlightCheck:
     ``build_trajectory`` under ``limits``) fails -> INVALID; the trajectory leaves the
     fence between waypoints (less its margin) -> INVALID_PARAM5_X; ``check_feasibility``
     (speed, acceleration, tilt, thrust against ``max_thrust_n``/``mass_kg``) -> INVALID.
-    ``trajectory`` is the trajectory of the last accepted mission.
+    ``trajectory`` is the trajectory of the last accepted mission. ``frame`` gives the
+    vehicle's :class:`~offboard.mission.plan_import.LocalFrame` (its estimator's origin
+    and home), in which the waypoints, the fence check and the trajectory are placed;
+    while it returns None (no GPS_GLOBAL_ORIGIN yet) an upload is refused (ERROR) with
+    that reason. Without ``frame`` the plan's own home (item 0) is the origin.
     """
 
     limits: Any  # offboard.trajectory.Limits
@@ -239,6 +243,7 @@ class FlightCheck:
     mass_kg: float | None = None
     yaw_mode: str = "velocity"
     trajectory: Any = None
+    frame: Any = None  # Callable[[], LocalFrame | None]
 
     def __call__(self, items: Items) -> tuple[int, str]:
         from offboard.mission.plan_import import trajectory_spec
@@ -247,7 +252,14 @@ class FlightCheck:
         code, reason = validate_path(items)
         if code != MissionResult.ACCEPTED:
             return code, reason
-        path = to_ned(items)
+        frame = None
+        if self.frame is not None:
+            frame = self.frame()
+            if frame is None:
+                return (MissionResult.ERROR, "the vehicle's position origin is not known yet "
+                        "(no GPS_GLOBAL_ORIGIN from the autopilot): its waypoints cannot be "
+                        "placed; upload again once the estimator has a position")
+        path = to_ned(items, frame=frame)
         fence = self.geofence
         if fence is not None:
             for w in path.waypoints[1:]:
