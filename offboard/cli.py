@@ -78,7 +78,9 @@ def build_parser() -> argparse.ArgumentParser:
     fl.add_argument("--signing-key", help="MAVLink 2 signing key file (32 bytes or 64 hex)")
     fl.add_argument("--json", metavar="OUT", help="write the flight summary here")
     fl.add_argument("--backend", choices=("pymavlink", "mavsdk"), default="pymavlink",
-                    help="MAVLink stack: this project's (default) or MAVSDK's offboard plugin")
+                    help="MAVLink stack: this project's (default) or MAVSDK's offboard plugin "
+                    "(MAVSDK: no .tlog, as MAVSDK does not hand over the raw traffic, and no "
+                    "MAVLink signing: --signing-key is refused with it)")
     fl.add_argument("--await-upload", action="store_true",
                     help="wait for a ground station to upload a mission (MAVLink mission "
                     "protocol, component 191) and fly it on MAV_CMD_MISSION_START")

@@ -232,10 +232,10 @@ def test_companion_lost_guided_timeout_levels_and_holds(sitl, tmp_path):
 # vehicle must fly them relative to that origin, by hand: at 35.3633 S one degree of
 # latitude is 110947.2 m and one of longitude 90882.9 m (WGS84 meridian and parallel radii
 # there: 6356809 m, 6385300 m x cos 35.3633); 0.0001803 deg lat = 20.00 m, 0.0002201 deg
-# lon = 20.00 m. The take-off item (no position) climbs where the vehicle is.
+# lon = 20.00 m. The take-off item (no position) climbs at ArduPilot's home, which moves
+# to wherever the vehicle was last armed (an earlier test's landing spot): not checked.
 CMAC = (-35.363261, 149.165230)
-CMAC_DESK_NED_M = [(0.0, 0.0, -10.0), (20.00, 0.0, -10.0), (20.00, 20.00, -10.0),
-                   (0.0, 20.00, -10.0)]
+CMAC_DESK_NED_M = [(20.00, 0.0, -10.0), (20.00, 20.00, -10.0), (0.0, 20.00, -10.0)]
 
 
 def test_uploaded_plan_is_flown_where_it_is_on_the_map(sitl, tmp_path):

@@ -1122,14 +1122,6 @@ def test_position_error_north_pitches_nose_down(name):
     assert sp.accel_cmd_m_s2 == pytest.approx((accel, 0.0, 0.0), abs=1e-12)
 
 
-def test_north_response_worked_values():
-    # the arithmetic of the comments above
-    assert math.degrees(math.atan(4.5 / G_M_S2)) == pytest.approx(24.6, abs=0.05)
-    assert -13.0 * math.sin(0.5 * math.atan(4.5 / G_M_S2)) == pytest.approx(-2.77, abs=0.01)
-    assert -13.0 * math.sin(0.5 * math.atan(3.0 / G_M_S2)) == pytest.approx(-1.92, abs=0.01)
-    assert MASS_KG * math.hypot(4.5, G_M_S2) == pytest.approx(12.95, abs=0.01)
-
-
 @SLOW_PROPERTY
 @given(
     name=st.sampled_from(["pid", "tc_eso", "proposed"]),

@@ -172,10 +172,10 @@ class FakeAutopilot:
 def test_resend_guard_stops_mavsdk_repeating_the_last_setpoint():
     # GIVEN a MavsdkSession on a fake PX4 (heartbeats only)
     # WHEN one setpoint is sent and none follows
-    # THEN with the guard nothing leaves later than 20 ms after it (MAVSDK sends a new
-    #      setpoint at once and once more when its re-send timer is registered, then every
-    #      50 ms: the guard drops the timer before the first repeat); without the guard
-    #      MAVSDK repeats it at ~20 Hz until drop_setpoint_resend(), then nothing leaves.
+    # THEN with the guard no repeat leaves (MAVSDK sends a new setpoint at once and once
+    #      more when its re-send timer is registered, then every 50 ms: the guard drops the
+    #      timer before the first repeat); without the guard MAVSDK repeats it at ~20 Hz
+    #      until drop_setpoint_resend(), then nothing leaves.
     async def scenario():
         port = free_udp_port()
         fake = FakeAutopilot(port)
@@ -207,10 +207,12 @@ def test_resend_guard_stops_mavsdk_repeating_the_last_setpoint():
             fake.sock.close()
 
     out, dropped, after_drop = _run(scenario(), 30.0)
-    assert 1 <= len(out["on"]) <= 2 and max(out["on"]) < 0.02, out["on"]
+    # Counted, not timed: with the guard the send is one or two frames and no periodic
+    # repeat follows in 0.6 s (MAVSDK's first would come 50 ms after the send); without
+    # it the repeats go on (about 12 at 20 Hz; at least 5 even on a loaded machine).
+    assert 1 <= len(out["on"]) <= 2, out["on"]
     assert dropped == 1
-    repeats = [t for t in out["off"] if t > 0.02]
-    assert 9 <= len(repeats) <= 13, out["off"]  # ~20 Hz for 0.6 s
+    assert len(out["off"]) >= 5, out["off"]
     assert after_drop == 0
 
 

@@ -356,17 +356,16 @@ def test_path_validator_maps_a_rejection_to_its_code():
 
 
 def test_trajectory_spec_from_the_plan():
-    from offboard.trajectory import BUILDERS, Limits, build_trajectory
+    from offboard.trajectory import Limits, build_trajectory
 
     spec = trajectory_spec(to_ned(load_mission_file(PLAN).items), default_speed_m_s=3.0)
     # home left out; takeoff point first; 3 m/s default until the first DO_CHANGE_SPEED
     assert spec["type"] == "waypoints" and len(spec["waypoints_m"]) == 4
     assert spec["waypoints_m"][0] == [0.0, 0.0, -10.0]
     assert spec["speeds_m_s"] == [8.0, 8.0, 4.0]
-    if "waypoints" in BUILDERS:
-        trajectory = build_trajectory(spec, "mission", Limits())
-        end = trajectory.sample(trajectory.duration_s).position_m
-        assert end == pytest.approx(tuple(spec["waypoints_m"][-1]), abs=1e-6)
+    trajectory = build_trajectory(spec, "mission", Limits())
+    end = trajectory.sample(trajectory.duration_s).position_m
+    assert end == pytest.approx(tuple(spec["waypoints_m"][-1]), abs=1e-6)
 
 
 def test_default_validator_refuses_an_unsupported_command():
@@ -492,20 +491,6 @@ def test_upload_to_nobody_times_out_with_a_result():
     run(main())
 
 
-def _has_upload_command() -> bool:
-    import io
-
-    from offboard.cli import build_parser
-
-    try:
-        with contextlib.redirect_stderr(io.StringIO()):
-            build_parser().parse_args(["upload", "--connect", "udpout://127.0.0.1:1", "f"])
-    except SystemExit:
-        return False
-    return True
-
-
-@pytest.mark.skipif(not _has_upload_command(), reason="offboard upload not wired into cli.py")
 @pytest.mark.parametrize("path", [PLAN, WAYPOINTS], ids=["plan", "waypoints"])
 def test_offboard_upload_command(path):
     async def main():

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+import threading
 
 import pytest
 
@@ -63,10 +64,18 @@ def test_plant_applies_profile_faults_and_logs_them(tmp_path):
     proc = subprocess.Popen([sys.executable, "-m", "sitl_plant.cli", "--profile", str(p),
                              "--mavlink", "udpin://127.0.0.1:0", "--status-period", "0"],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    try:
-        out, _ = proc.communicate(timeout=1.5)
-    except subprocess.TimeoutExpired:
+    lines: list[str] = []
+    guard = threading.Timer(60.0, proc.kill)  # only a hung plant meets this bound
+    guard.start()
+    try:  # bounded by the event (the fault's end), not by a wall-clock window
+        for line in proc.stdout:
+            lines.append(line)
+            if "Fault end" in line or len(lines) > 200:
+                break
+    finally:
         proc.send_signal(subprocess.signal.SIGINT)
-        out, _ = proc.communicate(timeout=5)
+        rest, _ = proc.communicate(timeout=30)
+        guard.cancel()
+    out = "".join(lines) + rest
     assert "fault scheduled: motor 1 at 50%" in out
     assert "Fault start: motor 1 at 50%" in out and "Fault end" in out

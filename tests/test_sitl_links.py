@@ -305,9 +305,6 @@ def test_target_echoes_at_requested_interval():
     plant = Plant("px4", speed=2.0)
     client = Client.udp(plant.udp_address)
     try:
-        if getattr(plant.ap, "attitude_target", None) is None and \
-                not hasattr(type(plant.ap), "attitude_target"):
-            pytest.skip("this autopilot exposes no attitude_target")
         client.wait_for("HEARTBEAT", lambda m: plant.ap.t_s > 0.6)
         assert client.command(511, mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET, 20000) == 0
         assert client.command(511, mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED,

@@ -152,14 +152,23 @@ def test_lockstep_offboard_entry_rule_and_loss_failsafe():
 
 
 def test_lockstep_loss_action_land_from_param():
+    # GIVEN PX4 with COM_OBL_RC_ACT 4 (land) and COM_OF_LOSS_T 0.5 s, airborne in offboard
     ap = _autopilot("px4")
     ap.run_for(1.0)
     assert ap.set_param("COM_OBL_RC_ACT", 4)  # land
     assert ap.set_param("COM_OF_LOSS_T", 0.5)
-    _stream_rates(ap, 1.2, 0.0)
+    assert ap.set_attitude_target(128, (0.0, 0.0, 0.0), 0.0)
     assert ap.set_mode(Mode.OFFBOARD).result == RESULT_ACCEPTED
-    ap.run_for(0.6)
-    assert ap.mode is Mode.LAND or not ap.armed
+    assert ap.arm().result == RESULT_ACCEPTED
+    _stream_rates(ap, 2.0, VEHICLE.hover_thrust_linear + 0.1)
+    assert ap.airborne and ap.plant.position_m[2] < -0.3
+    # WHEN the stream stops: offboard until COM_OF_LOSS_T, then LAND, still armed, descending
+    ap.run_for(0.4)
+    assert ap.mode is Mode.OFFBOARD
+    ap.run_for(0.2)
+    assert ap.mode is Mode.LAND and ap.armed
+    ap.run_for(2.0)
+    assert ap.plant.velocity_m_s[2] > 0.3  # NED: down
 
 
 # -- UDP harness ----------------------------------------------------------------------------
