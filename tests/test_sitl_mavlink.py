@@ -49,6 +49,15 @@ def _stream_rates(ap: Autopilot, duration_s: float, thrust: float, hz: float = 5
         ap.step()
 
 
+def _offboard_climb(ap: Autopilot) -> None:
+    """One fresh setpoint, OFFBOARD, arm, then 2 s of slightly-above-hover thrust: airborne."""
+    assert ap.set_attitude_target(128, (0.0, 0.0, 0.0), 0.0)
+    assert ap.set_mode(Mode.OFFBOARD).result == RESULT_ACCEPTED
+    assert ap.arm().result == RESULT_ACCEPTED
+    _stream_rates(ap, 2.0, VEHICLE.hover_thrust_linear + 0.1)
+    assert ap.airborne and ap.plant.position_m[2] < -0.3
+
+
 # -- heartbeat encoding ------------------------------------------------------------------
 
 @pytest.mark.parametrize(("flavor", "mode", "name"), [
@@ -135,11 +144,7 @@ def test_lockstep_offboard_entry_rule_and_loss_failsafe():
     # WHEN one fresh setpoint exists (no minimum history: MAVSDK's examples call
     # offboard.start() right after the first set_attitude_rate): accepted; armed, hover
     # thrust climbs it off
-    assert ap.set_attitude_target(128, (0.0, 0.0, 0.0), 0.0)
-    assert ap.set_mode(Mode.OFFBOARD).result == RESULT_ACCEPTED
-    assert ap.arm().result == RESULT_ACCEPTED
-    _stream_rates(ap, 2.0, VEHICLE.hover_thrust_linear + 0.1)
-    assert ap.airborne and ap.plant.position_m[2] < -0.3
+    _offboard_climb(ap)
     # WHEN the stream stops: after COM_OF_LOSS_T (1 s) it leaves offboard to POSCTL
     # (COM_OBL_RC_ACT 0) and holds, airborne
     ap.run_for(0.9)
@@ -157,11 +162,7 @@ def test_lockstep_loss_action_land_from_param():
     ap.run_for(1.0)
     assert ap.set_param("COM_OBL_RC_ACT", 4)  # land
     assert ap.set_param("COM_OF_LOSS_T", 0.5)
-    assert ap.set_attitude_target(128, (0.0, 0.0, 0.0), 0.0)
-    assert ap.set_mode(Mode.OFFBOARD).result == RESULT_ACCEPTED
-    assert ap.arm().result == RESULT_ACCEPTED
-    _stream_rates(ap, 2.0, VEHICLE.hover_thrust_linear + 0.1)
-    assert ap.airborne and ap.plant.position_m[2] < -0.3
+    _offboard_climb(ap)
     # WHEN the stream stops: offboard until COM_OF_LOSS_T, then LAND, still armed, descending
     ap.run_for(0.4)
     assert ap.mode is Mode.OFFBOARD
