@@ -185,7 +185,6 @@ class FlightManager:
         self._last_sample_t = None  # sample time of the last update
         self._last_tick_t = None  # sample time of the last sample seen
         self._last_send_s = -math.inf
-        self._stop_reason: str | None = None
         self._land_requested = False
         self._guard_task: asyncio.Task | None = None
         self._track_rows: list[tuple[float, tuple, tuple]] = []
@@ -625,24 +624,24 @@ class FlightManager:
             # otherwise read as a tracking error of speed x lateness.
             ref = self._ref.sample(state.t_s - self._ref_t0)
             fence = self.opt.geofence
-            if fence is not None and fence.violation(state.position_m) is not None:
+            breach = None if fence is None else fence.violation(state.position_m)
+            if breach is not None:
                 self._streaming = False
-                self._spawn(self._failsafe(f"geofence: {fence.violation(state.position_m)}"))
+                self._spawn(self._failsafe(f"geofence: {breach}"))
                 return
             try:
                 sp = self.controller.update(state, ref, dt)
-                rates, thrust, d_f = (sp.body_rates_rad_s, sp.thrust_normalized,
-                                      sp.disturbance_force_n)
-                bad = not all(map(math.isfinite, (*rates, thrust)))
             except Exception as exc:  # any controller fault ends streaming
-                bad, rates, thrust = True, (math.nan,) * 3, math.nan
-                why = f"controller update failed: {type(exc).__name__}: {exc}"
-            else:
-                why = (f"non-finite setpoint (rates {rates}, thrust {thrust}) from state "
-                       f"{state.position_m}, {state.velocity_m_s}")
-            if bad:  # never send it: stop streaming, the autopilot holds
                 self._streaming = False
-                self._spawn(self._failsafe(why))
+                self._spawn(self._failsafe(
+                    f"controller update failed: {type(exc).__name__}: {exc}"))
+                return
+            rates, thrust, d_f = sp.body_rates_rad_s, sp.thrust_normalized, sp.disturbance_force_n
+            if not all(map(math.isfinite, (*rates, thrust))):  # never sent: the autopilot holds
+                self._streaming = False
+                self._spawn(self._failsafe(
+                    f"non-finite setpoint (rates {rates}, thrust {thrust}) from state "
+                    f"{state.position_m}, {state.velocity_m_s}"))
                 return
         if self.inner_loop is not None and thrust > 0.0:  # undo ArduPilot's angle boost
             thrust = self.inner_loop.thrust_to_send(thrust, q_body_z(state.attitude_q)[2])

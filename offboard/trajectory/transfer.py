@@ -37,6 +37,21 @@ def _smoothstep7_derivs(u: float) -> tuple[float, float, float, float, float]:
             840.0 * gp * (1.0 - 10.0 * g))
 
 
+def _along(t_s: float, a: Vec3, d: Vec3, k: tuple[float, float, float, float, float],
+           yaw_rad: float) -> Reference:
+    """The reference ``a + d k0`` moving along ``d``: velocity ``d k1`` .. snap ``d k4``."""
+    k0, k1, k2, k3, k4 = k
+    return Reference(
+        t_s,
+        (a[0] + d[0] * k0, a[1] + d[1] * k0, a[2] + d[2] * k0),
+        (d[0] * k1, d[1] * k1, d[2] * k1),
+        (d[0] * k2, d[1] * k2, d[2] * k2),
+        (d[0] * k3, d[1] * k3, d[2] * k3),
+        (d[0] * k4, d[1] * k4, d[2] * k4),
+        yaw_rad=yaw_rad,
+    )
+
+
 class Transfer(Trajectory):
     def __init__(self, start_m: Vec3, end_m: Vec3, max_speed_m_s: float, max_accel_m_s2: float,
                  yaw_rad: float = 0.0, min_duration_s: float = 1.0) -> None:
@@ -54,17 +69,8 @@ class Transfer(Trajectory):
     def _evaluate(self, t_s: float, tau_s: float) -> Reference:
         T = self.duration_s
         s, s1, s2, s3, s4 = _smoothstep7_derivs(tau_s / T)
-        d, a = self.delta_m, self.start_m
-        k1, k2, k3, k4 = s1 / T, s2 / T ** 2, s3 / T ** 3, s4 / T ** 4
-        return Reference(
-            t_s,
-            (a[0] + d[0] * s, a[1] + d[1] * s, a[2] + d[2] * s),
-            (d[0] * k1, d[1] * k1, d[2] * k1),
-            (d[0] * k2, d[1] * k2, d[2] * k2),
-            (d[0] * k3, d[1] * k3, d[2] * k3),
-            (d[0] * k4, d[1] * k4, d[2] * k4),
-            yaw_rad=self.yaw_rad,
-        )
+        return _along(t_s, self.start_m, self.delta_m,
+                      (s, s1 / T, s2 / T ** 2, s3 / T ** 3, s4 / T ** 4), self.yaw_rad)
 
 
 def _smoothstep7_integral(u: float) -> float:
@@ -93,18 +99,9 @@ class Brake(Trajectory):
         T = self.duration_s
         u = tau_s / T
         s, s1, s2, s3, _ = _smoothstep7_derivs(u)
-        k0, k1, k2, k3, k4 = T * (u - _smoothstep7_integral(u)), 1.0 - s, -s1 / T, \
-            -s2 / T ** 2, -s3 / T ** 3
-        a, v = self.start_m, self.v0
-        return Reference(
-            t_s,
-            (a[0] + v[0] * k0, a[1] + v[1] * k0, a[2] + v[2] * k0),
-            (v[0] * k1, v[1] * k1, v[2] * k1),
-            (v[0] * k2, v[1] * k2, v[2] * k2),
-            (v[0] * k3, v[1] * k3, v[2] * k3),
-            (v[0] * k4, v[1] * k4, v[2] * k4),
-            yaw_rad=self.yaw_rad,
-        )
+        return _along(t_s, self.start_m, self.v0,
+                      (T * (u - _smoothstep7_integral(u)), 1.0 - s, -s1 / T, -s2 / T ** 2,
+                       -s3 / T ** 3), self.yaw_rad)
 
 
 class Chain(Trajectory):
