@@ -250,7 +250,7 @@ def test_uploaded_plan_is_flown_where_it_is_on_the_map(sitl, tmp_path):
                        await_upload=True, start_on_upload=True,
                        gcs_connect=f"udpin://127.0.0.1:{gcs_port}", upload_timeout_s=60.0)
         task = asyncio.create_task(fly(args, log=log.append))
-        while not any("vehicle origin" in line for line in log):
+        while not any("vehicle origin at " in line for line in log):
             assert not task.done(), task.result()
             await asyncio.sleep(0.1)
         # WHEN a ground station uploads it (accepted) and the companion flies it at once
@@ -264,7 +264,7 @@ def test_uploaded_plan_is_flown_where_it_is_on_the_map(sitl, tmp_path):
     # THEN the companion used ArduPilot's own origin (CMAC) and the vehicle passed within
     # 0.5 m of every waypoint at its place on the map (the plan's home would put them
     # 64-84 m south-west)
-    origin = next(line for line in log if "vehicle origin" in line).split()[2:4]
+    origin = next(line for line in log if "vehicle origin at " in line).split()[3:5]
     assert [float(x) for x in origin] == pytest.approx(CMAC, abs=1e-6)
     with open(s["trace"]) as f:
         pos = [(float(r["x_m"]), float(r["y_m"]), float(r["z_m"])) for r in csv.DictReader(f)]

@@ -44,7 +44,7 @@ def test_uploaded_waypoints_are_flown_where_they_are_on_the_map(tmp_path):
         args = plant.args(await_upload=True, start_on_upload=True,
                           gcs_connect=f"udpin://127.0.0.1:{gcs_port}", upload_timeout_s=30.0)
         task = asyncio.create_task(fly(args, log=plant.log))
-        await _when(plant, "vehicle origin")
+        await _when(plant, "vehicle origin at ")
         result = await upload_file(f"udpout://127.0.0.1:{gcs_port}", path)
         assert result.ok, result
         return await task

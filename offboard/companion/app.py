@@ -297,10 +297,11 @@ async def _request_origin(session, log, period_s: float = 2.0) -> None:
             await session.request_origin()
         except Exception as exc:  # CommandError, TimeoutError, MAVSDK's TelemetryError
             if not told:
-                log(f"vehicle origin not available yet ({exc}); asking every {period_s:g} s")
+                log(f"waiting for the vehicle's position origin ({exc}); asking every "
+                    f"{period_s:g} s")
                 told = True
         await asyncio.sleep(period_s)
-    log("vehicle origin {:.7f} {:.7f} {:.1f} m".format(*session.status.origin))
+    log("vehicle origin at {:.7f} {:.7f} {:.1f} m AMSL".format(*session.status.origin))
 
 
 def write_summary(summary: dict[str, Any], path: str) -> None:
