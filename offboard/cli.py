@@ -1,5 +1,5 @@
-"""``offboard`` command line: fly and demo (the companion), upload (a ground station's
-mission), evaluate, plot and bench (the lab).
+"""``offboard`` command line: fly, check and demo (the companion), upload (a ground
+station's mission), evaluate, plot and bench (the lab).
 
 Exit codes: 0 success, 2 bad input (a message names the file, key or option), 1 other
 failures.
@@ -52,45 +52,60 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--json", metavar="OUT", help="write the summary JSON here")
     ev.add_argument("--plots", metavar="DIR", help="write the figures (PNG) here (first seed)")
 
-    fl = sub.add_parser("fly", help="fly a profile on a PX4/ArduPilot vehicle over MAVLink")
-    fl.add_argument("--connect", default="udpin://0.0.0.0:14540",
-                    help="udpin://HOST:PORT, udpout://HOST:PORT, tcp://HOST:PORT, "
-                    "serial:///dev/ttyAMA0:921600 (default PX4's offboard port)")
-    fl.add_argument("--profile", default="mission_profiles/aggressive_circle.toml")
-    fl.add_argument("--controller", choices=CONTROLLERS, default="proposed")
-    fl.add_argument("--mass-kg", type=float,
-                    help="vehicle mass in kg (overrides --airframe and the profile's [airframe])")
+    common = argparse.ArgumentParser(add_help=False)  # fly and check: the vehicle, the plan
+    common.add_argument("--connect", default="udpin://0.0.0.0:14540",
+                        help="udpin://HOST:PORT, udpout://HOST:PORT, tcp://HOST:PORT, "
+                        "serial:///dev/ttyAMA0:921600 (default PX4's offboard port)")
+    common.add_argument("--profile", default="mission_profiles/aggressive_circle.toml")
+    common.add_argument("--controller", choices=CONTROLLERS, default="proposed")
+    common.add_argument("--mass-kg", type=float, help="vehicle mass in kg (overrides "
+                        "--airframe and the profile's [airframe])")
+    common.add_argument("--startup-timeout-s", type=float, default=180.0, metavar="S",
+                        help="how long to wait for the autopilot to boot and its estimator "
+                        "to have a position (default 180)")
+    common.add_argument("--airframe", metavar="FILE",
+                        help="TOML file with an [airframe] table (mass_kg, "
+                        "drag_coefficient_n_s2_m2); default: the profile's [airframe]")
+    common.add_argument("--rate-hz", type=float, default=250.0, help="setpoint rate cap")
+    common.add_argument("--log-dir", default="logs")
+    common.add_argument("--configure", action="store_true",
+                        help="set the autopilot parameters offboard flight needs (ArduPilot: "
+                        "GUID_OPTIONS bit 3, ATC_ANGLE_BOOST 0, ATC_ACCEL_R/P_MAX 0; both: "
+                        "the setpoint timeout to 0.3 s); check: only report them")
+    common.add_argument("--system-id", type=int, default=1, help="our MAVLink system id")
+    common.add_argument("--signing-key", help="MAVLink 2 signing key file (32 bytes or 64 hex)")
+    common.add_argument("--json", metavar="OUT", help="write the summary here")
+    common.add_argument("--backend", choices=("pymavlink", "mavsdk"), default="pymavlink",
+                        help="MAVLink stack: this project's (default) or MAVSDK's offboard "
+                        "plugin (MAVSDK: no .tlog, as MAVSDK does not hand over the raw "
+                        "traffic, and no MAVLink signing: --signing-key is refused with it)")
+
+    ch = sub.add_parser("check", parents=[common],
+                        help="everything fly checks before arming, against the live "
+                        "autopilot, without arming (exit 0: the flight would start)")
+    ch.set_defaults(dry_run=True)
+
+    fl = sub.add_parser("fly", parents=[common],
+                        help="fly a profile on a PX4/ArduPilot vehicle over MAVLink")
+    fl.set_defaults(dry_run=False)
+    fl.add_argument("--dry-run", action="store_true",
+                    help="as `offboard check`: run every pre-arm check, do not arm")
     fl.add_argument("--restore-params", action="store_true",
                     help="at exit, write back every parameter --configure changed")
-    fl.add_argument("--startup-timeout-s", type=float, default=180.0, metavar="S",
-                    help="how long to wait for the autopilot to boot and its estimator to "
-                         "have a position (default 180)")
-    fl.add_argument("--airframe", metavar="FILE",
-                    help="TOML file with an [airframe] table (mass_kg, drag_coefficient_n_s2_m2); "
-                         "default: the profile's [airframe]")
-    fl.add_argument("--rate-hz", type=float, default=250.0, help="setpoint rate cap")
-    fl.add_argument("--log-dir", default="logs")
-    fl.add_argument("--configure", action="store_true",
-                    help="ArduPilot: set GUID_OPTIONS bit 3 (thrust as thrust) if missing")
     fl.add_argument("--no-land-on-failsafe", action="store_true",
                     help="after a failsafe hold, stay in hold instead of landing")
-    fl.add_argument("--system-id", type=int, default=1, help="our MAVLink system id")
-    fl.add_argument("--signing-key", help="MAVLink 2 signing key file (32 bytes or 64 hex)")
-    fl.add_argument("--json", metavar="OUT", help="write the flight summary here")
-    fl.add_argument("--backend", choices=("pymavlink", "mavsdk"), default="pymavlink",
-                    help="MAVLink stack: this project's (default) or MAVSDK's offboard plugin "
-                    "(MAVSDK: no .tlog, as MAVSDK does not hand over the raw traffic, and no "
-                    "MAVLink signing: --signing-key is refused with it)")
     fl.add_argument("--await-upload", action="store_true",
                     help="wait for a ground station to upload a mission (MAVLink mission "
                     "protocol, component 191) and fly it on MAV_CMD_MISSION_START")
     fl.add_argument("--start-on-upload", action="store_true",
                     help="with --await-upload: fly the mission as soon as it is accepted")
     fl.add_argument("--gcs-connect", metavar="URL",
-                    help="serve uploads on this link (e.g. udpin://0.0.0.0:14551) instead "
-                    "of the vehicle link")
+                    help="serve ground stations on this link (e.g. udpin://0.0.0.0:14551) "
+                    "instead of the vehicle link: uploads, and pause/continue, land and "
+                    "return-to-launch commands addressed to the companion (component 191)")
     fl.add_argument("--gcs-system-id", type=int, action="append", metavar="N",
-                    help="ground-station system id allowed to upload (repeat; default 255)")
+                    help="ground-station system id allowed to upload and command (repeat; "
+                    "default 255)")
     fl.add_argument("--allow-upload-in-flight", action="store_true")
     fl.add_argument("--upload-timeout-s", type=float, help="give up waiting (default never)")
 
@@ -172,14 +187,14 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
-def _finish_flight(summary: dict, json_out: str | None) -> int:
+def _finish_flight(summary: dict, json_out: str | None, success: str = "done") -> int:
     from offboard.companion.app import format_summary, write_summary
 
     print(format_summary(summary))
     if json_out:
         write_summary(summary, json_out)
         print(f"wrote {json_out}")
-    if summary.get("result") != "done":
+    if summary.get("result") != success:
         print(f"offboard: flight ended in {summary.get('result')}: "
               f"{summary.get('error', summary.get('transitions', [[0, '', '']])[-1][2])}",
               file=sys.stderr)
@@ -188,20 +203,25 @@ def _finish_flight(summary: dict, json_out: str | None) -> int:
 
 
 def _cmd_fly(args: argparse.Namespace) -> int:
+    """``fly`` and ``check`` (``fly --dry-run``): check exits 0 when the flight would start."""
     import asyncio
 
     from offboard.companion.app import FlyArgs, fly
 
-    summary = asyncio.run(fly(FlyArgs(
-        args.connect, args.profile, args.controller, args.mass_kg, args.rate_hz, args.log_dir,
-        args.configure, not args.no_land_on_failsafe, args.system_id, args.signing_key,
-        backend=args.backend, await_upload=args.await_upload or args.start_on_upload,
+    dry_run = args.command == "check" or args.dry_run
+    flying = {} if args.command == "check" else dict(
+        land_on_failsafe=not args.no_land_on_failsafe,
+        await_upload=args.await_upload or args.start_on_upload,
         start_on_upload=args.start_on_upload, gcs_connect=args.gcs_connect,
         gcs_systems=tuple(args.gcs_system_id or (255,)),
         allow_upload_in_flight=args.allow_upload_in_flight,
-        upload_timeout_s=args.upload_timeout_s, airframe=args.airframe,
-        restore_params=args.restore_params, startup_timeout_s=args.startup_timeout_s)))
-    return _finish_flight(summary, args.json)
+        upload_timeout_s=args.upload_timeout_s, restore_params=args.restore_params)
+    summary = asyncio.run(fly(FlyArgs(
+        args.connect, args.profile, args.controller, args.mass_kg, args.rate_hz, args.log_dir,
+        args.configure, system_id=args.system_id, signing_key=args.signing_key,
+        backend=args.backend, airframe=args.airframe, startup_timeout_s=args.startup_timeout_s,
+        dry_run=dry_run, **flying)))
+    return _finish_flight(summary, args.json, "checked" if dry_run else "done")
 
 
 def _cmd_upload(args: argparse.Namespace) -> int:
@@ -266,7 +286,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         if args.command == "plot":
             return _cmd_plot(args)
-        if args.command == "fly":
+        if args.command in ("fly", "check"):
             return _cmd_fly(args)
         if args.command == "demo":
             return _cmd_demo(args)

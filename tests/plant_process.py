@@ -13,10 +13,10 @@ from offboard.companion.app import FlyArgs, free_udp_port
 PROFILE = """
 [profile]
 name = "short_hover"
-description = "3 s hover at 5 m for end-to-end tests"
+description = "3 s hover 2.5 m up for end-to-end tests (low: every landing is short)"
 [trajectory]
 type = "hover"
-position_m = [0.0, 0.0, -5.0]
+position_m = [0.0, 0.0, -2.5]
 duration_s = 3.0
 [airframe]
 mass_kg = 1.2

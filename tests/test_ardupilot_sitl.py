@@ -15,12 +15,14 @@ from __future__ import annotations
 
 import asyncio
 import csv
+import json
 import math
 import os
 import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -67,19 +69,25 @@ def _fly(sitl: ArduPilotSitl, profile: str, tmp_path: Path, log: list[str], **kw
     return asyncio.run(asyncio.wait_for(fly(args, log=log.append), FLIGHT_TIMEOUT_S))
 
 
-async def _in_track(sitl: ArduPilotSitl, tmp_path: Path, after_s: float,
+async def _in_track(sitl: ArduPilotSitl, tmp_path: Path, after_s: float | Callable,
                     marker: str = "phase track") -> asyncio.Task:
-    """``offboard fly`` of the 0.5 g circle with --configure, ``after_s`` after the log
-    line ``marker`` (default: into TRACK)."""
+    """``offboard fly`` of the 0.5 g circle with --configure, ``after_s`` (or
+    ``after_s(line)``) after the log line with ``marker`` (default: into TRACK)."""
     log: list[str] = []
     task = asyncio.create_task(fly(FlyArgs(
         sitl.url, str(PROFILES / "circle_05g.toml"), log_dir=str(tmp_path / "logs"),
         configure=True, restore_params=True), log=log.append))
-    while not any(marker in line for line in log):
+    while not (seen := [line for line in log if marker in line]):
         assert not task.done(), task.result()
         await asyncio.sleep(0.05)
-    await asyncio.sleep(after_s)
+    await asyncio.sleep(after_s(seen[0]) if callable(after_s) else after_s)
     return task
+
+
+def _into_transfer(line: str) -> float:
+    """From "take-off: climb C s, transfer T s ...": half a second into the transfer (a
+    transfer lasts at least 1 s, however near the start the vehicle stands)."""
+    return float(line.split("climb ")[1].split()[0]) + 0.5
 
 
 def _no_hard_ground_contact(sitl: ArduPilotSitl, summary: dict) -> None:
@@ -176,11 +184,15 @@ def test_pilot_mode_change_yields(sitl, tmp_path):
     _no_hard_ground_contact(sitl, s)
 
 
-@pytest.mark.parametrize(("marker", "after_s"), [("takeoff reference", 1.5),
-                                               ("phase track", 2.0)])
+@pytest.mark.parametrize(("marker", "after_s"), [("take-off: climb", 1.5),
+                                               ("take-off: climb", _into_transfer),
+                                               ("phase track", 2.0),
+                                               ("phase hover", 0.5)],
+                         ids=["take-off climb", "transfer", "track", "final hover"])
 def test_ctrl_c_brakes_hovers_and_lands(sitl, tmp_path, marker, after_s):
-    # GIVEN the 0.5 g circle on real ArduPilot, climbing (1.5 s into the take-off leg) or
-    # at 7 m/s on the circle
+    # GIVEN the 0.5 g circle on real ArduPilot: climbing (1.5 s into the take-off's 4.3 s
+    # climb to 10 m), in its transfer to the circle's start, at 7 m/s on the circle, or in
+    # the final hover
     async def scenario():
         task = await _in_track(sitl, tmp_path, after_s, marker)
         # WHEN the operator presses Ctrl-C once
@@ -194,10 +206,71 @@ def test_ctrl_c_brakes_hovers_and_lands(sitl, tmp_path, marker, after_s):
     # hovers, and ArduPilot lands it: DONE, no hard ground contact
     assert s["result"] == "done", s["transitions"]
     assert phases[-3:] == ["hover", "land", "done"]
-    stop = next((t, w) for t, p, w in s["transitions"] if t >= pressed)
-    assert stop[1].startswith("operator stop: braking from"), stop
+    stop = next((t, p, w) for t, p, w in s["transitions"] if t >= pressed)
+    assert stop[2].startswith("operator stop: braking from"), stop
+    before = [p for t, p, _ in s["transitions"] if t < pressed][-1]
+    assert before == {"phase track": "track", "phase hover": "hover"}.get(marker, "takeoff")
     assert stop[0] - pressed < 0.5, stop[0] - pressed
     _no_hard_ground_contact(sitl, s)  # (landed and disarmed: --restore-params restored)
+
+
+def test_ground_station_through_ardupilot_pauses_continues_and_returns(sitl, tmp_path):
+    # GIVEN the 0.5 g circle (7 m/s) on real ArduPilot, in TRACK, and a ground station on
+    #       ArduPilot's serial 1 (not connected to the companion: ArduPilot routes what it
+    #       addresses to component 191 to the companion's link, and the answers back)
+    async def scenario():
+        task = await _in_track(sitl, tmp_path, 3.0)
+        t_pause = time.monotonic()
+        pause = await asyncio.to_thread(_gcs_command, sitl.gcs_port, 193, 0.0)
+        await asyncio.sleep(2.6 + 3.0)  # the stop (35/16 x 7 / 6 = 2.55 s), then held
+        t_continue = time.monotonic()
+        cont = await asyncio.to_thread(_gcs_command, sitl.gcs_port, 193, 1.0)
+        await asyncio.sleep(4.0)
+        rtl = await asyncio.to_thread(_gcs_command, sitl.gcs_port, 20, 0.0)
+        return (pause, cont, rtl), (t_pause, t_continue), await task
+
+    answers, (t_pause, t_continue), s = asyncio.run(
+        asyncio.wait_for(scenario(), FLIGHT_TIMEOUT_S))
+    # THEN each is acknowledged ACCEPTED by the companion with a STATUSTEXT
+    for result, texts in answers:
+        assert result == 0 and texts, answers
+    assert s["result"] == "done", s["transitions"]
+    assert any(w.startswith("return to launch") for _, _, w in s["transitions"])
+    with open(s["trace"]) as f:
+        rows = [{k: (v if k == "phase" else float(v)) for k, v in r.items()}
+                for r in csv.DictReader(f)]
+    # paused: the reference held still and the vehicle came to rest on the circle
+    held = [r for r in rows if t_pause + 2.7 < r["t_s"] < t_continue]
+    assert len(held) > 300
+    assert max(math.hypot(r["ref_vx_m_s"], r["ref_vy_m_s"]) for r in held) < 1e-6
+    assert math.hypot(held[-1]["vx_m_s"], held[-1]["vy_m_s"]) < 0.3, held[-1]
+    # returned: the last hover (before ArduPilot's LAND) is over the launch point, where
+    # the first take-off row was
+    first, last = rows[0], rows[-1]
+    assert math.hypot(last["x_m"] - first["x_m"], last["y_m"] - first["y_m"]) < 0.5
+    _no_hard_ground_contact(sitl, s)
+
+
+def test_check_reports_without_arming_or_writing(sitl, tmp_path):
+    # GIVEN real ArduPilot with its defaults but GUID_OPTIONS 8 (as the user set it)
+    # WHEN `offboard check --configure` runs against it
+    from offboard.cli import main as offboard_main
+
+    out = tmp_path / "check.json"
+    code = offboard_main(["check", "--connect", sitl.url, "--profile",
+                          str(PROFILES / "circle_05g.toml"), "--configure",
+                          "--log-dir", str(tmp_path / "logs"), "--json", str(out)])
+    s = json.loads(out.read_text())
+    # THEN it passes (exit 0) listing what --configure would set, never arms, and the
+    # parameters are as they were
+    assert code == 0 and s["result"] == "checked", s
+    assert {c["name"] for c in s["params_to_change"]} == set(ARDUPILOT_DEFAULTS)
+    assert "arm" not in [p for _, p, _ in s["transitions"]]
+    with _gcs(sitl.gcs_port) as gcs:
+        for name, value in {**ARDUPILOT_DEFAULTS, "GUID_OPTIONS": 8.0}.items():
+            gcs.mav.param_request_read_send(1, 1, name.encode(), -1)
+            v = gcs.recv_match(type="PARAM_VALUE", blocking=True, timeout=5)
+            assert v is not None and v.param_id == name and v.param_value == value, (name, v)
 
 
 def test_companion_lost_guided_timeout_levels_and_holds(sitl, tmp_path):
@@ -338,6 +411,24 @@ def _gcs_set_mode(port: int, custom_mode: int) -> None:
         m.mav.command_long_send(1, 1, 176, 0, 1, custom_mode, 0, 0, 0, 0, 0)
         ack = m.recv_match(type="COMMAND_ACK", blocking=True, timeout=5)
         assert ack is not None and ack.result == 0
+
+
+def _gcs_command(port: int, command: int, param1: float) -> tuple[int, list[str]]:
+    """COMMAND_LONG from the ground station to the companion (1/191), through ArduPilot;
+    the companion's COMMAND_ACK result and its STATUSTEXTs."""
+    with _gcs(port) as m:
+        m.mav.command_long_send(1, 191, command, 0, param1, 0, 0, 0, 0, 0, 0)
+        texts = []
+        deadline = time.monotonic() + 5.0
+        while time.monotonic() < deadline:
+            msg = m.recv_match(type=["COMMAND_ACK", "STATUSTEXT"], blocking=True, timeout=1)
+            if msg is None or msg.get_srcComponent() != 191:
+                continue
+            if msg.get_type() == "STATUSTEXT":
+                texts.append(msg.text)
+            elif msg.command == command:
+                return msg.result, texts
+    pytest.fail(f"no COMMAND_ACK for {command} from the companion through ArduPilot")
 
 
 def _fresh(m, kind: str):

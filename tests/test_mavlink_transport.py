@@ -350,3 +350,36 @@ def test_failing_callback_is_counted_and_keeps_tcp_stream_open():
             server.close()
 
     run(scenario())
+
+
+def test_accept_only_drops_every_other_source_before_decoding_and_counts_it():
+    # GIVEN a udpin link that has heard from two senders, then accepts only the first
+    async def scenario():
+        link = await open_link("udpin://127.0.0.1:0")
+        host, port = link.local_address
+        first = await open_link(f"udpout://{host}:{port}", system_id=1, component_id=1)
+        other = await open_link(f"udpout://{host}:{port}", system_id=1, component_id=1)
+        try:
+            first.send(_cmd(1))
+            peer = (await link.recv(WAIT_S)).peer
+            other.send(_cmd(2))
+            assert (await link.recv(WAIT_S)).msg.command == 2
+            link.accept_only(peer)
+            # WHEN the other sends 50 valid frames and 10 of garbage, the first one frame
+            for _ in range(50):
+                other.send(_cmd(3))
+            for _ in range(10):
+                other.send_bytes(b"\xfd\x09garbage")
+            first.send(_cmd(4))
+            # THEN only the first's frame is delivered; the rest is counted, not decoded
+            assert (await link.recv(WAIT_S)).msg.command == 4
+            with pytest.raises(TimeoutError):
+                await link.recv(0.2)
+            c = link.counters
+            assert c.rejected_rx == 60 and c.parse_errors == 0 and c.msgs_rx == 3
+            assert link.send(_cmd(5)) == 2  # sending to every peer is unaffected
+        finally:
+            for lk in (link, first, other):
+                lk.close()
+
+    run(scenario())

@@ -8,7 +8,6 @@ import csv
 import dataclasses
 import math
 import os
-import random
 import signal
 import socket
 import time
@@ -43,12 +42,17 @@ def _send_to_plant(plant: Plant, msg) -> None:
 
 def test_full_flight(plant):
     # GIVEN the plant (PX4 or ArduPilot flavour) on loopback
-    # WHEN the companion flies the short hover profile
+    # WHEN the companion flies the short hover profile, asking for OFFBOARD after only
+    #      0.3 s of setpoints
     # THEN it goes through every phase to DONE, lands and disarms, tracks within a few cm,
     #      streams at >= 99 % of 250 Hz... (rate reported, asserted loosely here: the
     #      benchmark measures it), and leaves a tlog pymavlink reads and a trace.
-    s = _run(fly(plant.args(), log=plant.log))
+    s = _run(fly(plant.args(prime_s=0.3), log=plant.log))
     assert s["result"] == "done", s
+    # PX4 checks the offboard signal (offboardCheck.cpp: a setpoint newer than
+    # COM_OF_LOSS_T; no "proof of life" history, whatever the docs say): accepted at the
+    # first request
+    assert not plant.saw("offboard refused")
     phases = [p for _, p, _ in s["transitions"]]
     assert phases == ["checks", "prime", "arm", "offboard", "takeoff", "track", "hover",
                       "land", "done"] or phases == ["checks", "prime", "arm", "takeoff",
@@ -67,16 +71,6 @@ def test_full_flight(plant):
     with open(s["trace"]) as f:
         rows = list(csv.DictReader(f))
     assert {r["phase"] for r in rows} >= {"takeoff", "track", "hover"}
-
-
-def test_offboard_accepted_after_a_short_prime(px4_plant):
-    # GIVEN a companion that asks for OFFBOARD after only 0.3 s of setpoints
-    # WHEN PX4 checks the offboard signal (offboardCheck.cpp: a setpoint newer than
-    # COM_OF_LOSS_T; no "proof of life" history, whatever the docs say)
-    # THEN it is accepted at the first request and the flight completes.
-    s = _run(fly(px4_plant.args(prime_s=0.3), log=px4_plant.log))
-    assert not px4_plant.saw("offboard refused")
-    assert s["result"] == "done", s
 
 
 def test_pilot_mode_change_yields(px4_plant):
@@ -113,27 +107,6 @@ def test_plant_killed_mid_flight(px4_plant):
     assert os.path.getsize(s["tlog"]) > 10_000
     with open(s["trace"]) as f:
         assert sum(1 for _ in f) > 100
-
-
-def test_random_bytes_on_the_link_are_counted_and_ignored(px4_plant):
-    # GIVEN a flight
-    # WHEN 200 datagrams of random bytes arrive at the companion's port during it
-    # THEN the flight completes and the link counted the garbage.
-    async def scenario():
-        task = asyncio.create_task(fly(px4_plant.args(), log=px4_plant.log))
-        await _when(px4_plant, "phase takeoff")
-        rng = random.Random(0)
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
-            for _ in range(200):
-                data = bytes(rng.randrange(256) for _ in range(rng.randrange(1, 300)))
-                sock.sendto(b"\xfd" + data, ("127.0.0.1", px4_plant.companion_port))
-                await asyncio.sleep(0.005)
-        return await task
-
-    s = _run(scenario())
-    assert s["result"] == "done", s
-    link = s["link"]
-    assert link["parse_errors"] + link["bad_crc"] + link["unknown"] > 0
 
 
 def test_telemetry_dropout_triggers_hold_then_land(tmp_path):
@@ -255,10 +228,10 @@ max_m = [5.0, 5.0, 1.0]
 NOISY_HOVER = """
 [profile]
 name = "noisy_hover"
-description = "6 s hover at 5 m with twice the plant's default position/velocity noise"
+description = "6 s hover 2.5 m up with twice the plant's default position/velocity noise"
 [trajectory]
 type = "hover"
-position_m = [0.0, 0.0, -5.0]
+position_m = [0.0, 0.0, -2.5]
 duration_s = 6.0
 [airframe]
 mass_kg = 3.0
@@ -307,7 +280,7 @@ class _FailingController:
 
     def update(self, state, ref, dt_s):
         sp = self.inner.update(state, ref, dt_s)
-        if ref.t_s > 1.0 and abs(ref.position_m[2] + 5.0) < 0.5:  # hovering at 5 m
+        if ref.t_s > 1.0 and abs(ref.position_m[2] + 2.5) < 0.3:  # hovering at 2.5 m
             self.track_updates += 1
             if self.track_updates > 250:
                 if self.fault == "nan":

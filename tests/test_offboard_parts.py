@@ -3,6 +3,7 @@ geofence, and flight logs readable by pymavlink."""
 
 from __future__ import annotations
 
+import asyncio
 import math
 
 import pytest
@@ -158,3 +159,28 @@ def test_trace_writer_rejects_wrong_width_and_flushes(tmp_path):
         tr.write([0.0])
     tr.close()
     assert (tmp_path / "t.csv").read_text().splitlines() == ["t_s,x_m", "0.0,1.0"]
+
+
+def test_trace_rows_are_written_by_the_drain_task_and_none_lost_at_close(tmp_path):
+    # GIVEN a trace whose drain task runs every 10 ms
+    path = tmp_path / "t.csv"
+
+    async def scenario():
+        tr = TraceWriter(path, ["t_s", "x_m"], flush_s=0.01)
+        task = asyncio.create_task(tr.run())
+        for i in range(100):  # WHEN rows are written from the (simulated) receive path
+            tr.write((i * 0.004, float(i)))
+        on_disk_before = len(path.read_text().splitlines())
+        await asyncio.sleep(0.05)
+        # THEN write() itself wrote nothing (at most the header is on disk), the task wrote
+        # them all
+        drained = len(path.read_text().splitlines())
+        tr.write((0.4, 100.0))  # and a row still pending at close is written by close()
+        task.cancel()
+        tr.close()
+        return on_disk_before, drained
+
+    before, drained = asyncio.run(scenario())
+    assert before <= 1 and drained == 101
+    lines = path.read_text().splitlines()
+    assert len(lines) == 102 and lines[-1] == "0.4,100.0"

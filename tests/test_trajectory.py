@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -318,3 +319,79 @@ def test_build_trajectory_errors_name_the_dotted_key(spec, message):
 # --- cost -------------------------------------------------------------------------------
 
 
+
+
+# --- pause and continue: Retimed -----------------------------------------------------------
+
+def _paper_circle_cruising_paused(pause_at_s: float = 8.0) -> tuple:
+    from offboard.trajectory.retime import Retimed
+
+    base = Circle(**PAPER)
+    r = Retimed(base, 6.0)
+    return base, r, r.pause(pause_at_s)
+
+
+def test_retimed_without_a_pause_is_its_base():
+    from offboard.trajectory.retime import Retimed
+
+    base = Circle(**PAPER)
+    r = Retimed(base, 6.0)
+    for t in (0.0, 3.3, 12.0, 23.9):
+        assert r.sample(t) == base.sample(t)
+    assert not r.done(base.duration_s - 1e-6) and r.done(base.duration_s)
+
+
+def test_pause_ramp_takes_the_stated_time_and_stops_half_a_ramp_ahead():
+    # GIVEN the paper's circle at cruise (14.3 m/s), paused at t = 8 s with 6 m/s^2
+    base, r, ramp_s = _paper_circle_cruising_paused()
+    # THEN the ramp lasts 2.1875 x 14.3 / 6 s (the smoothstep's peak slope 35/16) and the
+    # clock stops after covering half of it (a symmetric ramp from 1 to 0): at tau = 8 + T/2
+    assert ramp_s == pytest.approx(35.0 / 16.0 * 14.3 / 6.0, rel=1e-3)
+    held = base.sample(8.0 + ramp_s / 2.0).position_m
+    for t in (8.0 + ramp_s, 8.0 + ramp_s + 5.0, 100.0):
+        s = r.sample(t)
+        assert_vec_close(s.position_m, held, 1e-9)
+        assert norm(s.velocity_m_s) < 1e-9 and norm(s.acceleration_m_s2) < 1e-9
+    assert not r.done(100.0)  # paused: the leg never ends
+
+
+@pytest.mark.parametrize("field_pair", [("position_m", "velocity_m_s"),
+                                        ("velocity_m_s", "acceleration_m_s2"),
+                                        ("acceleration_m_s2", "jerk_m_s3"),
+                                        ("jerk_m_s3", "snap_m_s4")])
+def test_retimed_derivatives_are_derivatives_through_pause_and_continue(field_pair):
+    # GIVEN a pause at 8 s and a continue 3 s after the stop
+    base, r, ramp_s = _paper_circle_cruising_paused()
+    t_resume = 8.0 + ramp_s + 3.0
+    resume_s = r.resume(t_resume)
+    lower, upper = field_pair
+    # THEN each derivative is the finite difference of the one below, in and out of both
+    # ramps (the chain rule in the module docstring, checked numerically)
+    h = 1e-4
+    for t in np.linspace(7.5, t_resume + resume_s + 0.5, 37):
+        scale = max(1.0, norm(getattr(r.sample(t), upper)))
+        assert_vec_close(central_difference(r, t, lower, h), getattr(r.sample(t), upper),
+                         2e-4 * scale)
+
+
+def test_pause_decelerates_along_the_path_within_the_limit_and_continue_resumes_at_speed():
+    base, r, ramp_s = _paper_circle_cruising_paused()
+    # THEN along the path (the base's direction of travel) the deceleration never exceeds
+    # 6 m/s^2; every sample stays on the circle (radius 10.2 m about its centre)
+    for t in np.linspace(8.0, 8.0 + ramp_s, 200):
+        s = r.sample(t)
+        dist = math.hypot(s.position_m[0] - PAPER["center_m"][0],
+                          s.position_m[1] - PAPER["center_m"][1])
+        assert dist == pytest.approx(10.2, abs=1e-9)
+        tangent = base.sample(r.tau(t)).velocity_m_s
+        along = sum(a * u for a, u in zip(s.acceleration_m_s2, tangent, strict=True))
+        along /= norm(tangent)
+        assert along >= -6.0 * (1 + 1e-9)
+    # WHEN it continues, THEN after the ramp it plays the base again at full speed
+    t_resume = 20.0
+    resume_s = r.resume(t_resume)
+    tau_resumed = r.tau(t_resume + resume_s)
+    s = r.sample(t_resume + resume_s + 1.0)
+    b = base.sample(tau_resumed + 1.0)
+    for name in DERIVATIVES:
+        assert_vec_close(getattr(s, name), getattr(b, name), 1e-9)

@@ -23,15 +23,15 @@ TOLERANCE_M = 0.5  # stated pass-through tolerance of a waypoint (m)
 # waypoints as the vehicle must fly them, relative to the origin, by hand: at 47.3977 N
 # one degree of latitude is 111178.6 m and one of longitude 75489.7 m (WGS84 meridian and
 # parallel radii there: 6370064 m, 6389735 m x cos 47.3977). 0.000180 deg lat = 20.01 m,
-# 0.000266 deg lon = 20.08 m. Items 3 and 4 are 10 and 12 m above home (relative frame),
-# item 5 is 12 m AMSL (home at 0 m AMSL: 12 m up). Take-off (item 1) climbs at home.
-DESK_TRIANGLE_NED_M = [(0.0, 0.0, -10.0), (20.01, 0.0, -10.0), (20.01, 20.08, -12.0),
-                       (0.0, 20.08, -12.0)]
+# 0.000266 deg lon = 20.08 m. Items 3 and 4 are 4 and 5 m above home (relative frame),
+# item 5 is 5 m AMSL (home at 0 m AMSL: 5 m up). Take-off (item 1) climbs at home, 4 m.
+DESK_TRIANGLE_NED_M = [(0.0, 0.0, -4.0), (20.01, 0.0, -4.0), (20.01, 20.08, -5.0),
+                       (0.0, 20.08, -5.0)]
 
 
 def test_uploaded_waypoints_are_flown_where_they_are_on_the_map(tmp_path):
     # GIVEN the plant, a companion waiting for an upload on its ground-station link, and a
-    #       QGC WPL 110 file whose planned home is 108 m from the vehicle: take off to 10 m,
+    #       QGC WPL 110 file whose planned home is 108 m from the vehicle: take off to 4 m,
     #       a 20 m x 20 m dog-leg at 6 m/s
     # WHEN `offboard upload` sends it (accepted) and the companion flies it at once
     # THEN the flight completes and the vehicle passes within 0.5 m of every waypoint at

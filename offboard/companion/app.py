@@ -28,6 +28,7 @@ from offboard.companion.flight import (
     FlightOptions,
     Phase,
 )
+from offboard.companion.ground import GroundCommands, GroundConfig
 from offboard.companion.inner_loop import InnerLoop, restore_params
 from offboard.companion.trace import TraceWriter
 from offboard.companion.vehicle import (
@@ -70,6 +71,7 @@ class FlyArgs:
     airframe: str | None = None  # TOML file with an [airframe] table (else the profile's)
     restore_params: bool = False  # write back every parameter --configure changed, at exit
     startup_timeout_s: float = 180.0  # for the autopilot's HEARTBEAT, then its estimator
+    dry_run: bool = False  # `offboard check`: every pre-arm check, no parameter written, no arming
 
 
 def companion_airframe(args: FlyArgs, profile: Profile) -> Airframe:
@@ -115,6 +117,10 @@ async def fly(args: FlyArgs, log=print) -> dict[str, Any]:
     summary: dict[str, Any] = {"profile": profile.name, "tlog": str(tlog.path),
                                "trace": str(trace.path)}
     manager: FlightManager | None = None
+    ground = GroundCommands(lambda msg, peer: None, GroundConfig(
+        args.system_id, frozenset(args.gcs_systems), require_signed=signing is not None),
+        log_line=log)
+    trace_task = asyncio.get_running_loop().create_task(trace.run())  # rows off the tick path
     try:
         if args.backend == "mavsdk":
             from offboard.companion.mavsdk_backend import open_mavsdk_session
@@ -127,9 +133,18 @@ async def fly(args: FlyArgs, log=print) -> dict[str, Any]:
             holder: dict[str, Any] = {}
 
             def on_message(msg, peer) -> None:
-                if "m" in holder and args.gcs_connect is None:
-                    holder["m"].handle(msg, peer)  # missions arrive through the autopilot
-                holder["s"].handle(msg)
+                # a ground station on the autopilot's radio reaches us through its routing
+                if args.gcs_connect is None and not ("m" in holder
+                                                     and holder["m"].handle(msg, peer)):
+                    ground.handle(msg, peer, link.send)
+                session = holder["s"]
+                # stamped when the datagram arrived, before decoding (the e2e latency)
+                session.handle(msg, peer.last_rx_monotonic_s)
+                if link.accepted_peer is None and session.status.flavor is not None:
+                    # this message identified the autopilot: from now on only its address
+                    link.accept_only(peer)
+                    log(f"vehicle link: accepting only the autopilot at {peer.address} "
+                        "(everything else is dropped and counted)")
 
             link = await _open_vehicle_link(
                 args.connect, args.startup_timeout_s, log, system_id=args.system_id,
@@ -138,10 +153,17 @@ async def fly(args: FlyArgs, log=print) -> dict[str, Any]:
             session = VehicleSession(link.send, tlog=tlog)
             holder["s"] = session
         session.start_heartbeat()
+        if args.gcs_connect is not None:
+            def on_gcs(msg, peer) -> None:
+                if server is None or not server.handle(msg, peer):
+                    ground.handle(msg, peer, gcs_link.send)
+
+            gcs_link = await open_link(args.gcs_connect, system_id=args.system_id,
+                                       component_id=MAV_COMP_ID_ONBOARD_COMPUTER,
+                                       signing=signing, on_message=on_gcs)
         trajectory = profile.trajectory
         if args.await_upload:
-            server, gcs_link, check = await _open_mission_server(args, profile, signing, link,
-                                                                 session)
+            server, check = _mission_server(args, profile, signing, link, gcs_link, session)
             origin_task = asyncio.get_running_loop().create_task(_request_origin(session, log))
             if link is not None and gcs_link is None:
                 holder["m"] = server
@@ -169,8 +191,9 @@ async def fly(args: FlyArgs, log=print) -> dict[str, Any]:
                           geofence=profile.geofence, limits=profile.limits,
                           drag_coefficient_n_s2_m2=airframe.drag_coefficient_n_s2_m2,
                           connect_timeout_s=args.startup_timeout_s,
-                          startup_timeout_s=args.startup_timeout_s),
+                          startup_timeout_s=args.startup_timeout_s, dry_run=args.dry_run),
             trace=trace, log=log)
+        ground.pilot = manager
         loop = asyncio.get_running_loop()
         interrupts = 0
         tasks: set[asyncio.Task] = set()
@@ -206,9 +229,9 @@ async def fly(args: FlyArgs, log=print) -> dict[str, Any]:
             summary.update(manager.stats.summary())
             summary["requested_rate_hz"] = args.rate_hz
             changes = manager.inner_loop.changes if manager.inner_loop is not None else ()
-            summary["params_changed"] = [
+            summary["params_to_change" if args.dry_run else "params_changed"] = [
                 {"name": c.name, "old": c.old, "new": c.new} for c in changes]
-            if changes and args.restore_params and session is not None:
+            if changes and args.restore_params and session is not None and not args.dry_run:
                 if session.status.armed:
                     # e.g. GUID_TIMEOUT back to 3 s while the vehicle flies on: unsafe
                     log("parameters not restored: the vehicle is still armed")
@@ -229,7 +252,8 @@ async def fly(args: FlyArgs, log=print) -> dict[str, Any]:
         if link is not None:
             link.close()
         tlog.close()
-        trace.close()
+        trace_task.cancel()
+        trace.close()  # writes every row still pending
     return summary
 
 
@@ -260,11 +284,11 @@ async def _open_vehicle_link(url: str, timeout_s: float, log, **kwargs):
             await asyncio.sleep(1.0)
 
 
-async def _open_mission_server(args: FlyArgs, profile: Profile,
-                               signing: SigningConfig | None, link, session):
-    """The mission server (on ``args.gcs_connect``, else on the vehicle link ``link``) and
-    its validator: the uploaded mission must make a trajectory feasible under the
-    profile's limits, inside its geofence (if it has one)."""
+def _mission_server(args: FlyArgs, profile: Profile, signing: SigningConfig | None, link,
+                    gcs_link, session):
+    """The mission server (on the ground-station link ``gcs_link``, else on the vehicle
+    link ``link``) and its validator: the uploaded mission must make a trajectory feasible
+    under the profile's limits, inside its geofence (if it has one)."""
     from offboard.mission.server import FlightCheck, MissionServer, MissionServerConfig
 
     check = FlightCheck(profile.limits, profile.geofence, args.default_speed_m_s,
@@ -273,18 +297,11 @@ async def _open_mission_server(args: FlyArgs, profile: Profile,
                                  allowed_systems=frozenset(args.gcs_systems),
                                  require_signed=signing is not None,
                                  allow_upload_in_flight=args.allow_upload_in_flight)
-    if args.gcs_connect is not None:
-        holder: dict[str, MissionServer] = {}
-        gcs_link = await open_link(args.gcs_connect, system_id=args.system_id,
-                                   component_id=MAV_COMP_ID_ONBOARD_COMPUTER, signing=signing,
-                                   on_message=lambda msg, peer: holder["m"].handle(msg, peer))
-        server = MissionServer(gcs_link.send, config, validate=check)
-        holder["m"] = server
-        return server, gcs_link, check
-    if link is None:
+    carrier = gcs_link if gcs_link is not None else link
+    if carrier is None:
         raise FlightError(Phase.CONNECT, "--await-upload with --backend mavsdk needs "
                           "--gcs-connect")
-    return MissionServer(link.send, config, validate=check), None, check
+    return MissionServer(carrier.send, config, validate=check), check
 
 
 async def _request_origin(session, log, period_s: float = 2.0) -> None:

@@ -4,6 +4,7 @@ Phases, each transition logged (``FlightManager.transitions``):
 
     CONNECT -> CHECKS -> PRIME -> ARM -> OFFBOARD -> TAKEOFF -> TRACK -> HOVER -> LAND -> DONE
 
+(``CHECKS -> CHECKED`` for a dry run, ``offboard check``)
 and the exits ``FAILSAFE`` (stale telemetry, a stalled loop or a geofence breach: stop
 streaming, command the autopilot's hold, then land if configured), ``YIELDED`` (someone
 else changed the mode: stop streaming at once, do nothing else), ``FAILED`` (a check
@@ -15,7 +16,12 @@ every phase within one 10 ms poll: before arming the flight ends ABORTED; armed 
 ground it disarms; during lift-off the autopilot lands; in a take-off leg, the track or
 the final hover the current leg ends and the vehicle brakes to rest from where it is
 (:class:`~offboard.trajectory.transfer.Brake`), hovers there and lands. The second Ctrl-C
-(:meth:`FlightManager.request_hold`) hands over to the autopilot's hold at once.
+(:meth:`FlightManager.request_hold`) hands over to the autopilot's hold at once. A ground
+station's commands (``offboard.companion.ground``) call :meth:`~FlightManager.pause`,
+:meth:`~FlightManager.resume`, :meth:`~FlightManager.ground_land` (the operator's stop) and
+:meth:`~FlightManager.ground_return` (brake, back above the launch point, land); every leg
+is played through :class:`~offboard.trajectory.retime.Retimed` so that a pause slows the
+reference along its own path and a continue re-times it from there.
 
 A guard task owns the watchdog from PRIME to the end (stale telemetry, stalled loop,
 someone else's mode change), whatever the main sequence is awaiting.
@@ -41,6 +47,7 @@ from typing import Any
 import numpy as np
 
 from offboard import metrics
+from offboard.companion.ground import Refused
 from offboard.companion.inner_loop import InnerLoop, InnerLoopError, prepare_inner_loop
 from offboard.companion.readiness import estimator_waits
 from offboard.companion.trace import TraceWriter
@@ -51,6 +58,7 @@ from offboard.control.rotation import q_body_z
 from offboard.control.thrust_model import ThrustModel
 from offboard.mavlink.dialect import Flavor, Mode
 from offboard.trajectory import Hover, Limits, Trajectory, check_feasibility
+from offboard.trajectory.retime import Retimed
 from offboard.trajectory.transfer import Brake, Chain, Transfer
 from offboard.types import VehicleState
 
@@ -80,9 +88,11 @@ class Phase(StrEnum):
     YIELDED = "yielded"
     FAILED = "failed"
     ABORTED = "aborted"
+    CHECKED = "checked"  # a dry run (`offboard check`) that passed every pre-arm check
 
 
-ENDED = (Phase.DONE, Phase.FAILSAFE, Phase.YIELDED, Phase.FAILED, Phase.ABORTED)
+ENDED = (Phase.DONE, Phase.FAILSAFE, Phase.YIELDED, Phase.FAILED, Phase.ABORTED,
+         Phase.CHECKED)
 FLYING = (Phase.OFFBOARD, Phase.TAKEOFF, Phase.TRACK, Phase.HOVER)
 TRACE_COLUMNS = (
     "t_s", "phase",
@@ -119,7 +129,8 @@ class FlightOptions:
     liftoff_speed_m_s: float = 0.3
     liftoff_timeout_s: float = 10.0
     hover_s: float = 2.0
-    brake_accel_m_s2: float = 6.0  # an operator's stop: peak deceleration to rest
+    brake_accel_m_s2: float = 6.0  # an operator's stop, a pause: peak deceleration to rest
+    return_speed_m_s: float = 5.0  # a ground station's return to launch
     connect_timeout_s: float = 180.0  # waiting for the autopilot's first HEARTBEAT
     startup_timeout_s: float = 180.0  # waiting for its estimator (readiness)
     startup_report_s: float = 10.0  # how often the wait is reported when nothing changes
@@ -132,6 +143,9 @@ class FlightOptions:
     rest is the mixer's room for attitude control (both autopilots give attitude priority
     over collective thrust when motors saturate)."""
     status_period_s: float = 1.0
+    dry_run: bool = False
+    """Stop after CHECKS (phase CHECKED): everything before arming is checked against the
+    live autopilot, no parameter is written (``configure`` reports what it would set)."""
 
 
 @dataclass
@@ -178,7 +192,9 @@ class FlightManager:
         self.inner_loop: InnerLoop | None = None
         self._liftoff_t0: float | None = None  # set while lifting off
         self._streaming = False
-        self._ref: Trajectory | None = None
+        self._ref: Retimed | None = None
+        self._launch_m: tuple[float, float, float] | None = None  # where lift-off began
+        self._return_requested = False
         self._ref_t0 = 0.0
         self._credit = 1.0
         self._tasks: set[asyncio.Task] = set()
@@ -206,6 +222,54 @@ class FlightManager:
     async def request_hold(self) -> None:
         """Second Ctrl-C: stop streaming and hand over to the autopilot's hold now."""
         await self._failsafe("operator asked for hold", land=False)
+
+    # -- ground-station commands (offboard.companion.ground): what happens, or Refused ------
+
+    def _in_leg(self) -> bool:
+        """Flying one of our references (after lift-off, before LAND)."""
+        return self.phase in (Phase.TAKEOFF, Phase.TRACK, Phase.HOVER) \
+            and self._ref is not None and self._liftoff_t0 is None
+
+    def pause(self) -> str:
+        """MAV_CMD_DO_PAUSE_CONTINUE 0: slow the reference to a stop along its path."""
+        if not self._in_leg():
+            raise Refused(f"pause: not flying a trajectory (phase {self.phase.value})")
+        if self._ref.paused:
+            return "already paused"
+        t = self.clock() - self._ref_t0
+        stop_s = self._ref.pause(t)
+        where = self._ref.base.sample(self._ref.tau(t + stop_s)).position_m
+        self.log(f"[{self.clock():10.3f}] pause: stopping along the path in {stop_s:.1f} s")
+        return ("paused: stopping in {:.1f} s at {:.1f} {:.1f} {:.1f} m".format(stop_s, *where))
+
+    def resume(self) -> str:
+        """MAV_CMD_DO_PAUSE_CONTINUE 1: the reference picks up speed from where it is."""
+        if not self._in_leg():
+            raise Refused(f"continue: not flying a trajectory (phase {self.phase.value})")
+        if not self._ref.paused:
+            return "not paused: going on"
+        ramp_s = self._ref.resume(self.clock() - self._ref_t0)
+        self.log(f"[{self.clock():10.3f}] continue: back to speed in {ramp_s:.1f} s")
+        return f"continuing: back to speed in {ramp_s:.1f} s"
+
+    def ground_land(self) -> str:
+        """MAV_CMD_NAV_LAND: as the operator's stop (:meth:`request_land`)."""
+        if self.phase in ENDED or self.phase is Phase.LAND:
+            raise Refused(f"land: flight already {self.phase.value}")
+        self.request_land()
+        if self._in_leg():
+            return "landing: braking to rest where the vehicle is, hover, land"
+        if self._liftoff_t0 is not None:
+            return "landing: lift-off stopped, the autopilot lands"
+        return "stopped before take-off: no flight"
+
+    def ground_return(self) -> str:
+        """MAV_CMD_NAV_RETURN_TO_LAUNCH: brake, return above the launch point, land there."""
+        if not self._in_leg():
+            return self.ground_land() + " (not airborne on a trajectory: no return leg)"
+        self._return_requested = True
+        self.request_land()
+        return "returning: braking, then to the launch point at this height, land there"
 
     async def run(self) -> Phase:
         """Fly; return the final phase (DONE on success)."""
@@ -236,6 +300,11 @@ class FlightManager:
         self._enter(Phase.CHECKS, f"{st.flavor.value} system {st.system_id}, mode "
                     f"{st.mode.value if st.mode else st.custom_mode}")
         await self._checks()
+        if self.opt.dry_run:
+            would = ", ".join(f"{c.name} {c.old:g} -> {c.new:g}" for c in self.inner_loop.changes)
+            self._enter(Phase.CHECKED, "every pre-arm check passed, not armed"
+                        + (f"; --configure would set {would}" if would else ""))
+            return self.phase
         if self._land_requested:
             return await self._abort("before streaming")
         self._enter(Phase.PRIME, f"streaming setpoints for {self.opt.prime_s:.1f} s")
@@ -267,19 +336,21 @@ class FlightManager:
         state = s.intake.state()
         start = self.trajectory.sample(0.0)
         climb = (state.position_m[0], state.position_m[1], start.position_m[2])
-        takeoff = Chain([
-            Transfer(state.position_m, climb, self.opt.takeoff_speed_m_s,
-                     self.opt.takeoff_accel_m_s2, start.yaw_rad),
-            Transfer(climb, start.position_m, self.opt.takeoff_speed_m_s,
-                     self.opt.takeoff_accel_m_s2, start.yaw_rad),
-            Hover(start.position_m, 1.0, start.yaw_rad),
-        ])
+        legs = (Transfer(state.position_m, climb, self.opt.takeoff_speed_m_s,
+                         self.opt.takeoff_accel_m_s2, start.yaw_rad),
+                Transfer(climb, start.position_m, self.opt.takeoff_speed_m_s,
+                         self.opt.takeoff_accel_m_s2, start.yaw_rad),
+                Hover(start.position_m, 1.0, start.yaw_rad))
+        self.log(f"take-off: climb {legs[0].duration_s:.2f} s, transfer "
+                 f"{legs[1].duration_s:.2f} s to the start "
+                 f"{math.dist(climb, start.position_m):.1f} m away, hover 1 s")
+        takeoff = Chain(list(legs))
         end = self.trajectory.sample(self.trajectory.duration_s + 1.0)
         for phase, ref in ((Phase.TAKEOFF, takeoff), (Phase.TRACK, self.trajectory),
                            (Phase.HOVER, Hover(end.position_m, self.opt.hover_s,
                                                end.yaw_rad))):
             self._fly(phase, ref)
-            if not await self._wait_reference_done(ref.duration_s):
+            if not await self._wait_reference_done():
                 return self.phase
             if self._land_requested:
                 await self._operator_stop()
@@ -308,17 +379,31 @@ class FlightManager:
         return self.phase
 
     async def _operator_stop(self) -> None:
-        """Brake to rest from the vehicle's current position and velocity, hover, return."""
-        state = self.session.intake.state()
-        yaw = self._ref.sample(self.clock() - self._ref_t0).yaw_rad
-        brake = Brake(state.position_m, state.velocity_m_s, self.opt.brake_accel_m_s2, yaw)
-        stop = brake.stop_m
-        hold = Chain([brake, Hover(stop, self.opt.hover_s, yaw)])
-        self._land_requested = False  # this leg is the answer; a second Ctrl-C holds
-        speed = math.sqrt(sum(v * v for v in state.velocity_m_s))
-        self._fly(Phase.HOVER, hold, f"operator stop: braking from {speed:.1f} m/s, "
-                  f"hover {math.dist(stop, state.position_m):.1f} m ahead, then land")
-        await self._wait_reference_done(hold.duration_s)
+        """Brake to rest from the vehicle's current position and velocity, (for a return
+        to launch: fly back above the launch point at that height), hover; a new stop
+        request during it brakes again where the vehicle is then."""
+        while True:
+            home = self._launch_m if self._return_requested else None
+            self._land_requested = self._return_requested = False  # a 2nd Ctrl-C holds
+            state = self.session.intake.state()
+            yaw = self._ref.sample(self.clock() - self._ref_t0).yaw_rad
+            brake = Brake(state.position_m, state.velocity_m_s, self.opt.brake_accel_m_s2, yaw)
+            stop = brake.stop_m
+            legs: list[Trajectory] = [brake]
+            speed = math.sqrt(sum(v * v for v in state.velocity_m_s))
+            why = (f"operator stop: braking from {speed:.1f} m/s, hover "
+                   f"{math.dist(stop, state.position_m):.1f} m ahead, then land")
+            if home is not None:
+                above = (home[0], home[1], stop[2])
+                legs.append(Transfer(stop, above, self.opt.return_speed_m_s,
+                                     self.opt.takeoff_accel_m_s2, yaw))
+                why = (f"return to launch: braking from {speed:.1f} m/s, then "
+                       f"{math.dist(stop, above):.1f} m back above the launch point, land")
+                stop = above
+            hold = Chain([*legs, Hover(stop, self.opt.hover_s, yaw)])
+            self._fly(Phase.HOVER, hold, why)
+            if not await self._wait_reference_done() or not self._land_requested:
+                return
 
     async def _guard(self) -> None:
         """The watchdog, from PRIME until the flight ends."""
@@ -400,7 +485,8 @@ class FlightManager:
         if s.intake.state() is None or s.intake.age_s(self.clock()) > o.stale_s:
             raise FlightError(Phase.CHECKS, "no fresh position/attitude estimate")
         try:
-            self.inner_loop = await prepare_inner_loop(s, s.status.flavor, o.configure, self.log)
+            self.inner_loop = await prepare_inner_loop(s, s.status.flavor, o.configure,
+                                                       self.log, dry_run=o.dry_run)
             self.thrust_model = ThrustModel(self.mass_kg, self.inner_loop.hover_thrust)
         except (TimeoutError, InnerLoopError, ParamError) as exc:
             raise FlightError(Phase.CHECKS, str(exc)) from None
@@ -459,7 +545,8 @@ class FlightManager:
         then starts from where the vehicle is. False when a failsafe or yield ended it."""
         s = self.session
         o = self.opt
-        z0 = s.intake.state().position_m[2]
+        self._launch_m = s.intake.state().position_m
+        z0 = self._launch_m[2]
         self._enter(Phase.TAKEOFF, "lift-off: level, thrust ramp")
         self._liftoff_t0 = self.clock()
         while True:
@@ -490,20 +577,19 @@ class FlightManager:
     def _fly(self, phase: Phase, ref: Trajectory, why: str = "") -> None:
         if phase is Phase.TAKEOFF:
             self.controller.reset()
-        self._ref = ref
+        self._ref = Retimed(ref, self.opt.brake_accel_m_s2)  # a ground station may pause it
         self._ref_t0 = self.clock()
         if phase is self.phase and not why:  # TAKEOFF after its lift-off: it goes on
             self.log(f"[{self._ref_t0:10.3f}] {phase.value} reference {ref.duration_s:.1f} s")
         else:
             self._enter(phase, why or f"{ref.duration_s:.1f} s")
 
-    async def _wait_reference_done(self, duration_s: float) -> bool:
-        """Until the reference has played out or the operator stops it (True); False if a
-        failsafe/yield ended the flight."""
-        deadline = self._ref_t0 + duration_s
+    async def _wait_reference_done(self) -> bool:
+        """Until the reference has played out (paused, it waits) or the operator stops it
+        (True); False if a failsafe/yield ended the flight."""
         next_status = self.clock() + self.opt.status_period_s
         updates_at_status = self.stats.updates
-        while self.clock() < deadline:
+        while not self._ref.done(self.clock() - self._ref_t0):
             if self.phase not in FLYING:
                 return False
             if self._land_requested:

@@ -109,13 +109,19 @@ def _limit(value: float, unit: float) -> float:
 
 
 async def prepare_inner_loop(session: ParamAccess, flavor: Flavor, configure: bool,
-                             log: Callable[[str], None] = print) -> InnerLoop:
+                             log: Callable[[str], None] = print,
+                             dry_run: bool = False) -> InnerLoop:
     """Read (and with ``configure`` set) the parameters above; raises InnerLoopError for
     ArduPilot's GUID_OPTIONS without bit 3 and no ``configure``, TimeoutError for a
-    parameter that is not answered."""
+    parameter that is not answered. ``dry_run``: nothing is written; the result and its
+    ``changes`` are what ``configure`` would make them."""
     changes: list[ParamChange] = []
 
     async def write(name: str, old: float, new: float, integer: bool) -> float:
+        if dry_run:
+            changes.append(ParamChange(name, old, new, integer))
+            log(f"parameter {name} {old:g} -> {new:g} (--configure; dry run: not written)")
+            return new
         got = await session.write_param(name, new, integer)
         changes.append(ParamChange(name, old, got, integer))
         log(f"parameter {name} {old:g} -> {got:g} (--configure)")

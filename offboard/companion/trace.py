@@ -1,22 +1,25 @@
 """The controller trace of a flight: CSV with a header, one row per controller update.
 
-Flushed every ``flush_s`` and on close; ``close()`` also fsyncs, and callers close it in
-``finally`` blocks, so a crash or Ctrl-C loses at most ``flush_s`` of rows. The MAVLink
-side of the log is ``offboard.mavlink.tlog``.
+The control loop runs in the receive path, so :meth:`TraceWriter.write` only keeps the
+row (a tuple append, well under a microsecond); the rows are formatted and written by
+:meth:`TraceWriter.run`, a task that drains them every ``flush_s``, and by ``close()``,
+which writes every row still pending and fsyncs. Callers close it in ``finally`` blocks,
+so a Ctrl-C loses nothing and a crash of the process at most ``flush_s`` of rows. The
+MAVLink side of the log is ``offboard.mavlink.tlog``.
 """
 
 from __future__ import annotations
 
+import asyncio
 import csv
 import os
-import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import IO
 
 
 class TraceWriter:
-    """CSV rows of named float columns, flushed periodically."""
+    """CSV rows of named float columns, written off the caller's path."""
 
     def __init__(self, path: str | Path, columns: Sequence[str], flush_s: float = 0.25) -> None:
         self.path = Path(path)
@@ -26,25 +29,37 @@ class TraceWriter:
         self._w.writerow(columns)
         self.columns = tuple(columns)
         self._flush_s = flush_s
-        self._last_flush = time.monotonic()
-        self.rows = 0
+        self._pending: list[Sequence[float | str]] = []
+        self.rows = 0  # rows accepted by write()
 
     def write(self, row: Sequence[float | str]) -> None:
+        """Keep one row (``len(columns)`` values) for the next drain."""
         if self._f is None:
             return
         if len(row) != len(self.columns):
             raise ValueError(f"trace row has {len(row)} values for {len(self.columns)} columns")
-        self._w.writerow(row)
+        self._pending.append(row)
         self.rows += 1
-        now = time.monotonic()
-        if now - self._last_flush >= self._flush_s:
-            self._f.flush()
-            self._last_flush = now
+
+    def drain(self) -> int:
+        """Format and write the pending rows, flush; returns how many were written."""
+        if self._f is None or not self._pending:
+            return 0
+        rows, self._pending = self._pending, []
+        self._w.writerows(rows)
+        self._f.flush()
+        return len(rows)
+
+    async def run(self) -> None:
+        """Drain every ``flush_s`` until cancelled (``close()`` writes the rest)."""
+        while self._f is not None:
+            await asyncio.sleep(self._flush_s)
+            self.drain()
 
     def close(self) -> None:
         if self._f is None:
             return
-        self._f.flush()
+        self.drain()
         os.fsync(self._f.fileno())
         self._f.close()
         self._f = None

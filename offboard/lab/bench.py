@@ -122,6 +122,22 @@ def run_bench(repeat: int = 2000, sim_seconds: float = 5.0,
                     for _ in range(500)]
     plant_step_stats = _time_calls(plant_step, plant_inputs, repeat)
 
+    # The flight trace on the per-tick path: write() only keeps the row; its formatting
+    # and file write happen in the drain task (trace_drain_row_us, per row, off the path).
+    import tempfile
+
+    from offboard.companion.flight import TRACE_COLUMNS
+    from offboard.companion.trace import TraceWriter
+
+    row = (12.345678, "track", *([1.23456789] * (len(TRACE_COLUMNS) - 2)))
+    with tempfile.TemporaryDirectory() as tmp:
+        trace = TraceWriter(Path(tmp) / "bench.csv", TRACE_COLUMNS)
+        trace_write = _time_calls(trace.write, [(row,)], repeat)
+        t0 = time.perf_counter_ns()
+        drained = trace.drain()
+        trace_drain_row_us = (time.perf_counter_ns() - t0) / 1000.0 / max(1, drained)
+        trace.close()
+
     # Real-time factor of the evaluate loop on a truncated circle.
     rates = LoopRates(profile.rates.plant_hz, profile.rates.inner_hz, profile.rates.outer_hz)
 
@@ -136,6 +152,8 @@ def run_bench(repeat: int = 2000, sim_seconds: float = 5.0,
         "controller_step_us": controller_step,
         "inner_step_us": inner_step,
         "plant_step_us": plant_step_stats,
+        "trace_write_us": trace_write,
+        "trace_drain_row_us": trace_drain_row_us,
         "sim_real_time_factor": sim_s / wall,
         "targets": {"controller_step_us_median": 25.0, "sim_real_time_factor": 10.0},
     }
@@ -143,9 +161,11 @@ def run_bench(repeat: int = 2000, sim_seconds: float = 5.0,
 
 def format_bench(r: dict[str, Any]) -> str:
     rows = []
-    for key in ("controller_step_us", "inner_step_us", "plant_step_us"):
+    for key in ("controller_step_us", "inner_step_us", "plant_step_us", "trace_write_us"):
         s = r[key]
         rows.append(f"{key:22s} median {s['median']:7.2f} us   p99 {s['p99']:7.2f} us")
+    rows.append(f"{'trace_drain_row_us':22s} {r['trace_drain_row_us']:7.2f} us per row, "
+                "in the drain task")
     rows.append(f"{'sim_real_time_factor':22s} {r['sim_real_time_factor']:.1f} x")
     return "\n".join(rows)
 

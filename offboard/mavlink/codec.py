@@ -83,6 +83,7 @@ class LinkCounters:
     dropped_tx: int = 0  # not sent: the peer's send buffer was full
     dropped_rx: int = 0  # received but the receive queue was full
     handler_errors: int = 0  # the on_message callback raised (logged, not propagated)
+    rejected_rx: int = 0  # datagrams / stream bytes from a source the link does not accept
 
     @property
     def errors(self) -> int:

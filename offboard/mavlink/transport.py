@@ -13,6 +13,11 @@ so a partial frame from one cannot corrupt another's and each link has its own s
 numbers, as PX4 keeps per link. Messages go either to ``on_message(msg, peer)`` (called
 in the event loop, no queue) or, without it, to a bounded queue read by :meth:`Link.recv`.
 Malformed input never raises out of the transport: it is counted.
+
+``link.accept_only(peer)`` closes the link to everyone else: once the companion has
+identified its autopilot, data from any other source (a flood, a spoofed telemetry
+stream) is dropped before it is decoded and counted in ``counters.rejected_rx``, so it
+costs one address comparison per datagram and cannot starve the real telemetry.
 """
 
 from __future__ import annotations
@@ -100,6 +105,8 @@ class Link:
         self.local_address: Address | None = None
         self.peers: list[Peer] = []
         self._retired = LinkCounters()  # counters of peers that are gone
+        self._rejected = LinkCounters()  # what came from sources that are not accepted
+        self._only: Peer | None = None  # accept_only(): the one peer heard from
         self._queue: asyncio.Queue[Received | None] = asyncio.Queue()
         self._queue_size = queue_size
         self._closed = False
@@ -114,6 +121,7 @@ class Link:
     def counters(self) -> LinkCounters:
         total = LinkCounters()
         total.add(self._retired)
+        total.add(self._rejected)
         for peer in self.peers:
             total.add(peer.counters)
         return total
@@ -131,6 +139,15 @@ class Link:
             self._queue.put_nowait(None)  # wake any other reader too
             raise LinkClosedError(f"{self.url}: closed")
         return item
+
+    def accept_only(self, peer: Peer) -> None:
+        """From now on, drop (and count) everything that does not come from ``peer``;
+        sending to other peers is unaffected."""
+        self._only = peer
+
+    @property
+    def accepted_peer(self) -> Peer | None:
+        return self._only
 
     def send(self, msg, peer: Peer | None = None) -> int:
         """Send ``msg`` to ``peer``, or to every peer; returns how many took it."""
@@ -172,7 +189,10 @@ class Link:
             self._call(self.on_peer_lost, peer)
 
     def _deliver(self, peer: Peer, data: bytes, datagram: bool) -> None:
-        peer.last_rx_monotonic_s = time.monotonic()
+        if self._only is not None and peer is not self._only:
+            self._reject(len(data))
+            return
+        peer.last_rx_monotonic_s = time.monotonic()  # arrival, before decoding
         for msg in peer.codec.feed(data, datagram):
             if self.on_message is not None:
                 if not self._call(self.on_message, msg, peer):
@@ -182,6 +202,10 @@ class Link:
                     self._queue.get_nowait()  # drop the oldest: fresh data matters more
                     peer.counters.dropped_rx += 1
                 self._queue.put_nowait(Received(msg, peer))
+
+    def _reject(self, n_bytes: int) -> None:
+        self._rejected.rejected_rx += 1
+        self._rejected.bytes_rx += n_bytes
 
     def _call(self, callback: Callable[..., None], *args: Any) -> bool:
         """Run a user callback; an exception in it must not close a TCP/serial stream
@@ -287,6 +311,10 @@ class UdpLink(Link):
                 self._by_address[address] = self._new_peer(address, fixed=True)
 
     def _datagram(self, data: bytes, address: Address) -> None:
+        only = self._only
+        if only is not None and address != only.address:  # before any peer is learnt
+            self._reject(len(data))
+            return
         peer = self._by_address.get(address)
         if peer is None:
             learnt = [p for p in self.peers if not p.fixed]
