@@ -32,7 +32,7 @@ demo: $(STAMP)
 		--seeds 3 --controllers pid,tc_eso,proposed --json out/evaluate.json --plots out/plots
 
 bench: $(STAMP)
-	$(VENV)/bin/offboard bench --json out/bench.json
+	$(VENV)/bin/offboard bench --campaign --json out/bench.json
 
 clean:
 	rm -rf $(VENV) out build *.egg-info

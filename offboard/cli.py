@@ -1,5 +1,5 @@
 """``offboard`` command line: fly, check and demo (the companion), upload (a ground
-station's mission), evaluate, plot and bench (the lab).
+station's mission), evaluate, campaign, tune, plot and bench (the lab).
 
 Exit codes: 0 success, 2 bad input (a message names the file, key or option), 1 other
 failures.
@@ -49,6 +49,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="number of seeds (0..N-1) or a comma list (default 3)")
     ev.add_argument("--controllers", type=_controllers, default=list(CONTROLLERS),
                     help=f"comma list of {', '.join(CONTROLLERS)}")
+    ev.add_argument("--gains", metavar="FILE", help="controller TOML over the default gains "
+                    "(e.g. offboard tune's output)")
     ev.add_argument("--json", metavar="OUT", help="write the summary JSON here")
     ev.add_argument("--plots", metavar="DIR", help="write the figures (PNG) here (first seed)")
 
@@ -58,6 +60,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "serial:///dev/ttyAMA0:921600 (default PX4's offboard port)")
     common.add_argument("--profile", default="mission_profiles/aggressive_circle.toml")
     common.add_argument("--controller", choices=CONTROLLERS, default="proposed")
+    common.add_argument("--gains", metavar="FILE", help="controller TOML over the default "
+                        "gains (e.g. offboard tune's output)")
     common.add_argument("--mass-kg", type=float, help="vehicle mass in kg (overrides "
                         "--airframe and the profile's [airframe])")
     common.add_argument("--startup-timeout-s", type=float, default=180.0, metavar="S",
@@ -129,6 +133,24 @@ def build_parser() -> argparse.ArgumentParser:
     de.add_argument("--json", metavar="OUT", help="write the flight summary here")
     de.add_argument("--backend", choices=("pymavlink", "mavsdk"), default="pymavlink")
 
+    tu = sub.add_parser("tune", help="tune controller gains with Optuna on Dask: every "
+                        "controller the same trials, seeds and constraints")
+    tu.add_argument("spec", help="tuning TOML (see offboard/lab/tune.py)")
+    tu.add_argument("--scheduler", metavar="ADDR", help="a Dask scheduler (default: local)")
+    tu.add_argument("--workers", type=int, help="local worker processes (default: all cores)")
+
+    ca = sub.add_parser("campaign", help="Monte Carlo study over profiles x regimes x "
+                        "controllers x seeds on Dask (local worker processes or a cluster)")
+    ca.add_argument("spec", help="campaign TOML (see offboard/lab/campaign.py)")
+    ca.add_argument("--scheduler", metavar="ADDR",
+                    help="a Dask scheduler, e.g. tcp://10.0.0.5:8786 (default: a local "
+                    "cluster of worker processes)")
+    ca.add_argument("--workers", type=int, help="local worker processes (default: all cores)")
+    ca.add_argument("--report", metavar="DIR",
+                    help="write report.md (paired ratios, bootstrap CIs) and the regime map")
+    ca.add_argument("--report-only", action="store_true",
+                    help="do not run: report what the store holds")
+
     pl = sub.add_parser("plot", help="draw the evaluate figures from a flight's trace")
     pl.add_argument("log", help="a flight trace, logs/flight-*.csv")
     pl.add_argument("--out", default=None, help="output folder (default: next to the log)")
@@ -139,6 +161,9 @@ def build_parser() -> argparse.ArgumentParser:
     be.add_argument("--repeat", type=int, default=2000, help="samples per micro-benchmark")
     be.add_argument("--sim-seconds", type=float, default=5.0,
                     help="simulated seconds for the real-time-factor measurement")
+    be.add_argument("--campaign", action="store_true",
+                    help="also measure campaign throughput on Dask (campaign_runs_per_s_1, "
+                    "campaign_runs_per_s_all)")
     be.add_argument("--mavlink", action="store_true",
                     help="also fly the hover profile over MAVLink once per backend "
                     "(pymavlink, mavsdk) and report setpoint rate and e2e latency")
@@ -156,7 +181,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         if run.seed == first_seed:
             traces[run.controller] = run.trace
 
-    summary, _ = evaluate(args.profile, args.seeds, args.controllers, on_run=keep)
+    summary, _ = evaluate(args.profile, args.seeds, args.controllers, on_run=keep,
+                          gains=args.gains)
     print(format_table(summary))
     if args.json:
         write_json(summary, args.json)
@@ -165,6 +191,42 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         paths = write_plots(traces, args.plots, f"({summary['profile']}, seed {first_seed})")
         print(f"wrote {len(paths)} figures to {args.plots}")
     return 0
+
+
+def _cmd_campaign(args: argparse.Namespace) -> int:
+    from offboard.lab.campaign import load_campaign, run_campaign, terminal_progress
+
+    campaign = load_campaign(args.spec)
+    if not args.report_only:
+        runs = campaign.runs()
+        print(f"campaign {campaign.name}: {len(runs)} runs ({len(campaign.profiles)} "
+              f"profiles x {len(campaign.regimes)} regimes x {len(campaign.seeds)} seeds x "
+              f"{len(campaign.controllers)} controllers) -> {campaign.store}")
+        result = run_campaign(campaign, scheduler=args.scheduler, workers=args.workers,
+                              progress=terminal_progress())
+        print(f"{result.done} runs done, {result.skipped} already stored, {result.failed} "
+              f"failed, {result.wall_s:.1f} s on {result.workers} workers "
+              f"({result.runs_per_s:.2f} runs/s)")
+        if result.failed:
+            print(f"offboard campaign: {result.failed} runs failed (table failures in "
+                  f"{campaign.store}); run again to retry them", file=sys.stderr)
+    if args.report:
+        from offboard.lab.report import write_report
+
+        paths = write_report(campaign.store, args.report, campaign.name)
+        print("wrote " + ", ".join(str(p) for p in paths))
+    return 0 if args.report_only or not result.failed else 1
+
+
+def _cmd_tune(args: argparse.Namespace) -> int:
+    from offboard.lab.tune import format_results, load_tune, run_tune
+
+    spec = load_tune(args.spec)
+    print(f"tune {spec.name}: {', '.join(spec.controllers)}, {spec.trials} trials each on "
+          f"{len(spec.profiles)} profiles x seeds {list(spec.seeds)} -> {spec.storage}")
+    results = run_tune(spec, scheduler=args.scheduler, workers=args.workers)
+    print(format_results(results))
+    return 0 if all(r.output is not None for r in results) else 1
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
@@ -181,6 +243,11 @@ def _cmd_bench(args: argparse.Namespace) -> int:
 
         result["mavlink"] = run_mavlink_bench()
         print(format_mavlink_bench(result["mavlink"]))
+    if args.campaign:
+        from offboard.lab.bench import format_campaign_bench, run_campaign_bench
+
+        result.update(run_campaign_bench())
+        print(format_campaign_bench(result))
     if args.json:
         write_json(result, args.json)
         print(f"wrote {args.json}")
@@ -220,7 +287,7 @@ def _cmd_fly(args: argparse.Namespace) -> int:
         args.connect, args.profile, args.controller, args.mass_kg, args.rate_hz, args.log_dir,
         args.configure, system_id=args.system_id, signing_key=args.signing_key,
         backend=args.backend, airframe=args.airframe, startup_timeout_s=args.startup_timeout_s,
-        dry_run=dry_run, **flying)))
+        dry_run=dry_run, gains=args.gains, **flying)))
     return _finish_flight(summary, args.json, "checked" if dry_run else "done")
 
 
@@ -294,6 +361,16 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _cmd_evaluate(args)
         if args.command == "bench":
             return _cmd_bench(args)
+        if args.command in ("campaign", "tune"):
+            try:
+                import distributed  # noqa: F401
+                import optuna  # noqa: F401
+                import scipy  # noqa: F401
+            except ImportError as exc:
+                print(f"offboard {args.command} needs Dask distributed, SciPy and Optuna "
+                      f"({exc}): pip install 'aneso-offboard[campaign]'", file=sys.stderr)
+                return 2
+            return _cmd_campaign(args) if args.command == "campaign" else _cmd_tune(args)
         if args.command == "upload":
             return _cmd_upload(args)
     except ConfigError as exc:

@@ -1,5 +1,5 @@
-"""Closed-loop tests: each controller flies the bundled plant in lockstep, and the
-evaluation reproduces what README "Findings" reports (aggressive circle, 3 seeds)."""
+"""Closed-loop tests: each controller flies the bundled plant in lockstep (hover, step,
+every trajectory type), and ``offboard evaluate`` writes its documented table and JSON."""
 
 from __future__ import annotations
 
@@ -64,7 +64,7 @@ def test_step_response_settles(controller):
 
 @pytest.fixture(scope="module")
 def circle_summary():
-    summary, _ = evaluate(PROFILES / "aggressive_circle.toml", [0, 1, 2], list(CONTROLLERS),
+    summary, _ = evaluate(PROFILES / "aggressive_circle.toml", [0], list(CONTROLLERS),
                           log=None)
     return summary
 
@@ -76,48 +76,50 @@ def test_aggressive_circle_reference_peaks(circle_summary):
     assert ref["max_accel_m_s2"] >= 19.0
 
 
-def test_aggressive_circle_tracking(circle_summary):
-    # GIVEN the aggressive circle over seeds 0-2 (same wind and sensor errors for all)
-    # THEN proposed tracks within 0.15 m RMSE on x and y, both observer-based cascades
-    #      beat the tuned PX4-style PID, and proposed and TC + ESO track within 2 % of
-    #      each other (on this nominal-noise profile the paper's ordering Proposed < TC+ESO
-    #      does not reproduce: they are equal to within 1 %; README "Findings").
-    c = circle_summary["controllers"]
-    for axis in "xy":
-        assert c["proposed"]["rmse_m"][axis] <= 0.15
-        assert c["tc_eso"]["rmse_m"][axis] < c["pid"]["rmse_m"][axis]
-        assert c["proposed"]["rmse_m"][axis] < c["pid"]["rmse_m"][axis]
-        assert c["proposed"]["rmse_m"][axis] <= 1.02 * c["tc_eso"]["rmse_m"][axis]
-
-
-def test_aggressive_circle_estimation_smoothness(circle_summary):
-    # THEN ANESO's d_f estimate is at most half as rough as the linear ESO's with the same
-    #      k3, k4, and no less accurate (error RMS within 1.1x); likewise d_l.
-    p, e = circle_summary["controllers"]["proposed"], circle_summary["controllers"]["tc_eso"]
-    assert p["d_f_roughness_n_s"] <= 0.5 * e["d_f_roughness_n_s"]
-    assert p["d_f_error_rms_n"] <= 1.1 * e["d_f_error_rms_n"]
-    assert p["d_l_roughness_rad_s3"] <= 0.5 * e["d_l_roughness_rad_s3"]
-    assert p["d_l_error_rms_rad_s2"] <= 1.1 * e["d_l_error_rms_rad_s2"]
-    assert circle_summary["controllers"]["pid"]["d_f_error_rms_n"] is None
+# The controllers' orderings (tracking, estimate smoothness) are asserted on 20-seed
+# confidence intervals in tests/test_campaign.py, not on a few picked seeds.
 
 
 def test_table_has_table_one_layout(circle_summary):
     text = format_table(circle_summary)
     assert "MD [m]" in text and "RMSE [m]" in text and "Response time [s]" in text
+    assert "steady state (t >= 3 s)" in text
     for label in ("PID", "TC + ESO", "Proposed"):
         assert label in text
+    # the steady-state MD is the tracking's own worst error, not the 0.5 m start offset
+    for f in circle_summary["controllers"].values():
+        assert f["md_m"]["x"] >= 0.49 and f["ss_md_m"]["x"] < 0.4
 
 
-def test_noisy_regime_reproduces_tracking_ordering():
-    # GIVEN the same circle with degraded sensing (twice the velocity noise, 4x outliers)
-    # WHEN TC + ESO and Proposed fly it on seeds 0-1
-    # THEN Proposed tracks at least as well as TC + ESO: the regime where the paper's
-    #      tracking claim reproduces (README "Findings").
-    summary, _ = evaluate(PROFILES / "aggressive_circle_noisy.toml", [0, 1],
-                          ["tc_eso", "proposed"], log=None)
-    c = summary["controllers"]
-    for axis in "xy":
-        assert c["proposed"]["rmse_m"][axis] <= c["tc_eso"]["rmse_m"][axis]
+POLYLINE = """
+[profile]
+name = "polyline_square"
+[trajectory]
+type = "polyline"
+waypoints_m = [[0.0, 0.0, -10.0], [15.0, 0.0, -10.0], [15.0, 15.0, -12.0], [0.0, 15.0, -12.0]]
+speed_m_s = 8.0
+ramp_s = 2.0
+[sensors]
+outlier_probability = 0.005
+"""
+
+
+@pytest.mark.parametrize("profile_name", ["figure8.toml", "helix.toml", "waypoints_fast.toml",
+                                          "polyline"])
+def test_every_trajectory_type_is_tracked_in_closed_loop(profile_name, tmp_path):
+    # GIVEN each trajectory type as a profile (figure-8 at 10 m/s, helix at 8 m/s, min-snap
+    #       waypoints peaking at 13 m/s, a polyline square at 8 m/s with blended corners)
+    if profile_name == "polyline":
+        (tmp_path / "polyline.toml").write_text(POLYLINE)
+        path = tmp_path / "polyline.toml"
+    else:
+        path = PROFILES / profile_name
+    # WHEN Proposed flies it in the lockstep closed loop (seed 0)
+    summary, _ = evaluate(path, [0], ["proposed"], log=None)
+    f = summary["controllers"]["proposed"]
+    # THEN it tracks within 0.15 m steady-state RMSE per axis without saturating motors
+    assert max(f["ss_rmse_m"].values()) < 0.15, f["ss_rmse_m"]
+    assert f["motor_saturation_fraction"] < 0.05
 
 
 def test_evaluate_cli_writes_json_and_plots(tmp_path, capsys):
@@ -133,7 +135,8 @@ def test_evaluate_cli_writes_json_and_plots(tmp_path, capsys):
     assert doc["profile"] == "step" and doc["seeds"] == [0]
     assert set(doc["reference"]) == {"max_speed_m_s", "max_accel_m_s2", "duration_s"}
     prop = doc["controllers"]["proposed"]
-    assert set(prop) == {"md_m", "rmse_m", "response_time_s", "d_f_error_rms_n",
+    assert set(prop) == {"md_m", "rmse_m", "ss_md_m", "ss_rmse_m", "response_time_s",
+                         "d_f_error_rms_n",
                          "d_f_roughness_n_s", "d_l_error_rms_rad_s2", "d_l_roughness_rad_s3",
                          "motor_saturation_fraction"}
     assert set(prop["md_m"]) == {"x", "y", "z"} and set(prop["response_time_s"]) == {"x", "y"}
@@ -156,3 +159,15 @@ def test_evaluate_cli_rejects_bad_input(tmp_path, capsys):
     with pytest.raises(SystemExit):
         offboard_main(["evaluate", "--controllers", "pid,lqr"])
     assert "lqr" in capsys.readouterr().err
+
+
+def test_bench_cli_writes_its_documented_keys(tmp_path):
+    # GIVEN `offboard bench` with tiny sample counts (keys only: speed is not asserted)
+    out = tmp_path / "bench.json"
+    rc = offboard_main(["bench", "--repeat", "20", "--sim-seconds", "0.2", "--json", str(out)])
+    doc = json.loads(out.read_text())
+    # THEN it ran on the shipped profile and wrote every documented key
+    assert rc == 0
+    for key in ("controller_step_us", "inner_step_us", "plant_step_us", "trace_write_us"):
+        assert doc[key]["median"] > 0.0 and doc[key]["n"] == 20, key
+    assert doc["trace_drain_row_us"] > 0.0 and doc["sim_real_time_factor"] > 0.0

@@ -55,8 +55,14 @@ class GroundStation:
         return cls(await open_link(f"udpout://127.0.0.1:{port}", system_id=system_id,
                                    component_id=190), system_id)
 
-    async def command(self, command: int, param1: float = 0.0, timeout_s: float = 3.0):
-        """COMMAND_LONG to the companion (1/191); returns (ACK result, STATUSTEXTs)."""
+    async def command(self, command: int, param1: float = 0.0, timeout_s: float = 3.0,
+                      flight: asyncio.Task | None = None):
+        """COMMAND_LONG to the companion (1/191); returns (ACK result, STATUSTEXTs).
+        ``flight``: the companion's task, which must still be running (else its summary
+        says why the command could not be answered)."""
+        if flight is not None and flight.done():
+            raise AssertionError(f"the flight ended before command {command}: "
+                                 f"{flight.result().get('transitions')}")
         self.link.send(mavlink.MAVLink_command_long_message(1, 191, command, 0, param1,
                                                             0, 0, 0, 0, 0, 0))
         texts = []
@@ -104,12 +110,12 @@ def test_ground_station_pauses_continues_and_returns_to_launch(tmp_path):
             # WHEN it pauses in the track, holds 3 s, continues, and after 2 s returns to
             #      launch
             marks["pause"] = time.monotonic()
-            answers["pause"] = await gcs.command(MAV_CMD_DO_PAUSE_CONTINUE, 0)
+            answers["pause"] = await gcs.command(MAV_CMD_DO_PAUSE_CONTINUE, 0, flight=task)
             await asyncio.sleep(1.46 + 3.0)  # the 1.46 s stop (35/16 x 4 / 6), then held
             marks["continue"] = time.monotonic()
-            answers["continue"] = await gcs.command(MAV_CMD_DO_PAUSE_CONTINUE, 1)
+            answers["continue"] = await gcs.command(MAV_CMD_DO_PAUSE_CONTINUE, 1, flight=task)
             await asyncio.sleep(2.0)
-            answers["rtl"] = await gcs.command(MAV_CMD_NAV_RETURN_TO_LAUNCH)
+            answers["rtl"] = await gcs.command(MAV_CMD_NAV_RETURN_TO_LAUNCH, flight=task)
             return await task
         finally:
             gcs.close()

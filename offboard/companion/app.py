@@ -37,7 +37,7 @@ from offboard.companion.vehicle import (
     vehicle_frame,
 )
 from offboard.config.airframe import Airframe, load_airframe
-from offboard.config.controller import load_controller_config
+from offboard.config.controller import profile_controller_config
 from offboard.config.profile import Profile, load_profile
 from offboard.config.schema import ConfigError
 from offboard.control.cascade import for_inner_loop, make_position_controller
@@ -72,6 +72,7 @@ class FlyArgs:
     restore_params: bool = False  # write back every parameter --configure changed, at exit
     startup_timeout_s: float = 180.0  # for the autopilot's HEARTBEAT, then its estimator
     dry_run: bool = False  # `offboard check`: every pre-arm check, no parameter written, no arming
+    gains: str | None = None  # a controller TOML over the default gains (offboard tune's)
 
 
 def companion_airframe(args: FlyArgs, profile: Profile) -> Airframe:
@@ -100,7 +101,7 @@ async def fly(args: FlyArgs, log=print) -> dict[str, Any]:
     start or had to stop has ``summary["error"]`` saying why. Logs are closed in every case.
     """
     profile = load_profile(args.profile)
-    cfg = load_controller_config(profile.controller, str(profile.path))
+    cfg = profile_controller_config(profile, args.gains)
     airframe = companion_airframe(args, profile)
     mass = airframe.mass_kg
     stamp = time.strftime("%Y%m%d-%H%M%S")
@@ -334,7 +335,12 @@ def format_summary(s: dict[str, Any]) -> str:
             rt = s["response_time_s"].get(ax)
             rows.append(f"{ax:8s}{s['md_m'][ax]:10.3f}{s['rmse_m'][ax]:10.4f}"
                         f"{'' if rt is None else f'{rt:10.2f}'}")
-    if "setpoint_rate_hz" in s:
+    if s.get("result") == "checked":
+        would = s.get("params_to_change") or []
+        rows.append("every pre-arm check passed; nothing armed or written" + (
+            "; --configure would set " + ", ".join(f"{c['name']} {c['old']:g} -> {c['new']:g}"
+                                                   for c in would) if would else ""))
+    elif s.get("updates"):
         rows.append(f"setpoints: {s['updates']} at {s['setpoint_rate_hz']:.1f} Hz (requested "
                     f"{s['requested_rate_hz']:.0f}); e2e latency p50 "
                     f"{s['e2e_latency_us']['p50']:.0f} us, p99 {s['e2e_latency_us']['p99']:.0f} us")

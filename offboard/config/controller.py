@@ -111,6 +111,30 @@ def load_controller_config(
         raise
 
 
+def load_gains(path: str | Path) -> dict[str, Any]:
+    """A controller TOML (the tables of the defaults, e.g. ``offboard tune``'s output),
+    checked against the defaults; returns its tables."""
+    doc = load_toml(path)
+    load_controller_config(doc, str(path))
+    return doc
+
+
+def profile_controller_config(profile: Any, gains: str | Path | None = None,
+                              extra: Mapping[str, Any] | None = None) -> ControllerConfig:
+    """The gains a flight of ``profile`` uses: the defaults, then the gains file
+    (``--gains``), then ``extra``, then the profile's own ``[controller]`` table (so a
+    campaign's ``controller.*`` overrides, applied to the profile, win)."""
+    overrides: dict[str, Any] = {}
+    source = str(profile.path)
+    if gains is not None:
+        overrides = _merge(overrides, load_gains(gains))
+        source = f"{gains} (with {profile.path})"
+    if extra:
+        overrides = _merge(overrides, extra)
+    overrides = _merge(overrides, profile.controller)
+    return load_controller_config(overrides, source)
+
+
 def _has_key(doc: Mapping[str, Any], dotted_key: str) -> bool:
     node: Any = doc
     for part in dotted_key.split("."):

@@ -143,6 +143,8 @@ key ends in ``_deg``. Vectors are NED ``[north, east, down]`` (altitude 20 m is
                               0 .. 3600, default 0
     ``initial_offset_m``      [m] NED start offset from the reference's first point,
                               each -20 .. 20, default [0, 0, 0]
+    ``steady_from_s``         [s] start of the steady-state MD/RMSE (``ss_md_m``,
+                              ``ss_rmse_m``), 0 .. 3600, default 3
 
 Errors raise ``offboard.config.schema.ConfigError`` naming the file, the dotted key and what was
 allowed, e.g. ``step.toml: rates.inner_hz = 300 must divide rates.plant_hz = 1000``.
@@ -199,6 +201,10 @@ class Score:
     initial_offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     """Where the vehicle starts relative to the reference's first point [m, NED]: the
     offset start whose convergence the response time measures."""
+    steady_from_s: float = 3.0
+    """Steady-state MD and RMSE (``ss_md_m``, ``ss_rmse_m``) cover ``t >=`` this [s], the
+    same window for every controller: after the offset start has been taken up, so MD
+    measures the tracking, not the imposed start error."""
 
 
 @dataclass(frozen=True)
@@ -389,6 +395,8 @@ SCORE_FIELDS = (
     Field("response_from_s", float, 0.0, 0.0, 3600.0, "s", doc="start of the timed response"),
     Field("initial_offset_m", VEC3, (0.0, 0.0, 0.0), -20.0, 20.0, "m",
           doc="start displaced from the reference's first point, NED"),
+    Field("steady_from_s", float, 3.0, 0.0, 3600.0, "s",
+          doc="start of the steady-state figures (after the response to the start)"),
 )
 SECTIONS = (
     Field("profile", dict, {}),
@@ -407,14 +415,19 @@ SECTIONS = (
 """The top-level tables of a profile."""
 
 
-def load_profile(path: str | Path) -> Profile:
-    """Read, validate and build the mission profile at ``path``.
+def load_profile(path: str | Path, overrides: Mapping[str, Any] | None = None) -> Profile:
+    """Read, validate and build the mission profile at ``path``, with ``overrides``
+    (dotted key -> value, e.g. ``{"sensors.position_noise_m": 0.04}``, as a campaign
+    sets them) applied to the file's tables before validation.
 
     Raises ConfigError naming the file and the dotted key on any problem.
     """
     path = Path(path)
     file = str(path)
-    doc = read_table(load_toml(path), SECTIONS, "", file)
+    raw = load_toml(path)
+    for key, value in (overrides or {}).items():
+        apply_override(raw, key, value, file)
+    doc = read_table(raw, SECTIONS, "", file)
     header = read_table(doc["profile"], PROFILE_FIELDS, "profile", file)
     spec = _read_trajectory(doc["trajectory"], file)
     limits = Limits(**read_table(doc["limits"], LIMIT_FIELDS, "limits", file))
@@ -440,6 +453,22 @@ def load_profile(path: str | Path) -> Profile:
         faults=faults_from_table(list(doc["faults"]), file),
         airframe=airframe_from_table(doc["airframe"], file) if doc["airframe"] else None,
     )
+
+
+def apply_override(doc: dict[str, Any], key: str, value: Any, file: str) -> None:
+    """Set the dotted ``key`` of the TOML document ``doc`` to ``value`` (tables created as
+    needed); the value is then validated with the rest of the profile."""
+    parts = key.split(".")
+    if len(parts) < 2 or not all(parts):
+        raise ConfigError(file, f"override {key!r}: give a dotted key (table.key), e.g. "
+                          "'sensors.position_noise_m'", key)
+    table = doc
+    for i, part in enumerate(parts[:-1]):
+        table = table.setdefault(part, {})
+        if not isinstance(table, dict):
+            raise ConfigError(file, f"override {key!r}: {'.'.join(parts[:i + 1])} is not a "
+                              "table", key)
+    table[parts[-1]] = value
 
 
 def _read_trajectory(table: Mapping[str, Any], file: str) -> dict[str, Any]:

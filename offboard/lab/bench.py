@@ -40,7 +40,7 @@ from sitl_plant.lockstep import (
 )
 from sitl_plant.physics import QuadrotorPlant, Sensors, WindField, load_vehicle
 
-PROFILE = Path(__file__).resolve().parent.parent / "mission_profiles" / "aggressive_circle.toml"
+PROFILE = Path(__file__).resolve().parents[2] / "mission_profiles" / "aggressive_circle.toml"
 
 
 def _stats(samples_ns: list[int]) -> dict[str, float]:
@@ -203,3 +203,50 @@ def format_mavlink_bench(r: dict[str, Any]) -> str:
                     f"{100 * b['setpoint_rate_fraction']:7.1f}%"
                     f"{b['e2e_latency_us']['p50'] or 0:8.0f}{b['e2e_latency_us']['p99'] or 0:8.0f}")
     return "\n".join(rows)
+
+
+def run_campaign_bench(runs_per_worker: int = 4, run_s: float = 6.0,
+                       profile: str | Path = PROFILE) -> dict[str, Any]:
+    """Campaign throughput on Dask: runs per second with 1 worker and with one per core.
+
+    Each run is the first ``run_s`` of ``profile`` (proposed, its own seed); each cluster
+    is warmed up (one run per worker) before ``runs_per_worker`` x workers runs are timed
+    from the first submit to the last result. The per-run real-time factor (simulated /
+    wall seconds, per core) is the median over the timed runs.
+    """
+    import os
+
+    from dask.distributed import Client, LocalCluster, wait
+
+    from offboard.lab.campaign import RunSpec, run_one
+
+    def specs(n: int, first_seed: int) -> list[RunSpec]:
+        return [RunSpec("bench", str(Path(profile).resolve()), 0, (), "proposed",
+                        first_seed + k, run_s) for k in range(n)]
+
+    out: dict[str, Any] = {"campaign_run_s": run_s}
+    rtf: list[float] = []
+    cores = os.cpu_count() or 1
+    for label, n_workers in (("1", 1), ("all", cores)):
+        with LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True,
+                          dashboard_address=None) as cluster, Client(cluster) as client:
+            wait(client.map(run_one, specs(n_workers, 10_000), pure=False))  # warm-up
+            todo = specs(runs_per_worker * n_workers, 0)
+            t0 = time.perf_counter()
+            rows = client.gather(client.map(run_one, todo, pure=False))
+            wall = time.perf_counter() - t0
+        out[f"campaign_runs_per_s_{label}"] = len(todo) / wall
+        rtf += [r["sim_s"] / r["wall_s"] for r in rows]
+    out["campaign_workers_all"] = cores
+    out["campaign_speedup"] = out["campaign_runs_per_s_all"] / out["campaign_runs_per_s_1"]
+    out["campaign_sim_real_time_factor_per_core"] = float(np.median(rtf))
+    out["campaign_targets"] = {"campaign_speedup_2_workers": 1.8,
+                               "campaign_sim_real_time_factor_per_core": 20.0}
+    return out
+
+
+def format_campaign_bench(r: dict[str, Any]) -> str:
+    return (f"campaign ({r['campaign_run_s']:g} s runs): {r['campaign_runs_per_s_1']:.2f} "
+            f"runs/s on 1 worker, {r['campaign_runs_per_s_all']:.2f} on "
+            f"{r['campaign_workers_all']} (x{r['campaign_speedup']:.2f}); per run "
+            f"{r['campaign_sim_real_time_factor_per_core']:.1f} x real time per core")

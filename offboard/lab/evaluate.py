@@ -7,7 +7,8 @@ only here, to score. Figures are means over the seeds.
 
 Estimation figures skip the first ``ESTIMATE_WARMUP_S`` of a run: both observers start
 from a zero estimate, and the convergence from that arbitrary start is not what Figs. 4-5
-compare. Tracking figures cover the whole run.
+compare. Tracking figures cover the whole run (``md_m``, ``rmse_m``, as Table I) and, as
+``ss_md_m`` / ``ss_rmse_m``, the steady state from ``[score] steady_from_s`` on.
 
 This module is CLI wiring: it is the one place outside the demo that imports
 ``sitl_plant`` (DESIGN.md, "Dependencies point one way").
@@ -26,7 +27,7 @@ from typing import Any, TextIO
 import numpy as np
 
 from offboard import metrics
-from offboard.config.controller import load_controller_config
+from offboard.config.controller import profile_controller_config
 from offboard.config.profile import Profile, load_profile
 from offboard.control.cascade import CONTROLLERS
 from sitl_plant.lockstep import ClosedLoopTrace, LoopRates, run_closed_loop
@@ -63,9 +64,18 @@ def score_trace(trace: ClosedLoopTrace, profile: Profile) -> dict[str, Any]:
     sc = profile.score
     ts = metrics.tracking_score(trace.t_s, trace.ref_position_m, trace.position_m,
                                 sc.response_tolerance_m, sc.response_hold_s, sc.response_from_s)
+    steady = trace.t_s >= sc.steady_from_s
+    if np.count_nonzero(steady) < 2:
+        raise ValueError(f"{profile.path}: score.steady_from_s = {sc.steady_from_s} s leaves "
+                         f"no steady state in a {trace.t_s[-1]:.1f} s run")
+    ss = metrics.tracking_score(trace.t_s[steady], trace.ref_position_m[steady],
+                                trace.position_m[steady], sc.response_tolerance_m,
+                                sc.response_hold_s)
     out: dict[str, Any] = {
         "md_m": dict(zip("xyz", sc_round(ts.md_m), strict=True)),
         "rmse_m": dict(zip("xyz", sc_round(ts.rmse_m), strict=True)),
+        "ss_md_m": dict(zip("xyz", sc_round(ss.md_m), strict=True)),
+        "ss_rmse_m": dict(zip("xyz", sc_round(ss.rmse_m), strict=True)),
         "response_time_s": {"x": ts.response_time_s[0], "y": ts.response_time_s[1]},
         "d_f_error_rms_n": None, "d_f_roughness_n_s": None,
         "d_l_error_rms_rad_s2": None, "d_l_roughness_rad_s3": None,
@@ -109,13 +119,15 @@ def evaluate(
     controllers: Sequence[str],
     log: TextIO | None = sys.stderr,
     on_run: Callable[[RunResult], None] | None = None,
+    gains: str | Path | None = None,
 ) -> tuple[dict[str, Any], list[RunResult]]:
-    """Run every controller on every seed; return the JSON summary and the runs."""
+    """Run every controller on every seed; return the JSON summary and the runs.
+    ``gains``: a controller TOML over the defaults (``offboard tune``'s output)."""
     for c in controllers:
         if c not in CONTROLLERS:
             raise ValueError(f"unknown controller {c!r} (allowed: {', '.join(CONTROLLERS)})")
     profile = load_profile(profile_path)
-    cfg = load_controller_config(profile.controller, str(profile.path))
+    cfg = profile_controller_config(profile, gains)
     vehicle = load_vehicle(profile.vehicle)
     rates = LoopRates(profile.rates.plant_hz, profile.rates.inner_hz, profile.rates.outer_hz)
     results: list[RunResult] = []
@@ -144,6 +156,7 @@ def evaluate(
         "profile": profile.name,
         "seeds": list(seeds),
         "reference": reference_peaks(profile, profile.rates.outer_hz),
+        "steady_from_s": profile.score.steady_from_s,
         "controllers": {
             c: mean_figures([r.figures for r in results if r.controller == c])
             for c in controllers
@@ -168,6 +181,13 @@ def format_table(summary: dict[str, Any]) -> str:
             f"{f['rmse_m']['x']:8.4f}{f['rmse_m']['y']:8.4f}"
             f"{f['response_time_s']['x']:9.3f}{f['response_time_s']['y']:9.3f}"
         )
+    rows += ["", f"steady state (t >= {summary.get('steady_from_s', 0.0):g} s)",
+             f"{'':10s}{'MD [m]':^16s}{'RMSE [m]':^16s}",
+             f"{'':10s}{'x':>8s}{'y':>8s}{'x':>8s}{'y':>8s}"]
+    for name, f in summary["controllers"].items():
+        rows.append(f"{LABELS.get(name, name):10s}{f['ss_md_m']['x']:8.3f}"
+                    f"{f['ss_md_m']['y']:8.3f}{f['ss_rmse_m']['x']:8.4f}"
+                    f"{f['ss_rmse_m']['y']:8.4f}")
     rows += ["", f"{'':10s}{'d_f err':>9s}{'d_f rough':>11s}{'d_l err':>10s}{'d_l rough':>11s}"
              f"{'motor sat':>11s}",
              f"{'':10s}{'[N]':>9s}{'[N/s]':>11s}{'[rad/s2]':>10s}{'[rad/s3]':>11s}{'[-]':>11s}"]
