@@ -25,7 +25,7 @@ def client():
     from dask.distributed import Client, LocalCluster
 
     cluster = LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
-                           dashboard_address=None)
+                           dashboard_address=":0")
     c = Client(cluster)
     yield c
     c.close()
@@ -262,3 +262,25 @@ def test_tune_gives_every_controller_the_same_budget_resumes_and_writes_gains(tm
     assert all(6 <= r.trials <= 7 for r in more), more
     study = optuna.load_study(study_name="t-pid", storage=spec.storage)
     assert len(study.trials) == next(r.trials for r in more if r.controller == "pid")
+
+
+def test_thrust_margin_is_a_profile_key_that_reaches_the_simulated_vehicle():
+    # GIVEN the x390 preset (thrust-to-weight 3.5) and the aggressive circle, which needs
+    #       about 2.3 g of thrust at cruise
+    from offboard.lab.campaign import RunSpec, run_one
+    from offboard.lab.evaluate import profile_vehicle
+    from sitl_plant.physics import load_vehicle
+
+    base = load_vehicle("x390")
+    p = load_profile(PROFILES / "aggressive_circle.toml", {"vehicle.max_thrust_scale": 0.6})
+    v = profile_vehicle(p)
+    # THEN max_thrust_scale scales the maximum thrust and leaves the hover alone
+    assert v.max_thrust_n == pytest.approx(0.6 * base.max_thrust_n, rel=1e-9)
+    assert v.hover_rotor_speed_rad_s == pytest.approx(base.hover_rotor_speed_rad_s)
+    with pytest.raises(ConfigError, match="vehicle.max_thrust_scale"):
+        load_profile(PROFILES / "aggressive_circle.toml", {"vehicle.max_thrust_scale": 0.1})
+    # AND with a 2.1 thrust-to-weight the 2 g cruise saturates the motors far more often
+    rows = [run_one(RunSpec("t", str(PROFILES / "aggressive_circle.toml"), 0,
+                            (("vehicle.max_thrust_scale", s),), "proposed", 0, 10.0))
+            for s in (1.0, 0.6)]
+    assert rows[1]["motor_saturation_fraction"] > rows[0]["motor_saturation_fraction"] + 0.05

@@ -131,6 +131,8 @@ CTRL_C_CASES = {
     "prime": ("phase prime", ["prime", "aborted"]),
     "lift-off": ("lift-off: level", ["takeoff", "land", "done"]),
     "take-off climb": ("takeoff reference", ["takeoff", "hover", "land", "done"]),
+    # half a second after the climb ("take-off: climb C s, transfer T s ...", T >= 1 s)
+    "take-off transfer": ("take-off: climb", ["takeoff", "hover", "land", "done"]),
     "track": ("phase track", ["track", "hover", "land", "done"]),
     "final hover": ("phase hover", ["hover", "hover", "land", "done"]),
 }
@@ -148,6 +150,9 @@ def test_ctrl_c_answers_in_every_phase(tmp_path, flavor, case):
     async def scenario():
         task = asyncio.create_task(fly(plant.args(), log=plant.log))
         await _when(plant, marker)
+        if case == "take-off transfer":
+            line = next(x for x in plant.lines if marker in x)
+            await asyncio.sleep(float(line.split("climb ")[1].split()[0]) + 0.5)
         # WHEN the operator presses Ctrl-C once (SIGINT to this process)
         os.kill(os.getpid(), signal.SIGINT)
         pressed = time.monotonic()

@@ -205,7 +205,7 @@ def format_mavlink_bench(r: dict[str, Any]) -> str:
     return "\n".join(rows)
 
 
-def run_campaign_bench(runs_per_worker: int = 4, run_s: float = 6.0,
+def run_campaign_bench(runs_per_worker: int = 8, run_s: float = 6.0,
                        profile: str | Path = PROFILE) -> dict[str, Any]:
     """Campaign throughput on Dask: runs per second with 1 worker and with one per core.
 
@@ -229,7 +229,7 @@ def run_campaign_bench(runs_per_worker: int = 4, run_s: float = 6.0,
     cores = os.cpu_count() or 1
     for label, n_workers in (("1", 1), ("all", cores)):
         with LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True,
-                          dashboard_address=None) as cluster, Client(cluster) as client:
+                          dashboard_address=":0") as cluster, Client(cluster) as client:
             wait(client.map(run_one, specs(n_workers, 10_000), pure=False))  # warm-up
             todo = specs(runs_per_worker * n_workers, 0)
             t0 = time.perf_counter()

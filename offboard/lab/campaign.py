@@ -373,7 +373,7 @@ def run_campaign(campaign: Campaign, *, scheduler: str | None = None,
             else:
                 cluster = LocalCluster(n_workers=workers or os.cpu_count() or 1,
                                        threads_per_worker=1, processes=True,
-                                       dashboard_address=None)
+                                       dashboard_address=":0")
                 client = own = Client(cluster)
         else:
             own = None

@@ -150,6 +150,8 @@ def load_tune(path: str | Path) -> TuneSpec:
         params[c] = tuple(ranges)
     step = (path.parent / t["step_profile"]).resolve() if t["step_profile"] else None
     storage = t["storage"] or f"sqlite:///{path.parent / (t['name'] + '.optuna.sqlite')}"
+    if storage.startswith("sqlite:///"):  # SQLite does not create the folder itself
+        Path(storage.removeprefix("sqlite:///")).parent.mkdir(parents=True, exist_ok=True)
     out = path.parent / (t["output_dir"] or f"{t['name']}-gains")
     return TuneSpec(t["name"], path, tuple(t["controllers"]),
                     tuple((path.parent / p).resolve() for p in t["profiles"]), seeds,
@@ -195,7 +197,7 @@ def write_gains(path: Path, tables: Mapping[str, Any], header: str) -> Path:
 # -- one trial ---------------------------------------------------------------------------------
 
 def evaluate_gains(spec: TuneSpec, controller: str, gains: Mapping[str, Any]
-                   ) -> tuple[float, list[float], dict[str, float]]:
+                   ) -> tuple[float, dict[str, float], dict[str, float]]:
     """(objective, constraint values (<= 0 satisfied), figures) of ``gains``."""
     from offboard.lab.campaign import RunSpec, run_one
 
@@ -208,15 +210,15 @@ def evaluate_gains(spec: TuneSpec, controller: str, gains: Mapping[str, Any]
             values.append(figure(row))
             saturation.append(row["motor_saturation_fraction"])
     figures = {"objective": float(np.mean(values)), "max_motor_saturation": max(saturation)}
-    constraints = [max(saturation) - spec.max_motor_saturation]
+    constraints = {"motor_saturation": max(saturation) - spec.max_motor_saturation}
     if spec.step_profile is not None:
         overshoot, response = step_response(spec, controller, gains)
         figures |= {"step_overshoot_m": overshoot, "step_response_s": response}
-        constraints += [overshoot - spec.max_step_overshoot_m,
-                        response - spec.max_step_response_s]
+        constraints |= {"step_overshoot": overshoot - spec.max_step_overshoot_m,
+                        "step_response": response - spec.max_step_response_s}
     if not math.isfinite(figures["objective"]):
         figures["objective"] = 1e6
-        constraints = [1.0]
+        constraints = {"finite": 1.0}
     return figures["objective"], constraints, figures
 
 
@@ -250,8 +252,7 @@ def step_response(spec: TuneSpec, controller: str, gains: Mapping[str, Any]
 def _study(spec: TuneSpec, controller: str, seed: int):
     import optuna
 
-    sampler = optuna.samplers.TPESampler(
-        seed=seed, constraints_func=lambda t: t.user_attrs.get("constraints", [1.0]))
+    sampler = optuna.samplers.TPESampler(seed=seed)  # constrained by Trial.set_constraint
     return optuna.create_study(study_name=f"{spec.name}-{controller}", storage=spec.storage,
                                direction="minimize", sampler=sampler, load_if_exists=True)
 
@@ -269,7 +270,8 @@ def optimize_worker(spec: TuneSpec, controller: str, worker: int) -> int:
                                                                   log=p.log))
                              for p in ranges})
         value, constraints, figures = evaluate_gains(spec, controller, gains)
-        trial.set_user_attr("constraints", constraints)
+        for k, v in constraints.items():  # <= 0: satisfied (Optuna's constrained TPE)
+            trial.set_constraint(k, v)
         for k, v in figures.items():
             trial.set_user_attr(k, v)
         return value
@@ -303,7 +305,7 @@ def run_tune(spec: TuneSpec, *, client: Any = None, scheduler: str | None = None
         else:
             cluster = LocalCluster(n_workers=workers or os.cpu_count() or 1,
                                    threads_per_worker=1, processes=True,
-                                   dashboard_address=None)
+                                   dashboard_address=":0")
             client = own = Client(cluster)
     try:
         n = len(client.scheduler_info()["workers"])
@@ -326,8 +328,8 @@ def _finish(spec: TuneSpec, controller: str, wall_s: float) -> TuneResult:
     from optuna.trial import TrialState
 
     study = _study(spec, controller, spec.sampler_seed)
-    feasible = [t for t in study.trials if t.state == TrialState.COMPLETE
-                and all(c <= 0.0 for c in t.user_attrs.get("constraints", [1.0]))]
+    feasible = [t for t in study.trials if t.state == TrialState.COMPLETE and t.constraints
+                and all(c <= 0.0 for c in t.constraints.values())]
     if not feasible:
         return TuneResult(controller, len(study.trials), None, {}, None, wall_s)
     best = min(feasible, key=lambda t: t.value)
@@ -337,8 +339,7 @@ def _finish(spec: TuneSpec, controller: str, wall_s: float) -> TuneResult:
               f"trial {best.number} of {len(study.trials)}):\n{spec.objective} = "
               f"{best.value:.5f} (mean over {len(spec.profiles)} profiles x seeds "
               f"{list(spec.seeds)}, {spec.duration_s or 'full'} s runs); "
-              + ", ".join(f"{k} {v:.4g}" for k, v in best.user_attrs.items()
-                          if k != "constraints")
+              + ", ".join(f"{k} {v:.4g}" for k, v in best.user_attrs.items())
               + "\nRead by `offboard evaluate --gains`, `offboard fly --gains` and a "
               "campaign's `gains`.")
     path = write_gains(spec.output_dir / f"{controller}.toml", gains, header)
