@@ -25,6 +25,7 @@ from sitl_plant.autopilot import Flavor, Mode, make_autopilot
 from sitl_plant.autopilot.ardupilot import Startup
 from sitl_plant.mavlink_link import MavlinkServer, parse_endpoints
 from sitl_plant.physics import VehicleConfigError, load_vehicle
+from sitl_plant.physics.vehicle import with_max_thrust_scale
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -53,7 +54,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--allow-unsigned", action="store_true",
                    help="with --signing-key: accept unsigned incoming frames too")
     p.add_argument("--profile", metavar="TOML",
-                   help="a mission profile: its [wind], [sensors] and [[faults]] apply")
+                   help="a mission profile: its [wind], [sensors], [[faults]] and [vehicle] "
+                   "max_thrust_scale apply")
     p.add_argument("--fault", action="append", default=[], metavar="SPEC",
                    help="inject a fault (repeatable): " + FAULT_SPEC_FORMS)
     p.add_argument("--status-period", type=float, default=5.0,
@@ -116,6 +118,7 @@ async def _run(args: argparse.Namespace) -> int:
             from offboard.config.profile import load_profile
 
             profile = load_profile(args.profile)
+            vehicle = with_max_thrust_scale(vehicle, profile.vehicle_max_thrust_scale)
             faults = [*profile.faults, *faults]
     except (VehicleConfigError, ValueError) as error:  # ConfigError, SigningKeyError too
         print(f"sitl-plant: {error}", file=sys.stderr)

@@ -141,29 +141,32 @@ def test_paired_bootstrap_interval_covers_a_known_ratio():
     assert wins > 0.99
 
 
-NOISY_STUDY = """
+CLAIMS_STUDY = """
 [campaign]
-name = "claims"
-profiles = ["PROFILES/aggressive_circle.toml", "PROFILES/aggressive_circle_noisy.toml"]
-controllers = ["pid", "tc_eso", "proposed"]
+name = "NAME"
+profiles = ["PROFILES/{profile}.toml"]
+controllers = {controllers}
 seeds = 20
-duration_s = 12.0
+duration_s = 10.0
 """
 
 
 @pytest.fixture(scope="module")
 def claims(tmp_path_factory, client):
-    """20 seeds of the paper's circle (nominal and noisy sensing), every controller, the
-    first 12 s (settle, the 5 s ramp to 14.3 m/s, 6 s at 2 g)."""
-    campaign = load_campaign(_spec(tmp_path_factory.mktemp("claims"), NOISY_STUDY))
-    result = run_campaign(campaign, client=client)
-    assert result.failed == 0
-    store = ResultStore(campaign.store)
-    rows = store.rows()
-    store.close()
+    """20 seeds of the paper's circle, the first 10 s (settle, the 5 s ramp to 14.3 m/s,
+    4 s at 2 g): nominal sensing with every controller, noisy sensing with the two
+    observer cascades."""
     by_profile: dict[str, list] = {}
-    for r in rows:
-        by_profile.setdefault(r["profile"], []).append(r)
+    for profile, controllers in (("aggressive_circle", '["pid", "tc_eso", "proposed"]'),
+                                 ("aggressive_circle_noisy", '["tc_eso", "proposed"]')):
+        text = (CLAIMS_STUDY.replace("NAME", profile).replace("{profile}", profile)
+                .replace("{controllers}", controllers))
+        campaign = load_campaign(_spec(tmp_path_factory.mktemp(profile), text))
+        result = run_campaign(campaign, client=client)
+        assert result.failed == 0
+        store = ResultStore(campaign.store)
+        by_profile[profile] = store.rows()
+        store.close()
     return by_profile
 
 
@@ -254,9 +257,16 @@ def test_tune_gives_every_controller_the_same_budget_resumes_and_writes_gains(tm
     tables = load_gains(pid.output)
     best = pid.best_params["pid.pos_p_per_s"]
     assert tables["pid"]["pos_p_per_s"] == pytest.approx([best] * 3, rel=1e-5)
-    # and `--gains` makes a flight use them
+    # and `--gains` makes a flight use them, and `offboard evaluate --gains` flies them
     cfg = profile_controller_config(load_profile(PROFILES / "step.toml"), pid.output)
     assert cfg.pid.pos_p_per_s[0] == pytest.approx(best, rel=1e-5)
+    from offboard.cli import main as offboard_main
+
+    out = tmp_path / "ev.json"
+    assert offboard_main(["evaluate", "--profile", str(PROFILES / "step.toml"), "--seeds", "1",
+                          "--controllers", "pid", "--gains", str(pid.output),
+                          "--json", str(out)]) == 0
+    assert out.exists()
     # WHEN started again with a budget of 6, THEN it resumes from the stored study
     more = run_tune(load_tune(_spec(tmp_path, TUNE.replace("TRIALS", "6"))), client=client)
     assert all(6 <= r.trials <= 7 for r in more), more

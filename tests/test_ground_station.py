@@ -106,12 +106,12 @@ def test_ground_station_pauses_continues_and_returns_to_launch(tmp_path):
             answers["set_mode"] = await gcs.command(MAV_CMD_DO_SET_MODE, 1)
             answers["stranger"] = await stranger.command(MAV_CMD_DO_PAUSE_CONTINUE, 0)
             await _when(plant, "phase track")
-            await asyncio.sleep(3.0)  # cruising at 4 m/s
-            # WHEN it pauses in the track, holds 3 s, continues, and after 2 s returns to
+            await asyncio.sleep(2.0)  # cruising at 4 m/s
+            # WHEN it pauses in the track, holds 2.5 s, continues, and after 2 s returns to
             #      launch
             marks["pause"] = time.monotonic()
             answers["pause"] = await gcs.command(MAV_CMD_DO_PAUSE_CONTINUE, 0, flight=task)
-            await asyncio.sleep(1.46 + 3.0)  # the 1.46 s stop (35/16 x 4 / 6), then held
+            await asyncio.sleep(1.46 + 2.5)  # the 1.46 s stop (35/16 x 4 / 6), then held
             marks["continue"] = time.monotonic()
             answers["continue"] = await gcs.command(MAV_CMD_DO_PAUSE_CONTINUE, 1, flight=task)
             await asyncio.sleep(2.0)

@@ -258,7 +258,7 @@ CIRCLE_EDITS = [
         "[vehicle]",
         "[vehicle]\nbogus = 1",
         "vehicle.bogus",
-        "unknown key 'vehicle.bogus' (allowed: preset)",
+        "unknown key 'vehicle.bogus' (allowed: preset, max_thrust_scale)",
         id="unknown-vehicle-key",
     ),
 ]

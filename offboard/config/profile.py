@@ -98,6 +98,8 @@ key ends in ``_deg``. Vectors are NED ``[north, east, down]`` (altitude 20 m is
 
 ``[vehicle]``        the bundled plant's airframe (the simulated truth)
     ``preset``       str, vehicle preset name, default "x390" (the paper's platform)
+    ``max_thrust_scale`` float, the preset's maximum thrust x this (thrust margin; hover
+                     thrust unchanged), 0.2 .. 3, default 1
 
 ``[airframe]``       what the companion knows of the vehicle (``offboard.config.airframe``):
                      ``mass_kg`` [kg] (required in the table), ``drag_coefficient_n_s2_m2``;
@@ -219,6 +221,10 @@ class Profile:
     """The validated ``[trajectory]`` table, defaults filled, in the file's units."""
     vehicle: str
     """Vehicle preset name, e.g. "x390"."""
+    vehicle_max_thrust_scale: float
+    """The preset's maximum thrust times this (``[vehicle] max_thrust_scale``): the thrust
+    margin a campaign varies; the simulated vehicle and the controllers' thrust model both
+    use it."""
     duration_s: float
     """Trajectory duration [s]."""
     rates: Rates
@@ -341,7 +347,11 @@ PROFILE_FIELDS = (
     Field("name", str, "", doc="profile name; default: the file stem"),
     Field("description", str, "", doc="one line for listings and plots"),
 )
-VEHICLE_FIELDS = (Field("preset", str, "x390", doc="vehicle preset name"),)
+VEHICLE_FIELDS = (
+    Field("preset", str, "x390", doc="vehicle preset name"),
+    Field("max_thrust_scale", float, 1.0, 0.2, 3.0,
+          doc="the preset's maximum thrust x this (the thrust margin; hover unchanged)"),
+)
 RATE_FIELDS = (
     Field("plant_hz", int, 1000, 100, 5000, "Hz", doc="plant integration rate"),
     Field("inner_hz", int, 1000, 10, 5000, "Hz", doc="rate loop; divides plant_hz"),
@@ -428,6 +438,7 @@ def load_profile(path: str | Path, overrides: Mapping[str, Any] | None = None) -
     for key, value in (overrides or {}).items():
         apply_override(raw, key, value, file)
     doc = read_table(raw, SECTIONS, "", file)
+    vehicle = read_table(doc["vehicle"], VEHICLE_FIELDS, "vehicle", file)
     header = read_table(doc["profile"], PROFILE_FIELDS, "profile", file)
     spec = _read_trajectory(doc["trajectory"], file)
     limits = Limits(**read_table(doc["limits"], LIMIT_FIELDS, "limits", file))
@@ -441,7 +452,8 @@ def load_profile(path: str | Path, overrides: Mapping[str, Any] | None = None) -
         description=header["description"],
         trajectory=trajectory,
         trajectory_spec=MappingProxyType(spec),
-        vehicle=read_table(doc["vehicle"], VEHICLE_FIELDS, "vehicle", file)["preset"],
+        vehicle=vehicle["preset"],
+        vehicle_max_thrust_scale=vehicle["max_thrust_scale"],
         duration_s=trajectory.duration_s,
         rates=_read_rates(doc["rates"], file),
         wind=_read_wind(doc["wind"], file),

@@ -170,9 +170,10 @@ def load_campaign(path: str | Path) -> Campaign:
             try:
                 prof = load_profile(p, dict(regime))
             except ConfigError as exc:
-                section = "grid" if doc["grid"] else "sample"
-                raise ConfigError(file, f"[{section}] regime {dict(regime)} on {exc}",
-                                  exc.key) from None
+                where = (f"[grid] regime {dict(regime)}" if doc["grid"] else
+                         f"[sample] regime {dict(regime)}" if doc["sample"] else
+                         f"campaign.profiles[{profiles.index(p)}]")
+                raise ConfigError(file, f"{where}: {exc}", exc.key) from None
             end = c["duration_s"] or prof.duration_s
             if end <= prof.score.steady_from_s:
                 raise ConfigError(file, f"campaign.duration_s = {end:g} s leaves no steady "
@@ -245,16 +246,15 @@ def run_one(spec: RunSpec, gains: Mapping[str, Any] | None = None) -> dict[str, 
     import offboard
     from offboard.config.controller import profile_controller_config
     from offboard.config.profile import load_profile
-    from offboard.lab.evaluate import score_trace
+    from offboard.lab.evaluate import profile_vehicle, score_trace
     from sitl_plant.lockstep import LoopRates, run_closed_loop
-    from sitl_plant.physics import load_vehicle
 
     t0 = time.perf_counter()
     profile = load_profile(spec.profile, dict(spec.overrides))
     cfg = profile_controller_config(profile, spec.gains or None, gains)
     r = profile.rates
     trace = run_closed_loop(
-        spec.controller, cfg, load_vehicle(profile.vehicle), profile.trajectory, profile.wind,
+        spec.controller, cfg, profile_vehicle(profile), profile.trajectory, profile.wind,
         profile.sensors, spec.seed, LoopRates(r.plant_hz, r.inner_hz, r.outer_hz),
         profile.score.initial_offset_m, duration_s=spec.duration_s or None)
     figures = flatten(score_trace(trace, profile))

@@ -46,6 +46,13 @@ class RunResult:
     wall_s: float
 
 
+def profile_vehicle(profile: Profile):
+    """The simulated vehicle of ``profile``: its preset with ``[vehicle] max_thrust_scale``."""
+    from sitl_plant.physics.vehicle import with_max_thrust_scale
+
+    return with_max_thrust_scale(load_vehicle(profile.vehicle), profile.vehicle_max_thrust_scale)
+
+
 def reference_peaks(profile: Profile, rate_hz: float) -> dict[str, float]:
     """Peak speed and acceleration of the reference, sampled at the setpoint rate."""
     traj = profile.trajectory
@@ -128,7 +135,7 @@ def evaluate(
             raise ValueError(f"unknown controller {c!r} (allowed: {', '.join(CONTROLLERS)})")
     profile = load_profile(profile_path)
     cfg = profile_controller_config(profile, gains)
-    vehicle = load_vehicle(profile.vehicle)
+    vehicle = profile_vehicle(profile)
     rates = LoopRates(profile.rates.plant_hz, profile.rates.inner_hz, profile.rates.outer_hz)
     results: list[RunResult] = []
     total = len(seeds) * len(controllers)

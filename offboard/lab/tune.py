@@ -228,14 +228,13 @@ def step_response(spec: TuneSpec, controller: str, gains: Mapping[str, Any]
     (the slower horizontal axis) [s], seed 0."""
     from offboard.config.controller import profile_controller_config
     from offboard.config.profile import load_profile
-    from offboard.lab.evaluate import score_trace
+    from offboard.lab.evaluate import profile_vehicle, score_trace
     from sitl_plant.lockstep import LoopRates, run_closed_loop
-    from sitl_plant.physics import load_vehicle
 
     profile = load_profile(spec.step_profile)
     cfg = profile_controller_config(profile, None, gains)
     r = profile.rates
-    tr = run_closed_loop(controller, cfg, load_vehicle(profile.vehicle), profile.trajectory,
+    tr = run_closed_loop(controller, cfg, profile_vehicle(profile), profile.trajectory,
                          profile.wind, profile.sensors, 0,
                          LoopRates(r.plant_hz, r.inner_hz, r.outer_hz),
                          profile.score.initial_offset_m)

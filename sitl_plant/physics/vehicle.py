@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 import tomllib
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
 GRAVITY_M_S2 = 9.80665
@@ -194,6 +194,16 @@ def _resolve(name_or_path: str | Path) -> Path:
         known = ", ".join(sorted(p.stem for p in PRESET_DIR.glob("*.toml")))
         raise VehicleConfigError(f"unknown vehicle preset {name_or_path!r} (known: {known})")
     return candidate
+
+
+def with_max_thrust_scale(params: VehicleParams, scale: float) -> VehicleParams:
+    """``params`` with its maximum thrust times ``scale`` (the maximum rotor speed times
+    sqrt(scale)): a smaller or larger thrust margin over the same hover; validated again
+    (VehicleConfigError when it can no longer lift its weight)."""
+    if scale == 1.0:
+        return params
+    return replace(params, rotor_speed_max_rad_s=params.rotor_speed_max_rad_s * math.sqrt(scale),
+                   source=f"{params.source} (max thrust x {scale:g})")
 
 
 def load_vehicle(name_or_path: str | Path) -> VehicleParams:
