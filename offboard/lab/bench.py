@@ -216,9 +216,9 @@ def run_campaign_bench(runs_per_worker: int = 8, run_s: float = 6.0,
     """
     import os
 
-    from dask.distributed import Client, LocalCluster, wait
+    from dask.distributed import wait
 
-    from offboard.lab.campaign import RunSpec, run_one
+    from offboard.lab.campaign import RunSpec, dask_client, run_one
 
     def specs(n: int, first_seed: int) -> list[RunSpec]:
         return [RunSpec("bench", str(Path(profile).resolve()), 0, (), "proposed",
@@ -228,8 +228,7 @@ def run_campaign_bench(runs_per_worker: int = 8, run_s: float = 6.0,
     rtf: list[float] = []
     cores = os.cpu_count() or 1
     for label, n_workers in (("1", 1), ("all", cores)):
-        with LocalCluster(n_workers=n_workers, threads_per_worker=1, processes=True,
-                          dashboard_address=":0") as cluster, Client(cluster) as client:
+        with dask_client(workers=n_workers) as client:
             wait(client.map(run_one, specs(n_workers, 10_000), pure=False))  # warm-up
             todo = specs(runs_per_worker * n_workers, 0)
             t0 = time.perf_counter()

@@ -46,6 +46,7 @@ worker loses only the run it had; Dask runs it again elsewhere.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import itertools
 import json
@@ -358,47 +359,53 @@ def run_campaign(campaign: Campaign, *, scheduler: str | None = None,
     or a new LocalCluster of ``workers`` processes (default all cores). ``progress(done,
     todo, elapsed_s)`` after each stored run.
     """
-    from dask.distributed import Client, LocalCluster, as_completed
+    from dask.distributed import as_completed
 
     store = ResultStore(campaign.store)
     t0 = time.perf_counter()
-    cluster = None
     try:
         done = store.done()
         specs = campaign.runs()
         todo = [s for s in specs if s.run_id not in done]
-        if client is None:
-            if scheduler is not None:
-                client = own = Client(scheduler)
-            else:
-                cluster = LocalCluster(n_workers=workers or os.cpu_count() or 1,
-                                       threads_per_worker=1, processes=True,
-                                       dashboard_address=":0")
-                client = own = Client(cluster)
-        else:
-            own = None
-        n_workers = len(client.scheduler_info()["workers"])
-        futures = {client.submit(run_one, s, key=f"run-{s.run_id}", retries=retries,
-                                 pure=False): s for s in todo}
-        finished = failed = 0
-        for fut in as_completed(futures):
-            spec = futures[fut]
-            try:
-                store.add(fut.result())
-                finished += 1
-            except Exception as exc:  # the run raised, or its worker died every retry
-                store.add_failure(spec, "".join(traceback.format_exception(exc)))
-                failed += 1
-            if progress is not None:
-                progress(finished + failed, len(todo), time.perf_counter() - t0)
-        if own is not None:
-            own.close()
+        with dask_client(client, scheduler, workers) as client:
+            n_workers = len(client.scheduler_info()["workers"])
+            futures = {client.submit(run_one, s, key=f"run-{s.run_id}", retries=retries,
+                                     pure=False): s for s in todo}
+            finished = failed = 0
+            for fut in as_completed(futures):
+                spec = futures[fut]
+                try:
+                    store.add(fut.result())
+                    finished += 1
+                except Exception as exc:  # the run raised, or its worker died every retry
+                    store.add_failure(spec, "".join(traceback.format_exception(exc)))
+                    failed += 1
+                if progress is not None:
+                    progress(finished + failed, len(todo), time.perf_counter() - t0)
         return CampaignResult(len(specs), len(specs) - len(todo), finished, failed,
                               time.perf_counter() - t0, n_workers)
     finally:
-        if cluster is not None:
-            cluster.close()
         store.close()
+
+
+@contextlib.contextmanager
+def dask_client(client: Any = None, scheduler: str | None = None,
+                workers: int | None = None) -> Iterator[Any]:
+    """The Dask client to run on: ``client`` as given (left open), else a client of the
+    scheduler at address ``scheduler``, else a new LocalCluster of ``workers`` processes
+    (one thread each; default all cores). What is made here is closed on exit."""
+    from dask.distributed import Client, LocalCluster
+
+    if client is not None:
+        yield client
+    elif scheduler is not None:
+        with Client(scheduler) as own:
+            yield own
+    else:
+        with LocalCluster(n_workers=workers or os.cpu_count() or 1, threads_per_worker=1,
+                          processes=True, dashboard_address=":0") as cluster, \
+                Client(cluster) as own:
+            yield own
 
 
 def terminal_progress(stream=sys.stderr) -> Callable[[int, int, float], None]:

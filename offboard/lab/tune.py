@@ -38,7 +38,6 @@ distributed), each worker's sampler seeded differently.
 from __future__ import annotations
 
 import math
-import os
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -295,18 +294,11 @@ class TuneResult:
 def run_tune(spec: TuneSpec, *, client: Any = None, scheduler: str | None = None,
              workers: int | None = None) -> list[TuneResult]:
     """Tune every controller of ``spec`` (one study each) on Dask; write the gain files."""
-    from dask.distributed import Client, LocalCluster, wait
+    from dask.distributed import wait
 
-    cluster = own = None
-    if client is None:
-        if scheduler is not None:
-            client = own = Client(scheduler)
-        else:
-            cluster = LocalCluster(n_workers=workers or os.cpu_count() or 1,
-                                   threads_per_worker=1, processes=True,
-                                   dashboard_address=":0")
-            client = own = Client(cluster)
-    try:
+    from offboard.lab.campaign import dask_client
+
+    with dask_client(client, scheduler, workers) as client:
         n = len(client.scheduler_info()["workers"])
         out = []
         for controller in spec.controllers:
@@ -315,12 +307,7 @@ def run_tune(spec: TuneSpec, *, client: Any = None, scheduler: str | None = None
             wait([client.submit(optimize_worker, spec, controller, w, pure=False, retries=1)
                   for w in range(n)])
             out.append(_finish(spec, controller, time.perf_counter() - t0))
-        return out
-    finally:
-        if own is not None:
-            own.close()
-        if cluster is not None:
-            cluster.close()
+    return out
 
 
 def _finish(spec: TuneSpec, controller: str, wall_s: float) -> TuneResult:
