@@ -1,3 +1,4 @@
-"""The MAVLink mission protocol on the companion: the server that accepts a ground
-station's upload (``server``), the upload client (``upload``) and QGroundControl
-``.plan`` / ``.waypoints`` import (``plan_import``)."""
+"""The MAVLink mission protocol on the companion: the protocol state machine the
+companion and the bundled plant both serve (``protocol``), the companion's server around
+it (``server``), the upload client (``upload``) and QGroundControl ``.plan`` /
+``.waypoints`` import (``plan_import``)."""

@@ -23,14 +23,13 @@ from typing import Any
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from offboard.mission.plan_import import MissionItem, load_mission_file
-from offboard.mission.server import (
-    MAV_CMD_MISSION_START,
-    MAV_COMP_ID_ONBOARD_COMPUTER,
+from offboard.mission.protocol import (
     MAV_MISSION_TYPE_MISSION,
     MissionResult,
     item_from_message,
     item_to_message,
 )
+from offboard.mission.server import MAV_CMD_MISSION_START, MAV_COMP_ID_ONBOARD_COMPUTER
 
 GCS_SYSTEM_ID = 255
 MAV_COMP_ID_MISSIONPLANNER = 190
