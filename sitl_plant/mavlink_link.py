@@ -8,7 +8,9 @@ links run at once from URLs: ``tcpin://127.0.0.1:5760`` is a TCP server like Ard
 SITL's first serial port (every client a peer), also ``udpin``, ``udpout``, ``tcp`` and
 ``serial``. Every peer is a link in the MAVLink sense, with its own parser, sequence
 numbers, message intervals (MAV_CMD_SET_MESSAGE_INTERVAL applies to the link it arrived
-on) and mission-upload state.
+on). The mission protocol is :class:`offboard.mission.protocol.MissionProtocol`, the
+state machine the companion serves too, here for mission, fence and rally with its
+deadlines in simulated time.
 
 Time: :meth:`MavlinkServer.run` steps the :class:`~sitl_plant.autopilot.Autopilot` in
 1 ms simulated steps against ``time.monotonic()`` deadlines (``speed`` simulated seconds
@@ -24,13 +26,13 @@ import struct
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from offboard.control.rotation import q_rotate_inv
 from offboard.mavlink import Link, Peer, Scheme, SigningConfig, UdpLink, open_link, parse_url
-from offboard.mission.plan_import import MissionItem
-from offboard.mission.server import item_from_message, item_to_message
+from offboard.mission.protocol import MissionProtocol, MissionResult, ProtocolConfig
 from sitl_plant.autopilot import (
     CMD_DO_SET_MODE,
     HOME_ALT_AMSL_M,
@@ -159,27 +161,21 @@ MISSION_TYPES = (mavlink.MAV_MISSION_TYPE_MISSION, mavlink.MAV_MISSION_TYPE_FENC
 MAX_MISSION_ITEMS = 500
 MISSION_RETRY_S = 0.5  # simulated time before an item is requested again
 MISSION_RETRIES = 5
-
-
-@dataclass
-class _Upload:
-    mission_type: int
-    count: int
-    items: list[MissionItem] = field(default_factory=list)
-    deadline_s: float = 0.0
-    retries: int = 0
-    target: tuple[int, int] = (0, 0)
+MISSION_PROTOCOL = ProtocolConfig(frozenset(MISSION_TYPES), MAX_MISSION_ITEMS,
+                                  MISSION_RETRY_S, MISSION_RETRIES,
+                                  idle_item_result=MissionResult.DENIED)
+"""The plant's mission service: an item outside an upload is answered DENIED (ArduPilot
+answers MAV_MISSION_ERROR, PX4 nothing; kept as the plant always answered)."""
 
 
 @dataclass
 class PeerLink:
-    """One peer (a link in the MAVLink sense): its telemetry schedule (simulated time)
-    and its mission upload in progress; the transport peer owns parser and packer."""
+    """One peer (a link in the MAVLink sense): its telemetry schedule (simulated time);
+    the transport peer owns parser and packer."""
 
     peer: Peer
     interval_s: dict[int, float]
     next_due_s: dict[int, float] = field(default_factory=dict)
-    upload: _Upload | None = None
 
     @property
     def address(self):
@@ -215,7 +211,9 @@ class MavlinkServer:
         self.speed = speed
         self.transports: list[Link] = []
         self.links: dict[Peer, PeerLink] = {}
-        self.missions: dict[int, list[MissionItem]] = {t: [] for t in MISSION_TYPES}
+        # mission, fence and rally as uploaded (stored, not flown: MISSION mode holds)
+        self.mission_protocol = MissionProtocol(self._send_to, lambda: self.ap.t_s,
+                                                MISSION_PROTOCOL)
         self.rejected = 0
         self.overruns = 0
         self._mav = mavlink.MAVLink(None, self.config.system_id, self.config.component_id)
@@ -302,7 +300,7 @@ class MavlinkServer:
                     self._send_telemetry()
             self._drain_status_texts()
             self._announce_origin()
-            self._service_uploads()
+            self.mission_protocol.poll()
             if on_second is not None and self.ap.t_s >= next_report:
                 next_report += 1.0
                 on_second(self)
@@ -320,7 +318,9 @@ class MavlinkServer:
         self._next_due_min = now
 
     def _on_peer_lost(self, peer: Peer) -> None:
-        self.links.pop(peer, None)
+        link = self.links.pop(peer, None)
+        if link is not None:
+            self.mission_protocol.drop_peer(link)
 
     # -- receive ---------------------------------------------------------------------------
 
@@ -380,7 +380,8 @@ class MavlinkServer:
         elif kind == "TIMESYNC":
             self._timesync(link, msg)
         elif kind.startswith("MISSION_"):
-            self._mission(link, msg)
+            if not self.mission_protocol.handle(msg, link):
+                self.rejected += 1  # e.g. MISSION_SET_CURRENT: not served here
         elif kind == "PARAM_REQUEST_LIST":
             for index in range(len(self.ap.params)):
                 self._send_param(link, index)
@@ -452,90 +453,6 @@ class MavlinkServer:
             return RESULT_ACCEPTED
         return self.ap.command(command, p).result
 
-    # -- mission protocol (enough for clients to connect, upload and download) ------------
-
-    def _mission(self, link: PeerLink, msg) -> None:
-        """PX4/ArduPilot mission micro-service, per mission type (mission, fence, rally):
-        list -> COUNT; COUNT -> REQUEST_INT per item -> ACK; REQUEST(_INT) -> ITEM_INT;
-        CLEAR_ALL -> ACK. Items are stored, not flown (MISSION mode holds position)."""
-        kind = msg.get_type()
-        mtype = getattr(msg, "mission_type", 0)
-        if kind == "MISSION_ACK":
-            return  # the end of a download
-        if mtype not in MISSION_TYPES and not (kind == "MISSION_CLEAR_ALL"
-                                               and mtype == mavlink.MAV_MISSION_TYPE_ALL):
-            self._mission_ack(link, msg, mtype, mavlink.MAV_MISSION_UNSUPPORTED)
-            return
-        if kind == "MISSION_REQUEST_LIST":
-            self._send(link, mavlink.MAVLink_mission_count_message(
-                msg.get_srcSystem(), msg.get_srcComponent(), len(self.missions[mtype]),
-                mtype))
-        elif kind in ("MISSION_REQUEST_INT", "MISSION_REQUEST"):
-            items = self.missions[mtype]
-            if not 0 <= msg.seq < len(items):
-                self._mission_ack(link, msg, mtype, mavlink.MAV_MISSION_INVALID_SEQUENCE)
-                return
-            self._send(link, item_to_message(items[msg.seq], msg.get_srcSystem(),
-                                             msg.get_srcComponent()))
-        elif kind == "MISSION_CLEAR_ALL":
-            for t in (MISSION_TYPES if mtype == mavlink.MAV_MISSION_TYPE_ALL else (mtype,)):
-                self.missions[t] = []
-            self._mission_ack(link, msg, mtype, mavlink.MAV_MISSION_ACCEPTED)
-        elif kind == "MISSION_COUNT":
-            if msg.count > MAX_MISSION_ITEMS:
-                self._mission_ack(link, msg, mtype, mavlink.MAV_MISSION_NO_SPACE)
-                return
-            if msg.count == 0:
-                self.missions[mtype] = []
-                self._mission_ack(link, msg, mtype, mavlink.MAV_MISSION_ACCEPTED)
-                return
-            link.upload = _Upload(mtype, msg.count,
-                                  target=(msg.get_srcSystem(), msg.get_srcComponent()))
-            self._request_item(link)
-        elif kind in ("MISSION_ITEM_INT", "MISSION_ITEM"):
-            up = link.upload
-            if up is None or up.mission_type != mtype:
-                self._mission_ack(link, msg, mtype, mavlink.MAV_MISSION_DENIED)
-                return
-            if msg.seq != len(up.items):
-                self._request_item(link)  # out of sequence: ask again for the one we want
-                return
-            up.items.append(item_from_message(msg))
-            if len(up.items) == up.count:
-                self.missions[mtype] = up.items
-                link.upload = None
-                self._mission_ack(link, msg, mtype, mavlink.MAV_MISSION_ACCEPTED)
-            else:
-                up.retries = 0
-                self._request_item(link)
-        else:
-            self.rejected += 1
-
-    def _request_item(self, link: PeerLink) -> None:
-        up = link.upload
-        assert up is not None
-        up.deadline_s = self.ap.t_s + MISSION_RETRY_S
-        self._send(link, mavlink.MAVLink_mission_request_int_message(
-            *up.target, len(up.items), up.mission_type))
-
-    def _service_uploads(self) -> None:
-        now = self.ap.t_s
-        for link in list(self.links.values()):
-            up = link.upload
-            if up is None or now < up.deadline_s:
-                continue
-            if up.retries >= MISSION_RETRIES:
-                link.upload = None
-                self._send(link, mavlink.MAVLink_mission_ack_message(
-                    *up.target, mavlink.MAV_MISSION_OPERATION_CANCELLED, up.mission_type))
-            else:
-                up.retries += 1
-                self._request_item(link)
-
-    def _mission_ack(self, link: PeerLink, msg, mtype: int, result: int) -> None:
-        self._send(link, mavlink.MAVLink_mission_ack_message(
-            msg.get_srcSystem(), msg.get_srcComponent(), result, mtype))
-
     # -- parameters --------------------------------------------------------------------------
 
     def _encode_param(self, value: float, is_int: bool) -> tuple[float, int]:
@@ -563,6 +480,10 @@ class MavlinkServer:
 
     def _send(self, link: PeerLink, msg) -> None:
         link.peer.send(msg)
+
+    def _send_to(self, msg, link: Any) -> None:
+        """``send(msg, peer)`` as the mission protocol calls it (its peer is our link)."""
+        self._send(link, msg)
 
     def _send_telemetry(self) -> None:
         now = self.ap.t_s

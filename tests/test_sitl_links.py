@@ -25,7 +25,13 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from offboard.config.controller import load_controller_config
 from offboard.mavlink import FrameCodec, SigningConfig
 from sitl_plant.autopilot import RESULT_ACCEPTED, RESULT_TEMPORARILY_REJECTED, Mode, make_autopilot
-from sitl_plant.mavlink_link import LinkConfig, MavlinkServer, parse_endpoints
+from sitl_plant.mavlink_link import (
+    MISSION_RETRIES,
+    MISSION_RETRY_S,
+    LinkConfig,
+    MavlinkServer,
+    parse_endpoints,
+)
 from sitl_plant.physics import load_vehicle
 
 VEHICLE = load_vehicle("x390")
@@ -298,6 +304,55 @@ def test_mission_download_upload_clear(px4):
     client.send(mavlink.MAVLink_mission_item_int_message(
         1, 1, 0, 6, 16, 0, 1, 0, 0, 0, 0, 0, 0, 0.0, 0))
     assert client.wait_for("MISSION_ACK").type == mavlink.MAV_MISSION_DENIED
+
+
+class _RecordingPeer:
+    """A transport peer that keeps what is sent to it (no socket: the plant in lockstep)."""
+
+    address = ("test", 0)
+
+    def __init__(self) -> None:
+        self.sent: list = []
+
+    def send(self, msg) -> bool:
+        self.sent.append(msg)
+        return True
+
+
+def test_mission_upload_retries_run_on_simulated_time():
+    # GIVEN the plant stepped by hand (no wall clock anywhere) and a ground station that
+    # announces a 2-item mission and then says nothing
+    ap = make_autopilot("px4", VEHICLE, CFG, seed=0)
+    server = MavlinkServer(ap, LinkConfig(None, ()))
+    peer = _RecordingPeer()
+    server._on_peer(peer)
+    gcs = mavlink.MAVLink(None, 255, 190)
+    wire = mavlink.MAVLink(None, 1, 1)
+    server._on_message(wire.decode(bytearray(
+        mavlink.MAVLink_mission_count_message(1, 1, 2, 0).pack(gcs))), peer)
+
+    def requests() -> list[int]:
+        out = [m.seq for m in peer.sent if m.get_type() == "MISSION_REQUEST_INT"]
+        peer.sent.clear()
+        return out
+
+    def run_for(seconds: float) -> None:  # as MavlinkServer.run does, without its clock
+        for _ in range(round(seconds / 0.001)):
+            ap.step()
+            server.mission_protocol.poll()
+
+    assert requests() == [0]
+    # THEN item 0 is asked for again every MISSION_RETRY_S of simulated time, however
+    # long the test takes in wall time, MISSION_RETRIES times, then the upload is cancelled
+    run_for(MISSION_RETRY_S - 0.01)
+    assert requests() == []
+    for _ in range(MISSION_RETRIES):
+        run_for(MISSION_RETRY_S)
+        assert requests() == [0]
+    run_for(MISSION_RETRY_S)
+    acks = [m for m in peer.sent if m.get_type() == "MISSION_ACK"]
+    assert [a.type for a in acks] == [mavlink.MAV_MISSION_OPERATION_CANCELLED]
+    assert not server.mission_protocol.uploading
 
 
 def test_target_echoes_at_requested_interval():
