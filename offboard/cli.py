@@ -1,5 +1,6 @@
 """``offboard`` command line: fly, check and demo (the companion), upload (a ground
-station's mission), evaluate, campaign, tune, plot and bench (the lab).
+station's mission), evaluate, campaign, tune, plot and bench (the lab), profile --schema
+(every profile key).
 
 Exit codes: 0 success, 2 bad input (a message names the file, key or option), 1 other
 failures.
@@ -112,6 +113,11 @@ def build_parser() -> argparse.ArgumentParser:
                     "default 255)")
     fl.add_argument("--allow-upload-in-flight", action="store_true")
     fl.add_argument("--upload-timeout-s", type=float, help="give up waiting (default never)")
+
+    pr = sub.add_parser("profile", help="mission profiles: --schema prints every key "
+                        "(type, unit, allowed range, default, meaning) as Markdown")
+    pr.add_argument("--schema", action="store_true", required=True,
+                    help="print the profile schema, rendered from its Field tables")
 
     up = sub.add_parser("upload", help="upload a .plan or .waypoints mission to the companion")
     up.add_argument("--connect", required=True,
@@ -332,6 +338,13 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return _finish_flight(summary, args.json)
 
 
+def _cmd_profile(args: argparse.Namespace) -> int:
+    from offboard.config.profile import schema_markdown
+
+    print(schema_markdown(), end="")
+    return 0
+
+
 def _cmd_plot(args: argparse.Namespace) -> int:
     from pathlib import Path
 
@@ -373,6 +386,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _cmd_campaign(args) if args.command == "campaign" else _cmd_tune(args)
         if args.command == "upload":
             return _cmd_upload(args)
+        if args.command == "profile":
+            return _cmd_profile(args)
     except ConfigError as exc:
         print(f"offboard {args.command}: {exc}", file=sys.stderr)
         return 2

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import re
 from pathlib import Path
 
 import pytest
@@ -96,23 +95,115 @@ def test_minimal_profile_gets_defaults_and_passes_controller_through(tmp_path):
         profile.controller["k_eta"] = 0  # type: ignore[index]
 
 
-def test_every_profile_key_is_documented():
-    # GIVEN the field declarations; THEN each key appears in the module docstring.
-    doc = profile_module.__doc__
-    tables = [
-        profile_module.PROFILE_FIELDS,
-        profile_module.VEHICLE_FIELDS,
-        profile_module.RATE_FIELDS,
-        profile_module.WIND_FIELDS,
-        profile_module.GUST_FIELDS,
-        profile_module.SENSOR_FIELDS,
-        profile_module.SCORE_FIELDS,
-        profile_module.SECTIONS,
-        *profile_module.TRAJECTORY_FIELDS.values(),
+# --- the schema, rendered from the Field tables -----------------------------------------
+
+
+def _loader_tables():
+    """Every Field table the profile loader reads (directly or through its helpers)."""
+    from offboard.config.airframe import AIRFRAME_FIELDS
+    from offboard.config.faults import FAULT_FIELDS, FAULT_KIND_FIELDS
+    from offboard.config.geofence import GEOFENCE_FIELDS
+
+    return [
+        profile_module.SECTIONS, profile_module.PROFILE_FIELDS,
+        (profile_module.TRAJECTORY_TYPE,), *profile_module.TRAJECTORY_FIELDS.values(),
+        profile_module.LIMIT_FIELDS, GEOFENCE_FIELDS, FAULT_FIELDS,
+        *(f for f in FAULT_KIND_FIELDS.values() if f), profile_module.VEHICLE_FIELDS,
+        AIRFRAME_FIELDS, profile_module.RATE_FIELDS, profile_module.WIND_FIELDS,
+        profile_module.GUST_FIELDS, profile_module.SENSOR_FIELDS, profile_module.SCORE_FIELDS,
     ]
-    for fields in tables:
+
+
+def _rows(markdown: str, title: str) -> dict[str, str]:
+    """``key -> row`` of the table under ``## title``."""
+    section = markdown.split(f"\n## {title}\n", 1)[1].split("\n## ", 1)[0]
+    return {line.split("`")[1]: line for line in section.splitlines() if line.startswith("| `")}
+
+
+def test_every_loader_table_is_in_the_schema_and_every_table_has_a_section():
+    # GIVEN the Field tables the loader validates with; THEN the schema renders each of
+    # them (the same objects: one source), and every top-level table has a section.
+    rendered = {id(field) for table in profile_module.SCHEMA for field in table.fields}
+    for fields in _loader_tables():
         for field in fields:
-            assert re.search(rf"(``|\[|\.){field.key}(``|\])", doc), field.key
+            assert id(field) in rendered, field.key
+    titles = " ".join(table.title for table in profile_module.SCHEMA)
+    for section in profile_module.SECTIONS:
+        assert f"[{section.key}]" in titles, section.key
+
+
+def test_every_field_has_a_description_and_its_unit_range_and_default_rendered():
+    markdown = profile_module.schema_markdown()
+    for table in profile_module.SCHEMA:
+        rows = _rows(markdown, table.title)
+        assert list(rows) == [f.key for f in table.fields], table.title
+        for field in table.fields:
+            row = rows[field.key]
+            assert field.doc, f"{table.title} {field.key} has no description"
+            cells = [c.strip() for c in row.strip("|").split(" | ")]
+            assert cells[5] == field.doc.replace("|", "\\|")
+            bounds = field.item if field.item is not None else field
+            assert cells[2] == (bounds.unit or "-"), field.key
+            for bound in (bounds.min, bounds.max):
+                if bound is not None:
+                    assert f"{bound:g}" in cells[3], field.key
+            for choice in field.choices or ():
+                assert f'"{choice}"' in cells[3], field.key
+            if not (field.min is None and field.max is None and field.choices is None
+                    and field.item is None):
+                assert cells[3] not in ("any", "-"), field.key
+            assert cells[4] == _default_cell(field.default), field.key
+
+
+def _default_cell(default) -> str:
+    """What the default column must say, written out here rather than by the renderer."""
+    from offboard.config.schema import REQUIRED
+
+    if default is REQUIRED:
+        return "required"
+    if default is None:
+        return "unset"
+    if isinstance(default, str):
+        return f'"{default}"'
+    if isinstance(default, tuple | list):
+        return "[" + ", ".join(f"{v:g}" for v in default) + "]"
+    if isinstance(default, dict):
+        return "{}"
+    return f"{default:g}"
+
+
+def test_schema_row_of_each_kind():
+    from offboard.config.schema_doc import field_row
+
+    # a bounded number, a choice (the bar escaped for Markdown), a vector with a default,
+    # a list whose items are vectors, an optional number
+    assert field_row(Field("radius_m", float, min=0.5, max=500.0, unit="m", doc="radius")) \
+        == "| `radius_m` | number | m | 0.5 .. 500 | required | radius |"
+    assert field_row(Field("direction", str, "ccw", choices=("ccw", "cw"), doc="seen from "
+                           "above")) == \
+        '| `direction` | string | - | "ccw" \\| "cw" | "ccw" | seen from above |'
+    assert field_row(Field("mean_m_s", VEC3, (3.0, 2.0, 0.0), -30.0, 30.0, "m/s", doc="wind")) \
+        == "| `mean_m_s` | 3-vector | m/s | each -30 .. 30 | [3, 2, 0] | wind |"
+    item = Field("p", VEC3, min=-1.0, max=1.0, unit="m")
+    assert field_row(Field("points_m", list, doc="points", item=item)) \
+        == "| `points_m` | list of 3-vectors | m | each -1 .. 1 | required | points |"
+    assert field_row(Field("a_m_s2", float, None, 0.1, None, "m/s^2", doc="|a| peak")) \
+        == "| `a_m_s2` | number | m/s^2 | >= 0.1 | unset | \\|a\\| peak |"
+
+
+def test_checked_in_schema_is_the_rendered_one():
+    # mission_profiles/SCHEMA.md is generated; a Field change without regenerating it fails
+    checked_in = (PROFILES / "SCHEMA.md").read_text()
+    assert checked_in == profile_module.schema_markdown(), (
+        "mission_profiles/SCHEMA.md is stale: offboard profile --schema > "
+        "mission_profiles/SCHEMA.md")
+
+
+def test_offboard_profile_schema_prints_it(capsys):
+    from offboard.cli import main
+
+    assert main(["profile", "--schema"]) == 0
+    assert capsys.readouterr().out == profile_module.schema_markdown()
 
 
 # --- invalid profiles -------------------------------------------------------------------

@@ -194,12 +194,14 @@ def _arity(args: Sequence[str], n: int, kind: str) -> None:
 
 # -- profile tables ---------------------------------------------------------------------------
 
-_COMMON = (
-    Field("kind", str, choices=tuple(k.value for k in FaultKind), doc="fault kind"),
-    Field("start_s", float, min=0.0, max=MAX_FAULT_TIME_S, unit="s", doc="start time"),
-    Field("duration_s", float, min=1e-3, max=MAX_FAULT_TIME_S, unit="s", doc="duration"),
+FAULT_FIELDS = (
+    Field("kind", str, choices=tuple(k.value for k in FaultKind), doc="what goes wrong"),
+    Field("start_s", float, min=0.0, max=MAX_FAULT_TIME_S, unit="s",
+          doc="start, simulated time"),
+    Field("duration_s", float, min=1e-3, max=MAX_FAULT_TIME_S, unit="s", doc="how long"),
 )
-_SPECIFIC: dict[FaultKind, tuple[Field, ...]] = {
+"""Keys every ``[[faults]]`` entry has."""
+FAULT_KIND_FIELDS: dict[FaultKind, tuple[Field, ...]] = {
     FaultKind.TELEMETRY_DROPOUT: (),
     FaultKind.SENSOR_SPIKE: (
         Field("sensor", str, choices=SPIKE_SENSORS, doc="which measurement"),
@@ -207,12 +209,13 @@ _SPECIFIC: dict[FaultKind, tuple[Field, ...]] = {
     ),
     FaultKind.MOTOR: (
         Field("motor", int, min=1, max=4, doc="motor number, PX4 quad-X"),
-        Field("efficiency", float, min=0.0, max=1.0, doc="0 failed .. 1 nominal"),
+        Field("efficiency", float, min=0.0, max=1.0, doc="thrust x this: 0 failed .. 1 nominal"),
     ),
     FaultKind.GUST: (
         Field("peak_m_s", VEC3, min=-100.0, max=100.0, unit="m/s", doc="gust peak, NED"),
     ),
 }
+"""The further keys of each kind."""
 
 
 def faults_from_table(tables: Any, file: str, where: str = "faults") -> tuple[FaultEvent, ...]:
@@ -230,9 +233,9 @@ def faults_from_table(tables: Any, file: str, where: str = "faults") -> tuple[Fa
         if not isinstance(table, Mapping):
             raise ConfigError(file, f"{at} must be a table, got {table!r}", at)
         kind = read_table({"kind": table.get("kind")} if "kind" in table else {},
-                          _COMMON[:1], at, file)["kind"]
+                          FAULT_FIELDS[:1], at, file)["kind"]
         kind = FaultKind(kind)
-        v = read_table(table, _COMMON + _SPECIFIC[kind], at, file)
+        v = read_table(table, FAULT_FIELDS + FAULT_KIND_FIELDS[kind], at, file)
         try:
             events.append(FaultEvent(
                 kind, v["start_s"], v["duration_s"], sensor=v.get("sensor", ""),

@@ -2,154 +2,21 @@
 
 A profile says what to fly (the trajectory), on which vehicle, at which loop rates, in
 which wind, with which sensor errors, and how to score it. The shipped profiles live in
-``mission_profiles/``. Units are in the key names; angles are in degrees only where the
-key ends in ``_deg``. Vectors are NED ``[north, east, down]`` (altitude 20 m is
-``down = -20``). Every table except ``[trajectory]`` is optional.
+``mission_profiles/``.
 
-``[profile]``
-    ``name``         str, default: the file name without ``.toml``
-    ``description``  str, default ""
+The schema is the Field tables: every key's type, unit, allowed range, default and
+meaning is declared once, here (``TRAJECTORY_FIELDS``, ``LIMIT_FIELDS``, ...) or in the
+module that builds its table (``offboard.config.faults``, ``geofence``, ``airframe``).
+:func:`schema_markdown` renders them with the notes in ``SCHEMA`` (what a table is for,
+rules between keys): ``offboard profile --schema``, checked in as
+``mission_profiles/SCHEMA.md`` (``tests/test_profile.py`` fails when it is stale).
 
-``[trajectory]``     ``type`` = "hover" | "circle" | "step" | "figure8" | "helix" |
-                     "polyline" | "waypoints" (required), then per type
-    hover:  ``position_m``      [m] NED, each component -10000 .. 10000 (required)
-            ``duration_s``      [s] 0.1 .. 3600 (required)
-            ``yaw_deg``         [deg] -360 .. 360, default 0 (0 = facing north)
-    circle: ``center_m``        [m] NED, -10000 .. 10000; its down component is the
-                                flight altitude (required)
-            ``radius_m``        [m] 0.5 .. 500 (required)
-            ``speed_m_s``       [m/s] cruise speed, 0.1 .. 40 (required)
-            ``ramp_s``          [s] each speed ramp (order-7 smoothstep), 0.1 .. 120
-                                (required)
-            ``cruise_s``        [s] time at cruise speed, 0 .. 3600 (required)
-            ``start_angle_deg`` [deg] azimuth of the start point from the centre, from
-                                north towards east, -360 .. 360, default 0
-            ``direction``       "ccw" | "cw" seen from above, default "ccw"
-            ``yaw_deg``         [deg] fixed heading, -360 .. 360, default 0
-            ``settle_s``        [s] at rest before and after, 0 .. 60, default 1
-            ``yaw_mode``, ``yaw_target_m``: see "heading keys" below
-    figure8: Gerono lemniscate, starting at its crossing point (``offboard.trajectory.shapes``)
-            ``center_m``        [m] NED crossing point, -10000 .. 10000 (required)
-            ``half_length_m``   [m] reach of each lobe along the axis, 0.5 .. 500 (required)
-            ``half_width_m``    [m] half-width of each lobe, 0.5 .. 500 (required)
-            ``speed_m_s``       [m/s] peak speed at cruise (at the crossing), 0.1 .. 40
-                                (required)
-            ``ramp_s``          [s] each phase-rate ramp, 0.1 .. 120 (required)
-            ``cruise_s``        [s] time at the cruise rate, 0 .. 3600 (required)
-            ``axis_deg``        [deg] long axis from north towards east, -360 .. 360,
-                                default 0
-            ``settle_s``        [s] at rest before and after, 0 .. 60, default 1
-            ``yaw_deg``, ``yaw_mode``, ``yaw_target_m``: heading keys
-    helix:  a circle climbing at a constant rate at cruise
-            ``center_m``        [m] NED centre at the start altitude (required)
-            ``radius_m``        [m] 0.5 .. 500 (required)
-            ``speed_m_s``       [m/s] 3-D speed at cruise, 0.1 .. 40, > |climb_m_s|
-                                (required)
-            ``climb_m_s``       [m/s] climb rate at cruise, positive up, -20 .. 20
-                                (required)
-            ``ramp_s``, ``cruise_s``, ``start_angle_deg``, ``direction``, ``settle_s``:
-                                as circle
-            ``yaw_deg``, ``yaw_mode``, ``yaw_target_m``: heading keys
-    polyline: straight legs at constant speed, corners blended without stopping
-            ``waypoints_m``     list of >= 2 NED vertices [m], each component
-                                -10000 .. 10000 (required)
-            ``speed_m_s``       [m/s] speed on the legs, 0.1 .. 40 (required)
-            ``ramp_s``          [s] start and stop ramps, 0.1 .. 120 (required)
-            ``corner_accel_m_s2`` [m/s^2] peak acceleration in a corner, 0.1 .. 100,
-                                default min(limits.max_accel_m_s2, g tan(max_tilt))
-            ``settle_s``        [s] at rest before and after, 0 .. 60, default 1
-            ``yaw_deg``, ``yaw_mode``, ``yaw_target_m``: heading keys
-    waypoints: minimum-snap path from rest to rest through every point, its segment
-            times stretched until the ``[limits]`` hold (``offboard.trajectory.polynomial``)
-            ``waypoints_m``     list of >= 2 NED points [m], each component
-                                -10000 .. 10000, no two consecutive equal (required)
-            ``speeds_m_s``      [m/s] mean speed of each segment before the limits
-                                stretch it: a number, or a list with one per segment,
-                                each 0.1 .. 40 (required)
-            ``yaw_deg``, ``yaw_mode``, ``yaw_target_m``: heading keys
-    heading keys (circle, figure8, helix, polyline, waypoints):
-            ``yaw_mode``        "fixed" | "velocity" | "point", default "fixed": a fixed
-                                heading, along the horizontal velocity, or facing a point
-            ``yaw_deg``         [deg] the fixed heading; the fallback heading of the other
-                                modes while the vehicle stands still, -360 .. 360, default 0
-            ``yaw_target_m``    [m] NED point to face, each -10000 .. 10000; required with
-                                yaw_mode = "point", refused otherwise
-    step:   ``start_m``         [m] NED, -10000 .. 10000 (required)
-            ``offset_m``        [m] NED jump at the step, each component -100 .. 100
-                                (required)
-            ``step_time_s``     [s] 0 .. 3600 and <= duration_s (required)
-            ``duration_s``      [s] 0.1 .. 3600 (required)
-            ``yaw_deg``         [deg] -360 .. 360, default 0
+Not in the tables: the conventions (``CONVENTIONS``: units in key names, NED vectors,
+optional tables); ``[controller]`` is free-form, passed to the controller's own loader
+(``offboard.config.controller``), which validates it.
 
-``[[faults]]``       faults the bundled plant injects (``sitl-plant --profile``;
-                     ``offboard.config.faults``): ``kind`` = "telemetry_dropout" | "sensor_spike"
-                     | "motor" | "gust", ``start_s``, ``duration_s`` [s], and per kind
-                     ``sensor`` + ``size``, ``motor`` + ``efficiency``, ``peak_m_s``
-``[geofence]``       optional box or cylinder (``offboard.config.geofence``): ``kind`` = "box" |
-                     "cylinder", ``min_m`` / ``max_m`` [m] NED corners (for a cylinder
-                     only their down components: the floor and ceiling), ``center_m``,
-                     ``radius_m`` [m], ``margin_m`` [m] clearance the whole trajectory
-                     must keep before flight (default 1); breached in flight -> hold
-``[limits]``         kinematic limits (``offboard.trajectory.Limits``): bound the time
-                     allocation of "waypoints" and are what the feasibility check tests
-    ``max_speed_m_s``   [m/s] peak speed, 0.1 .. 50, default 15
-    ``max_accel_m_s2``  [m/s^2] peak acceleration, 0.1 .. 100, default 20
-    ``max_tilt_deg``    [deg] peak tilt of the thrust from vertical, 1 .. 89, default 65
-
-``[vehicle]``        the bundled plant's airframe (the simulated truth)
-    ``preset``       str, vehicle preset name, default "x390" (the paper's platform)
-    ``max_thrust_scale`` float, the preset's maximum thrust x this (thrust margin; hover
-                     thrust unchanged), 0.2 .. 3, default 1
-
-``[airframe]``       what the companion knows of the vehicle (``offboard.config.airframe``):
-                     ``mass_kg`` [kg] (required in the table), ``drag_coefficient_n_s2_m2``;
-                     ``offboard fly`` needs it here, in ``--airframe FILE`` or ``--mass-kg``
-
-``[rates]``          integer loop rates [Hz]
-    ``plant_hz``     plant integration rate, 100 .. 5000, default 1000
-    ``inner_hz``     rotational (rate) loop, 10 .. 5000, default 1000; must divide plant_hz
-    ``outer_hz``     translational loop / setpoint stream, 10 .. 1000, default 250; must
-                     divide plant_hz and be <= inner_hz
-
-``[wind]``
-    ``mean_m_s``              [m/s] NED mean wind (air velocity), each -30 .. 30,
-                              default [0, 0, 0]
-    ``gust_std_m_s``          [m/s] Gauss-Markov turbulence std per axis, 0 .. 20,
-                              default 0
-    ``gust_time_constant_s``  [s] turbulence correlation time, 0.01 .. 600, default 2
-    ``[[wind.gust]]``         scripted 1-cos gusts, any number of them:
-        ``start_s``           [s] 0 .. 3600 (required)
-        ``duration_s``        [s] 0.01 .. 600 (required)
-        ``peak_m_s``          [m/s] NED peak gust velocity, each -30 .. 30 (required)
-
-``[sensors]``        measurement errors (1-sigma), defaults from ``SensorConfig``
-    ``position_noise_m``      [m] 0 .. 10
-    ``velocity_noise_m_s``    [m/s] 0 .. 10
-    ``attitude_noise_rad``    [rad] 0 .. 1
-    ``gyro_noise_rad_s``      [rad/s] 0 .. 10
-    ``accel_noise_m_s2``      [m/s^2] 0 .. 50
-    ``outlier_probability``   [-] per sample per sensor, 0 .. 1
-    ``outlier_scale``         [sigma] outlier size in noise std, 1 .. 1000
-    ``delay_s``               [s] measurement latency, 0 .. 1
-    ``telemetry_delay_s``     [s] further age of what the autopilot reports, 0 .. 1
-
-``[controller]``     free-form; passed through to the controller's own loader, which
-                     validates it (default empty)
-
-``[score]``
-    ``response_tolerance_m``  [m] error band for the response time (see
-                              ``offboard.metrics``), 0.001 .. 10, default 0.1
-    ``response_hold_s``       [s] how long the error must stay in the band, 0 .. 60,
-                              default 1
-    ``response_from_s``       [s] when the timed response begins (a step's time),
-                              0 .. 3600, default 0
-    ``initial_offset_m``      [m] NED start offset from the reference's first point,
-                              each -20 .. 20, default [0, 0, 0]
-    ``steady_from_s``         [s] start of the steady-state MD/RMSE (``ss_md_m``,
-                              ``ss_rmse_m``), 0 .. 3600, default 3
-
-Errors raise ``offboard.config.schema.ConfigError`` naming the file, the dotted key and what was
-allowed, e.g. ``step.toml: rates.inner_hz = 300 must divide rates.plant_hz = 1000``.
+Errors raise ``offboard.config.schema.ConfigError`` naming the file, the dotted key and what
+was allowed, e.g. ``step.toml: rates.inner_hz = 300 must divide rates.plant_hz = 1000``.
 """
 
 from __future__ import annotations
@@ -161,10 +28,16 @@ from pathlib import Path
 from types import MappingProxyType
 from typing import Any
 
-from offboard.config.airframe import Airframe, airframe_from_table
-from offboard.config.faults import FaultEvent, faults_from_table
-from offboard.config.geofence import Geofence, geofence_from_table
+from offboard.config.airframe import AIRFRAME_FIELDS, Airframe, airframe_from_table
+from offboard.config.faults import (
+    FAULT_FIELDS,
+    FAULT_KIND_FIELDS,
+    FaultEvent,
+    faults_from_table,
+)
+from offboard.config.geofence import GEOFENCE_FIELDS, Geofence, geofence_from_table
 from offboard.config.schema import VEC3, ConfigError, Field, dotted, load_toml, read_table
+from offboard.config.schema_doc import Table, render_markdown
 from offboard.config.world import GustEvent, SensorConfig, WindConfig
 from offboard.trajectory import (
     BUILDERS,
@@ -248,7 +121,8 @@ def _position(key: str, doc: str) -> Field:
 
 
 def _yaw() -> Field:
-    return Field("yaw_deg", float, 0.0, -360.0, 360.0, "deg", doc="heading, 0 = north")
+    return Field("yaw_deg", float, 0.0, -360.0, 360.0, "deg",
+                 doc="heading, 0 = north, positive towards east")
 
 
 def _duration() -> Field:
@@ -257,25 +131,41 @@ def _duration() -> Field:
 
 def _heading_fields() -> tuple[Field, ...]:
     return (
-        _yaw(),
-        Field("yaw_mode", str, "fixed", choices=YAW_MODES, doc="fixed, velocity or point"),
+        Field("yaw_deg", float, 0.0, -360.0, 360.0, "deg",
+              doc="the fixed heading (0 = north); the other modes' heading while the "
+              "vehicle stands still"),
+        Field("yaw_mode", str, "fixed", choices=YAW_MODES,
+              doc="a fixed heading, along the horizontal velocity, or facing a point"),
         Field(
             "yaw_target_m", VEC3, None, -POSITION_LIMIT_M, POSITION_LIMIT_M, "m",
-            doc="NED point faced with yaw_mode = 'point'",
+            doc="NED point faced; required with yaw_mode = \"point\", refused otherwise",
         ),
     )
 
 
-def _ramp() -> Field:
-    return Field("ramp_s", float, min=0.1, max=120.0, unit="s", doc="each speed ramp")
+def _ramp(doc: str = "each speed ramp (order-7 smoothstep)") -> Field:
+    return Field("ramp_s", float, min=0.1, max=120.0, unit="s", doc=doc)
+
+
+def _cruise(doc: str = "time at cruise speed") -> Field:
+    return Field("cruise_s", float, min=0.0, max=3600.0, unit="s", doc=doc)
 
 
 def _settle() -> Field:
-    return Field("settle_s", float, 1.0, 0.0, 60.0, "s", doc="rest before and after")
+    return Field("settle_s", float, 1.0, 0.0, 60.0, "s", doc="at rest before and after")
 
 
 def _speed(key: str = "speed_m_s", doc: str = "cruise speed") -> Field:
     return Field(key, float, min=0.1, max=40.0, unit="m/s", doc=doc)
+
+
+def _start_angle() -> Field:
+    return Field("start_angle_deg", float, 0.0, -360.0, 360.0, "deg",
+                 doc="azimuth of the start point from the centre, from north towards east")
+
+
+def _direction() -> Field:
+    return Field("direction", str, "ccw", choices=DIRECTIONS, doc="seen from above")
 
 
 WAYPOINT_ITEM = _position("waypoints_m", "one NED waypoint")
@@ -283,79 +173,104 @@ WAYPOINT_ITEM = _position("waypoints_m", "one NED waypoint")
 SPEED_ITEM = _speed("speeds_m_s", "mean speed of a segment")
 """``speeds_m_s`` as one number, or each item of its list."""
 
-TRAJECTORY_TYPE = Field("type", str, choices=tuple(BUILDERS), doc="trajectory kind")
+TRAJECTORY_TYPE = Field("type", str, choices=tuple(BUILDERS), doc="the kind of trajectory; "
+                        "its keys are listed per type")
 TRAJECTORY_FIELDS: Mapping[str, tuple[Field, ...]] = {
     "hover": (_position("position_m", "hover position"), _duration(), _yaw()),
     "circle": (
-        _position("center_m", "circle centre; down component = altitude"),
+        _position("center_m", "circle centre; its down component is the flight altitude"),
         Field("radius_m", float, min=0.5, max=500.0, unit="m", doc="circle radius"),
-        Field("speed_m_s", float, min=0.1, max=40.0, unit="m/s", doc="cruise speed"),
-        Field("ramp_s", float, min=0.1, max=120.0, unit="s", doc="each speed ramp"),
-        Field("cruise_s", float, min=0.0, max=3600.0, unit="s", doc="time at cruise"),
-        Field("start_angle_deg", float, 0.0, -360.0, 360.0, "deg", doc="start azimuth"),
-        Field("direction", str, "ccw", choices=DIRECTIONS, doc="seen from above"),
+        _speed(),
+        _ramp(),
+        _cruise(),
+        _start_angle(),
+        _direction(),
         *_heading_fields(),
-        Field("settle_s", float, 1.0, 0.0, 60.0, "s", doc="rest before and after"),
+        _settle(),
     ),
     "figure8": (
-        _position("center_m", "crossing point; down component = altitude"),
-        Field("half_length_m", float, min=0.5, max=500.0, unit="m", doc="lobe reach"),
-        Field("half_width_m", float, min=0.5, max=500.0, unit="m", doc="lobe half-width"),
-        _speed(doc="peak speed at cruise"),
-        _ramp(),
-        Field("cruise_s", float, min=0.0, max=3600.0, unit="s", doc="time at cruise"),
-        Field("axis_deg", float, 0.0, -360.0, 360.0, "deg", doc="long axis from north"),
+        _position("center_m", "crossing point; its down component is the altitude"),
+        Field("half_length_m", float, min=0.5, max=500.0, unit="m",
+              doc="reach of each lobe along the axis"),
+        Field("half_width_m", float, min=0.5, max=500.0, unit="m",
+              doc="half-width of each lobe"),
+        _speed(doc="peak speed at cruise (at the crossing)"),
+        _ramp("each phase-rate ramp"),
+        _cruise("time at the cruise rate"),
+        Field("axis_deg", float, 0.0, -360.0, 360.0, "deg",
+              doc="long axis, from north towards east"),
         _settle(),
         *_heading_fields(),
     ),
     "helix": (
         _position("center_m", "centre at the start altitude"),
         Field("radius_m", float, min=0.5, max=500.0, unit="m", doc="helix radius"),
-        _speed(doc="3-D speed at cruise"),
-        Field("climb_m_s", float, min=-20.0, max=20.0, unit="m/s", doc="climb rate, up"),
+        _speed(doc="3-D speed at cruise; must exceed |climb_m_s|"),
+        Field("climb_m_s", float, min=-20.0, max=20.0, unit="m/s",
+              doc="climb rate at cruise, positive up"),
         _ramp(),
-        Field("cruise_s", float, min=0.0, max=3600.0, unit="s", doc="time at cruise"),
-        Field("start_angle_deg", float, 0.0, -360.0, 360.0, "deg", doc="start azimuth"),
-        Field("direction", str, "ccw", choices=DIRECTIONS, doc="seen from above"),
+        _cruise(),
+        _start_angle(),
+        _direction(),
         _settle(),
         *_heading_fields(),
     ),
     "polyline": (
-        Field("waypoints_m", list, doc="NED vertices [m]"),
+        Field("waypoints_m", list, unit="m", doc="NED vertices, at least 2",
+              item=WAYPOINT_ITEM),
         _speed(doc="speed on the legs"),
-        _ramp(),
-        Field("corner_accel_m_s2", float, None, 0.1, 100.0, "m/s^2", doc="corner accel"),
+        _ramp("start and stop ramps"),
+        Field("corner_accel_m_s2", float, None, 0.1, 100.0, "m/s^2",
+              doc="peak acceleration in a corner; unset: min(limits.max_accel_m_s2, "
+              "g tan(limits.max_tilt_deg))"),
         _settle(),
         *_heading_fields(),
     ),
     "waypoints": (
-        Field("waypoints_m", list, doc="NED waypoints [m]"),
-        Field("speeds_m_s", list, doc="segment speeds: a number or one per segment"),
+        Field("waypoints_m", list, unit="m", doc="NED points, at least 2, no two "
+              "consecutive equal", item=WAYPOINT_ITEM),
+        Field("speeds_m_s", list, unit="m/s", doc="mean speed of each segment before the "
+              "limits stretch it: one number, or a list with one per segment",
+              item=SPEED_ITEM),
         *_heading_fields(),
     ),
     "step": (
         _position("start_m", "position before the step"),
-        Field("offset_m", VEC3, min=-100.0, max=100.0, unit="m", doc="jump at the step"),
-        Field("step_time_s", float, min=0.0, max=3600.0, unit="s", doc="time of the step"),
+        Field("offset_m", VEC3, min=-100.0, max=100.0, unit="m", doc="NED jump at the step"),
+        Field("step_time_s", float, min=0.0, max=3600.0, unit="s",
+              doc="time of the step; at most duration_s"),
         _duration(),
         _yaw(),
     ),
 }
 """Keys of the ``[trajectory]`` table for each ``type`` (besides ``type`` itself)."""
+TRAJECTORY_NOTES: Mapping[str, str] = {
+    "hover": "Hold one position.",
+    "circle": "A horizontal circle, speed ramped up from rest and back down.",
+    "figure8": "A Gerono lemniscate, starting at its crossing point "
+               "(`offboard.trajectory.shapes`).",
+    "helix": "A circle climbing at a constant rate at cruise.",
+    "polyline": "Straight legs at constant speed, corners blended without stopping.",
+    "waypoints": "A minimum-snap path from rest to rest through every point, its segment "
+                 "times stretched until the `[limits]` hold (`offboard.trajectory.polynomial`).",
+    "step": "A position step: the reference jumps by `offset_m` at `step_time_s`.",
+}
 
 PROFILE_FIELDS = (
-    Field("name", str, "", doc="profile name; default: the file stem"),
+    Field("name", str, "", doc="profile name; empty: the file name without .toml"),
     Field("description", str, "", doc="one line for listings and plots"),
 )
 VEHICLE_FIELDS = (
-    Field("preset", str, "x390", doc="vehicle preset name"),
+    Field("preset", str, "x390", doc="vehicle preset name (x390: the paper's platform)"),
     Field("max_thrust_scale", float, 1.0, 0.2, 3.0,
           doc="the preset's maximum thrust x this (the thrust margin; hover unchanged)"),
 )
 RATE_FIELDS = (
     Field("plant_hz", int, 1000, 100, 5000, "Hz", doc="plant integration rate"),
-    Field("inner_hz", int, 1000, 10, 5000, "Hz", doc="rate loop; divides plant_hz"),
-    Field("outer_hz", int, 250, 10, 1000, "Hz", doc="position loop; divides plant_hz"),
+    Field("inner_hz", int, 1000, 10, 5000, "Hz",
+          doc="rotational (rate) loop; must divide plant_hz"),
+    Field("outer_hz", int, 250, 10, 1000, "Hz", doc="translational loop and setpoint "
+          "stream; must divide plant_hz and be <= inner_hz"),
 )
 WIND_FIELDS = (
     Field(
@@ -365,17 +280,20 @@ WIND_FIELDS = (
         -WIND_LIMIT_M_S,
         WIND_LIMIT_M_S,
         "m/s",
-        doc="NED mean wind",
+        doc="NED mean wind (the air's velocity)",
     ),
-    Field("gust_std_m_s", float, 0.0, 0.0, 20.0, "m/s", doc="turbulence std per axis"),
-    Field("gust_time_constant_s", float, 2.0, 0.01, 600.0, "s", doc="turbulence time"),
-    Field("gust", list, (), doc="[[wind.gust]] scripted 1-cos gusts"),
+    Field("gust_std_m_s", float, 0.0, 0.0, 20.0, "m/s",
+          doc="Gauss-Markov turbulence std per axis"),
+    Field("gust_time_constant_s", float, 2.0, 0.01, 600.0, "s",
+          doc="turbulence correlation time"),
+    Field("gust", list, (), doc="[[wind.gust]]: scripted 1-cos gusts, any number"),
 )
 GUST_FIELDS = (
     Field("start_s", float, min=0.0, max=3600.0, unit="s", doc="gust start"),
     Field("duration_s", float, min=0.01, max=600.0, unit="s", doc="gust length"),
     Field(
-        "peak_m_s", VEC3, min=-WIND_LIMIT_M_S, max=WIND_LIMIT_M_S, unit="m/s", doc="NED peak gust"
+        "peak_m_s", VEC3, min=-WIND_LIMIT_M_S, max=WIND_LIMIT_M_S, unit="m/s",
+        doc="NED peak gust velocity",
     ),
 )
 _SENSOR_DEFAULTS = {f.name: f.default for f in dataclasses.fields(SensorConfig)}
@@ -397,32 +315,106 @@ SENSOR_FIELDS = tuple(
 LIMIT_FIELDS = (
     Field("max_speed_m_s", float, 15.0, 0.1, 50.0, "m/s", doc="peak speed"),
     Field("max_accel_m_s2", float, 20.0, 0.1, 100.0, "m/s^2", doc="peak acceleration"),
-    Field("max_tilt_deg", float, 65.0, 1.0, 89.0, "deg", doc="peak tilt from vertical"),
+    Field("max_tilt_deg", float, 65.0, 1.0, 89.0, "deg",
+          doc="peak tilt of the thrust from vertical"),
 )
 SCORE_FIELDS = (
-    Field("response_tolerance_m", float, 0.1, 0.001, 10.0, "m", doc="response band"),
-    Field("response_hold_s", float, 1.0, 0.0, 60.0, "s", doc="time the band must hold"),
-    Field("response_from_s", float, 0.0, 0.0, 3600.0, "s", doc="start of the timed response"),
+    Field("response_tolerance_m", float, 0.1, 0.001, 10.0, "m",
+          doc="error band for the response time (offboard.metrics)"),
+    Field("response_hold_s", float, 1.0, 0.0, 60.0, "s",
+          doc="how long the error must stay in the band"),
+    Field("response_from_s", float, 0.0, 0.0, 3600.0, "s",
+          doc="when the timed response begins (a step's time)"),
     Field("initial_offset_m", VEC3, (0.0, 0.0, 0.0), -20.0, 20.0, "m",
           doc="start displaced from the reference's first point, NED"),
     Field("steady_from_s", float, 3.0, 0.0, 3600.0, "s",
-          doc="start of the steady-state figures (after the response to the start)"),
+          doc="start of the steady-state MD/RMSE (ss_md_m, ss_rmse_m), after the "
+          "response to the start"),
 )
 SECTIONS = (
-    Field("profile", dict, {}),
-    Field("trajectory", dict),
-    Field("limits", dict, {}),
-    Field("geofence", dict, {}),
-    Field("faults", list, []),
-    Field("vehicle", dict, {}),
-    Field("airframe", dict, {}),
-    Field("rates", dict, {}),
-    Field("wind", dict, {}),
-    Field("sensors", dict, {}),
-    Field("controller", dict, {}),
-    Field("score", dict, {}),
+    Field("profile", dict, {}, doc="name and description"),
+    Field("trajectory", dict, doc="what to fly"),
+    Field("limits", dict, {}, doc="kinematic limits the trajectory must keep"),
+    Field("geofence", dict, {}, doc="where the vehicle may be"),
+    Field("faults", list, [], doc="[[faults]]: faults the bundled plant injects"),
+    Field("vehicle", dict, {}, doc="the bundled plant's vehicle (the simulated truth)"),
+    Field("airframe", dict, {}, doc="what the companion knows of the vehicle"),
+    Field("rates", dict, {}, doc="loop rates"),
+    Field("wind", dict, {}, doc="mean wind, turbulence and scripted gusts"),
+    Field("sensors", dict, {}, doc="measurement errors"),
+    Field("controller", dict, {}, doc="controller gains over the defaults (free-form)"),
+    Field("score", dict, {}, doc="how the flight is scored"),
 )
 """The top-level tables of a profile."""
+
+CONVENTIONS = """\
+Units are in the key names; angles are in degrees only where the key ends in `_deg`.
+Vectors are NED `[north, east, down]` (altitude 20 m is `down = -20`). Every table except
+`[trajectory]` is optional. An invalid file is rejected with the file, the dotted key and
+what was allowed, e.g. `step.toml: rates.inner_hz = 300 must divide rates.plant_hz = 1000`.
+"""
+"""What holds for every key, rendered before the tables."""
+
+
+def _schema() -> tuple[Table, ...]:
+    tables = [
+        Table("Tables", SECTIONS, "The top level of a profile file."),
+        Table("`[profile]`", PROFILE_FIELDS),
+        Table("`[trajectory]`", (TRAJECTORY_TYPE,),
+              "`type` chooses the trajectory; the other keys of the table depend on it."),
+    ]
+    tables += [Table(f'`[trajectory]` type = "{kind}"', fields, TRAJECTORY_NOTES[kind])
+               for kind, fields in TRAJECTORY_FIELDS.items()]
+    tables += [
+        Table("`[limits]`", LIMIT_FIELDS,
+              "Kinematic limits (`offboard.trajectory.Limits`): they bound the time "
+              "allocation of `waypoints` and are what the pre-flight feasibility check "
+              "tests, with the vehicle's thrust."),
+        Table("`[geofence]`", GEOFENCE_FIELDS,
+              "A box or a vertical cylinder (`offboard.config.geofence`); for a cylinder "
+              "only the down components of `min_m` / `max_m` count (floor and ceiling). "
+              "`min_m` must be below `max_m`; a cylinder's radius must exceed `margin_m`. "
+              "The whole trajectory must keep `margin_m` inside before flight; a breach "
+              "in flight holds."),
+        Table("`[[faults]]`", FAULT_FIELDS,
+              "Faults the bundled plant injects (`sitl-plant --profile`, "
+              "`offboard.config.faults`), each logged when it starts and ends; any number "
+              "of entries. The further keys depend on `kind`:"),
+    ]
+    tables += [Table(f'`[[faults]]` kind = "{kind.value}"', fields,
+                     "" if fields else "No further keys.")
+               for kind, fields in FAULT_KIND_FIELDS.items()]
+    tables += [
+        Table("`[vehicle]`", VEHICLE_FIELDS,
+              "The bundled plant's vehicle: the simulated truth, which the companion "
+              "does not read."),
+        Table("`[airframe]`", AIRFRAME_FIELDS,
+              "What the companion knows of the vehicle (`offboard.config.airframe`); "
+              "`offboard fly` needs it here, in `--airframe FILE` or as `--mass-kg`."),
+        Table("`[rates]`", RATE_FIELDS, "Integer loop rates."),
+        Table("`[wind]`", WIND_FIELDS),
+        Table("`[[wind.gust]]`", GUST_FIELDS, "One scripted 1-cos gust per entry."),
+        Table("`[sensors]`", SENSOR_FIELDS,
+              "Measurement errors (1-sigma); defaults are `SensorConfig`'s."),
+        Table("`[controller]`", (),
+              "Free-form: controller gains over the defaults, passed to the controller's "
+              "own loader (`offboard.config.controller`, "
+              "`offboard/defaults/controller.toml`), which validates them."),
+        Table("`[score]`", SCORE_FIELDS, "How `offboard evaluate` scores a run."),
+    ]
+    return tuple(tables)
+
+
+SCHEMA: tuple[Table, ...] = _schema()
+"""Every table of a profile with its fields and notes, in file order: the schema."""
+
+
+def schema_markdown() -> str:
+    """The profile schema as Markdown, rendered from the Field tables (``SCHEMA``):
+    what ``offboard profile --schema`` prints and ``mission_profiles/SCHEMA.md`` holds."""
+    intro = ("Generated from the Field tables by `offboard profile --schema` "
+             "(`offboard/config/profile.py`); do not edit.\n\n" + CONVENTIONS)
+    return render_markdown(SCHEMA, "Mission profile schema", intro)
 
 
 def load_profile(path: str | Path, overrides: Mapping[str, Any] | None = None) -> Profile:
@@ -492,15 +484,16 @@ def _read_trajectory(table: Mapping[str, Any], file: str) -> dict[str, Any]:
     if one_speed:  # a number is allowed as well as a list
         table = {**table, "speeds_m_s": [speeds]}
     spec = read_table(table, (TRAJECTORY_TYPE, *TRAJECTORY_FIELDS[kind]), "trajectory", file)
+    fields = {field.key: field for field in TRAJECTORY_FIELDS[kind]}
     if "waypoints_m" in spec:
-        spec["waypoints_m"] = _read_items(spec["waypoints_m"], WAYPOINT_ITEM, file)
+        spec["waypoints_m"] = _read_items(spec["waypoints_m"], fields["waypoints_m"].item, file)
     if "speeds_m_s" in spec:
         if one_speed:
             spec["speeds_m_s"] = read_table(
                 {"speeds_m_s": speeds}, (SPEED_ITEM,), "trajectory", file
             )["speeds_m_s"]
         else:
-            spec["speeds_m_s"] = _read_items(spec["speeds_m_s"], SPEED_ITEM, file)
+            spec["speeds_m_s"] = _read_items(spec["speeds_m_s"], fields["speeds_m_s"].item, file)
     return spec
 
 

@@ -99,7 +99,10 @@ class Field:
     min, max: inclusive bounds for numbers and for each ``VEC3`` component.
     unit: printed after the range in messages and docs, e.g. ``"m/s"``.
     choices: the allowed values (for ``str`` fields, typically).
-    doc: one line for generated documentation.
+    doc: one line for generated documentation (``offboard.config.schema_doc``).
+    item: for a ``list``, the declaration of each item: documentation shows its kind,
+        unit and range; ``read_table`` leaves the items to the caller, who checks them
+        against it.
     """
 
     key: str
@@ -110,10 +113,13 @@ class Field:
     unit: str = ""
     choices: Sequence[Any] | None = None
     doc: str = ""
+    item: Field | None = None
 
     def __post_init__(self) -> None:
         if self.kind not in _KINDS:
             raise TypeError(f"Field {self.key!r}: unsupported kind {self.kind!r}")
+        if self.item is not None and self.kind is not list:
+            raise TypeError(f"Field {self.key!r}: only a list has an item declaration")
 
     @property
     def required(self) -> bool:
