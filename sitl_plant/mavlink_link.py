@@ -181,13 +181,22 @@ class PeerLink:
     def address(self):
         return self.peer.address
 
-    def set_rate(self, msg_id: int, interval_s: float | None, now_s: float) -> None:
+    def set_rate(self, msg_id: int, interval_s: float | None, now_s: float,
+                 shared_phase: bool = False) -> None:
+        """Stream ``msg_id`` every ``interval_s`` from ``now_s`` (None: stop); with
+        ``shared_phase`` it joins the schedule of a stream of the same interval."""
         if interval_s is None:
             self.interval_s.pop(msg_id, None)
             self.next_due_s.pop(msg_id, None)
-        else:
-            self.interval_s[msg_id] = interval_s
-            self.next_due_s[msg_id] = now_s
+            return
+        self.interval_s.pop(msg_id, None)
+        self.next_due_s.pop(msg_id, None)
+        due = now_s
+        if shared_phase:
+            due = next((self.next_due_s[k] for k, v in self.interval_s.items()
+                        if v == interval_s and k in self.next_due_s), now_s)
+        self.interval_s[msg_id] = interval_s
+        self.next_due_s[msg_id] = due
 
 
 @dataclass(frozen=True)
@@ -220,6 +229,9 @@ class MavlinkServer:
         self._autopilot_type = (mavlink.MAV_AUTOPILOT_PX4 if autopilot.flavor is Flavor.PX4
                                 else mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA)
         self._next_due_min = 0.0
+        self._next_tick_s = 0.0
+        self._send_rank = {getattr(mavlink, f"MAVLINK_MSG_ID_{name}"): i
+                           for i, name in enumerate(autopilot.telemetry_send_order)}
         self._origin_sent = False
         self._after_ack: list = []
         self._unix_at_zero_s = time.time() - autopilot.t_s  # SYSTEM_TIME's wall clock
@@ -296,8 +308,10 @@ class MavlinkServer:
             while done < due:
                 self.ap.step()
                 done += 1
-                if self.ap.t_s >= self._next_due_min:
-                    self._send_telemetry()
+                if self.ap.t_s >= self._next_tick_s:  # the autopilot's scheduler tick
+                    self._next_tick_s = self._tick_after(self.ap.t_s)
+                    if self.ap.t_s >= self._next_due_min:
+                        self._send_telemetry()
             self._drain_status_texts()
             self._announce_origin()
             self.mission_protocol.poll()
@@ -435,7 +449,7 @@ class MavlinkServer:
             else:
                 hz = DEFAULT_RATES_HZ[Flavor.PX4].get(msg_id, 1.0) if interval_us == 0 \
                     else min(MAX_RATE_HZ, 1e6 / interval_us)
-                link.set_rate(msg_id, 1.0 / hz, self.ap.t_s)
+                link.set_rate(msg_id, 1.0 / hz, self.ap.t_s, self.ap.telemetry_shared_phase)
                 self._next_due_min = self.ap.t_s
             return RESULT_ACCEPTED
         if command == CMD_REQUEST_AUTOPILOT_CAPABILITIES or (
@@ -485,24 +499,35 @@ class MavlinkServer:
         """``send(msg, peer)`` as the mission protocol calls it (its peer is our link)."""
         self._send(link, msg)
 
+    def _tick_after(self, t_s: float) -> float:
+        """The first scheduler tick after ``t_s`` (less a nanosecond against rounding)."""
+        tick = self.ap.telemetry_tick_s
+        return (math.floor(t_s / tick + 1e-6) + 1) * tick - 1e-9
+
     def _send_telemetry(self) -> None:
+        """Send every stream that is due, on the autopilot's scheduler tick
+        (``Autopilot.telemetry_tick_s``), in its send order."""
         now = self.ap.t_s
         next_min = math.inf
         cache: dict[int, object] = {}
         quiet = getattr(self.ap, "telemetry_suppressed", False)  # a dropout fault
+        rank = self._send_rank
         for link in self.links.values():
-            for msg_id, due in link.next_due_s.items():
-                if now >= due:
-                    if msg_id in cache:
-                        msg = cache[msg_id]
-                    else:
-                        msg = cache[msg_id] = None if quiet else self._telemetry_message(msg_id)
-                    if msg is not None:
-                        self._send(link, msg)
-                    # Deadline schedule: the next one is due one interval after this one.
-                    due = max(due + link.interval_s[msg_id], now - PLANT_DT_S)
-                    link.next_due_s[msg_id] = due
-                next_min = min(next_min, due)
+            due_ids = [k for k, due in link.next_due_s.items() if now >= due]
+            if rank:
+                due_ids.sort(key=lambda k: (rank.get(k, len(rank)), k))
+            for msg_id in due_ids:
+                if msg_id in cache:
+                    msg = cache[msg_id]
+                else:
+                    msg = cache[msg_id] = None if quiet else self._telemetry_message(msg_id)
+                if msg is not None:
+                    self._send(link, msg)
+                # Deadline schedule: the next one is due one interval after this one.
+                link.next_due_s[msg_id] = max(link.next_due_s[msg_id] + link.interval_s[msg_id],
+                                              now - PLANT_DT_S)
+            if link.next_due_s:
+                next_min = min(next_min, *link.next_due_s.values())
         self._next_due_min = next_min
 
     def _announce_origin(self) -> None:

@@ -347,17 +347,14 @@ def test_uploaded_plan_is_flown_where_it_is_on_the_map(sitl, tmp_path):
     _no_hard_ground_contact(sitl, s)
 
 
-# Open (issue 9): once the plant's sensors are what SITL's estimate delivers (the
-# ardupilot_sitl profiles' [sensors], measured: mm-level noise, 4 ms telemetry age), the
-# plant tracks the 0.5 g circle better than real SITL: plant 0.017/0.017 m, SITL
-# 0.021-0.022/0.030 m, ratio 0.57-0.81 (Dec 15, with and without --configure). SITL's
-# error is a 2-3 cm tangential lag and a 1 cm east offset that the plant does not have;
-# the plant's default noise (0.02 m / 0.05 m/s white) had hidden that (ratio 0.8-1.0).
-# The 1 g circle is not compared for the same reason (ratio 0.59-0.80 with the noise).
-@pytest.mark.xfail(strict=False, reason="plant tracks 1.2-1.8 x better than real SITL "
-                   "(tangential lag and offset missing from the plant; issue 9)")
+# The plant's model of this quad (PLANT_ARGS) with what ArduCopter SITL's estimate
+# delivers (the profiles' [sensors]: EKF3's velocity reads 0.8 % above the rate of its
+# position, identified by tools/estimator_consistency.py from the velocity/position
+# consistency of real flights, not from their RMSE). Measured Dec 15: plant 0.027/0.026
+# (0.5 g), 0.038/0.039 m (1 g); real SITL 0.022-0.023/0.030-0.031, 0.041/0.048 m.
 @pytest.mark.parametrize(("profile", "configure"), [("circle_05g", False),
-                                                   ("circle_05g", True)])
+                                                   ("circle_05g", True),
+                                                   ("circle_1g", True)])
 def test_bundled_plant_agrees_with_real_sitl(sitl, tmp_path, profile, configure):
     # GIVEN the same flight on real SITL (flown above, or now) and on sitl-plant's model of
     # that quad with ArduPilot's inner loop (tests run in file order)

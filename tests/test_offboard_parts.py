@@ -57,20 +57,42 @@ def test_intake_builds_state_once_position_and_attitude_known():
     # WHEN handled (received 1 ms after each stamp, local clock = boot time + 10 s)
     # THEN no state until attitude arrives; then a state stamped 1.004 + 10.001 = 11.005 s
     #      (mapped: remote time + the least offset seen, which includes the 1 ms latency), with
-    #      NED acceleration R f + g e3 = 0 for a level vehicle reading -g on z.
+    #      NED acceleration R f + g e3 = 0 for a level vehicle reading -g on z, and the
+    #      position carried 4 ms forward at 0.5 m/s: x = 1.002 m.
     intake = TelemetryIntake()
     assert intake.handle(_pos(1000), 11.001) is None
     assert intake.handle(_imu(1_002_000), 11.003) is None
     st = intake.handle(_att(1004), 11.005)
     assert st is not None
     assert st.t_s == pytest.approx(11.005, abs=1e-9)
-    assert st.position_m == (1.0, 2.0, -3.0) and st.velocity_m_s == (0.5, 0.0, 0.0)
+    assert st.position_m == pytest.approx((1.002, 2.0, -3.0), abs=1e-12)
+    assert st.velocity_m_s == pytest.approx((0.5, 0.0, 0.0), abs=1e-12)
     assert st.acceleration_m_s2 == pytest.approx((0.0, 0.0, 0.0), abs=1e-9)
     assert st.body_rates_rad_s == pytest.approx((0.0, 0.0, 0.1))
     # A new position sample is stored, not a tick: the next attitude sample carries it.
     assert intake.handle(_pos(1008, p=(1.1, 2.0, -3.0)), 11.009) is None
     st2 = intake.handle(_att(1008), 11.009)
     assert st2.t_s == pytest.approx(11.009, abs=1e-9) and st2.position_m[0] == 1.1
+
+
+def test_intake_carries_the_previous_tick_position_to_the_attitude_time():
+    # GIVEN ArduPilot's order within a tick (ATTITUDE_QUATERNION, LOCAL_POSITION_NED,
+    #       HIGHRES_IMU, all stamped alike): tick A at 2.000 s, then the attitude of tick
+    #       B at 2.005 s, before B's position; at A the vehicle is at x 4 m moving 7 m/s
+    #       north and accelerating 2 m/s^2 north (specific force (2, 0, -g), level)
+    intake = TelemetryIntake()
+    intake.handle(_att(2000), 12.0)
+    intake.handle(_pos(2000, p=(4.0, 0.0, -10.0), v=(7.0, 0.0, 0.0)), 12.0)
+    intake.handle(_imu(2_000_000, acc=(2.0, 0.0, -9.80665)), 12.0)
+    # WHEN B's attitude ticks the loop
+    st = intake.handle(_att(2005), 12.005)
+    # THEN the state at 2.005 s has A's position carried 5 ms forward: x = 4 + 7 0.005 +
+    #      2 0.005^2 / 2 = 4.035025 m, vx = 7 + 2 0.005 = 7.01 m/s (not 4 m: 3.5 cm behind)
+    assert st.position_m == pytest.approx((4.035025, 0.0, -10.0), abs=1e-9)
+    assert st.velocity_m_s == pytest.approx((7.01, 0.0, 0.0), abs=1e-9)
+    # AND a position older than 20 ms is not extrapolated (the watchdog judges it)
+    st = intake.handle(_att(2030), 12.030)
+    assert st.position_m == pytest.approx((4.0, 0.0, -10.0), abs=1e-12)
 
 
 def test_intake_rejects_nan_and_non_unit_quaternions():

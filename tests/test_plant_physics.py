@@ -589,6 +589,26 @@ def test_measurements_are_delayed_by_whole_plant_steps():
     assert not m.outlier
 
 
+def test_an_inconsistent_estimator_reports_its_velocity_scaled_turned_and_biased():
+    # GIVEN an estimate whose velocity reads 1 % fast, turned 0.01 rad from north towards
+    # east, plus (0.02, -0.03, 0.01) m/s, no noise; the truth moving 7 m/s north, 1 m/s up
+    from types import SimpleNamespace
+
+    cfg = SensorConfig(position_noise_m=0.0, velocity_noise_m_s=0.0, attitude_noise_rad=0.0,
+                       gyro_noise_rad_s=0.0, accel_noise_m_s2=0.0, velocity_scale_error=0.01,
+                       velocity_rotation_rad=0.01, velocity_bias_m_s=(0.02, -0.03, 0.01))
+    sensors = Sensors(cfg, seed=0, plant_dt_s=0.001)
+    truth = SimpleNamespace(t_s=0.0, position_m=(1.0, 2.0, -3.0), velocity_m_s=(7.0, 0.0, -1.0),
+                            attitude_q=(1.0, 0.0, 0.0, 0.0), body_rates_rad_s=(0.0, 0.0, 0.0),
+                            specific_force_body_m_s2=(0.0, 0.0, -G))
+    sensors.record(truth)
+    m = sensors.measure()
+    # THEN north 7 1.01 cos 0.01 + 0.02 = 7.0896465 m/s, east 7 1.01 sin 0.01 - 0.03 =
+    #      0.0406988 m/s, down -1 + 0.01 (vertical not scaled); the position is untouched
+    assert m.velocity_m_s == pytest.approx((7.0896465, 0.0406988, -0.99), abs=1e-7)
+    assert m.position_m == (1.0, 2.0, -3.0)
+
+
 def test_telemetry_delay_ages_what_is_reported_not_what_the_autopilot_flies_on():
     from offboard.config.controller import load_controller_config
     from sitl_plant.autopilot import make_autopilot

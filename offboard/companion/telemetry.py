@@ -29,6 +29,9 @@ MAV_FRAME_LOCAL_NED = 1
 MAV_FRAME_BODY_FRD = 12
 POSE_MESSAGES = ("LOCAL_POSITION_NED", "ODOMETRY")
 ATTITUDE_MESSAGES = ("ATTITUDE_QUATERNION", "ODOMETRY")
+POSE_PROPAGATION_MAX_S = 0.02
+"""How old a pose sample may be (s, behind the attitude sample of a tick) and still be
+carried forward to the tick's time: a few telemetry periods at 200-250 Hz."""
 
 
 class ClockMap:
@@ -105,7 +108,8 @@ class TelemetryIntake:
     def handle(self, msg, local_s: float) -> VehicleState | None:
         """Consume one decoded message; return a new state on each new attitude sample
         (ATTITUDE_QUATERNION or ODOMETRY): the loop's tick. Pose samples are stored and
-        used by the next tick: the autopilots stamp a tick's position and attitude alike
+        used by the next tick (carried forward to its time, see :meth:`state`): the
+        autopilots send a tick's position and attitude together, stamped alike
         (ArduCopter SITL: identical time_boot_ms), so ticking on both would run the loop
         twice per sample and the rate cap would drop updates (170 Hz measured for 300 Hz
         of telemetry)."""
@@ -156,7 +160,15 @@ class TelemetryIntake:
         return self.state()
 
     def state(self) -> VehicleState | None:
-        """The current picture, stamped with its newest pose/attitude sample time."""
+        """The current picture, stamped with its newest pose/attitude sample time ``t``.
+
+        A pose sample older than ``t`` by at most ``POSE_PROPAGATION_MAX_S`` is carried
+        forward to ``t`` with its velocity and the IMU's acceleration (``p + v dt + a
+        dt^2 / 2``, ``v + a dt``): ArduPilot sends a tick's ATTITUDE_QUATERNION before its
+        LOCAL_POSITION_NED (a stream bucket goes out in message-id order), so the loop,
+        which ticks on the attitude, would otherwise pair it with the previous tick's
+        position, 2.5-5 ms old: at 7 m/s a 2-3 cm lag along the track (ArduCopter SITL,
+        measured). Older poses are used as they are (the watchdog judges their age)."""
         if self._p is None or self._v is None or self._q is None:
             return None
         if self._f_body is None:
@@ -164,8 +176,15 @@ class TelemetryIntake:
         else:
             r = q_rotate(self._q, self._f_body)
             a = (r[0], r[1], r[2] + G_M_S2)
-        return VehicleState(max(self._t_pose, self._t_att), self._p, self._v, a, self._q,
-                            self._w)
+        t = max(self._t_pose, self._t_att)
+        p, v = self._p, self._v
+        dt = t - self._t_pose
+        if 0.0 < dt <= POSE_PROPAGATION_MAX_S:
+            h = 0.5 * dt * dt
+            p = (p[0] + v[0] * dt + a[0] * h, p[1] + v[1] * dt + a[1] * h,
+                 p[2] + v[2] * dt + a[2] * h)
+            v = (v[0] + a[0] * dt, v[1] + a[1] * dt, v[2] + a[2] * dt)
+        return VehicleState(t, p, v, a, self._q, self._w)
 
     def age_s(self, now_s: float) -> float:
         """Age of the older of the pose and attitude samples (s, local clock)."""

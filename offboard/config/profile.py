@@ -308,9 +308,15 @@ _SENSOR_RANGES = {  # key: (min, max, unit, doc); defaults are SensorConfig's ow
     "delay_s": (0.0, 1.0, "s", "measurement latency"),
     "telemetry_delay_s": (0.0, 1.0, "s", "further age of the autopilot's reported state"),
 }
-SENSOR_FIELDS = tuple(
+SENSOR_FIELDS = (*(
     Field(key, float, _SENSOR_DEFAULTS[key], low, high, unit, doc=doc)
-    for key, (low, high, unit, doc) in _SENSOR_RANGES.items()
+    for key, (low, high, unit, doc) in _SENSOR_RANGES.items()),
+    Field("velocity_scale_error", float, 0.0, -0.1, 0.1, "",
+          doc="the estimate's horizontal velocity reads (1 + this) x the truth"),
+    Field("velocity_rotation_rad", float, 0.0, -0.1, 0.1, "rad",
+          doc="... turned by this about NED down (north towards east)"),
+    Field("velocity_bias_m_s", VEC3, (0.0, 0.0, 0.0), -1.0, 1.0, "m/s",
+          doc="... plus this constant, NED"),
 )
 LIMIT_FIELDS = (
     Field("max_speed_m_s", float, 15.0, 0.1, 50.0, "m/s", doc="peak speed"),

@@ -29,12 +29,25 @@ class SensorConfig:
     # link), beyond delay_s; the autopilot's own loops use the fresher measurement. In the
     # lab it ages what the outer loop (the companion) sees.
     telemetry_delay_s: float = 0.0
+    # The estimate's velocity disagrees with the rate of change of its position: the
+    # horizontal velocity reads (1 + velocity_scale_error) times the truth turned by
+    # velocity_rotation_rad about NED down (north towards east), plus velocity_bias_m_s
+    # (NED). Zero for a consistent estimator; ArduCopter SITL's EKF3 output has about 1 %
+    # (mission_profiles/ardupilot_sitl).
+    velocity_scale_error: float = 0.0
+    velocity_rotation_rad: float = 0.0
+    velocity_bias_m_s: Vec3 = ZERO3
+
+    SIGNED = ("velocity_scale_error", "velocity_rotation_rad", "velocity_bias_m_s")
 
     def __post_init__(self) -> None:
         for spec in fields(self):
             value = getattr(self, spec.name)
-            if not value >= 0.0:
+            if spec.name not in self.SIGNED and not value >= 0.0:
                 raise ValueError(f"SensorConfig.{spec.name} = {value} must be >= 0")
+        if not abs(self.velocity_scale_error) < 1.0:
+            raise ValueError(f"SensorConfig.velocity_scale_error = {self.velocity_scale_error}"
+                             " is out of range (-1 .. 1)")
         if self.outlier_probability > 1.0:
             raise ValueError(
                 f"SensorConfig.outlier_probability = {self.outlier_probability} is out of "

@@ -224,6 +224,18 @@ class ArduPilotAutopilot(Autopilot):
     flavor = Flavor.ARDUPILOT
     initial_mode = Mode.MANUAL
     land_disarm_s = 1.0  # the land detector's disarm delay
+    # GCS_MAVLINK::update_send runs in the 400 Hz main loop (SCHED_LOOP_RATE); messages
+    # of equal interval share a deferred-message bucket, rescheduled last_sent += interval
+    # (so 250 Hz comes as 5/5/2.5/5/2.5 ms); a bucket goes out in ap_message order
+    # (libraries/GCS_MAVLink/ap_message.h). Measured on ArduCopter SITL at 250 Hz:
+    # ATTITUDE_QUATERNION, LOCAL_POSITION_NED, HIGHRES_IMU of one tick, stamped alike.
+    telemetry_tick_s = 0.0025
+    telemetry_shared_phase = True
+    telemetry_send_order = (
+        "HEARTBEAT", "ATTITUDE", "ATTITUDE_QUATERNION", "GLOBAL_POSITION_INT", "SYS_STATUS",
+        "VFR_HUD", "GPS_RAW_INT", "SYSTEM_TIME", "EKF_STATUS_REPORT", "LOCAL_POSITION_NED",
+        "HIGHRES_IMU", "POSITION_TARGET_LOCAL_NED", "ATTITUDE_TARGET", "BATTERY_STATUS",
+        "GPS_GLOBAL_ORIGIN", "HOME_POSITION", "EXTENDED_SYS_STATE")
 
     def __init__(self, vehicle: VehicleParams, cfg, seed: int = 0, sensors=None, wind=None,
                  startup: Startup = FAST_STARTUP) -> None:

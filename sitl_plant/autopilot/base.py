@@ -215,6 +215,15 @@ class Autopilot:
     initial_mode: ClassVar[Mode]
     land_disarm_s: ClassVar[float]
     """Time on the ground after a landing before the auto-disarm [s]."""
+    telemetry_tick_s: ClassVar[float] = PLANT_DT_S
+    """The scheduler period [s] at which the autopilot checks its telemetry streams: a
+    message is sent at the first tick at or after it is due."""
+    telemetry_send_order: ClassVar[tuple[str, ...]] = ()
+    """MAVLink message names in the order one tick sends them (others go after, by
+    id); empty: in the order the streams were set up."""
+    telemetry_shared_phase: ClassVar[bool] = False
+    """Streams of equal interval are sent together (one schedule per interval), as
+    ArduPilot's stream buckets do; False: each stream keeps its own schedule."""
 
     def __init__(
         self,

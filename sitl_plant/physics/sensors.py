@@ -4,7 +4,10 @@ What the autopilot emulation reports as its state estimate and IMU. The paper's 
 (24) is built to smooth exactly these: measurement noise and sporadic peaks. Per sample
 and per sensor (position, velocity, attitude, gyro, accelerometer) an outlier happens
 with ``outlier_probability`` and adds ``outlier_scale`` times that sensor's sigma, with
-a random sign per axis, on top of the noise.
+a random sign per axis, on top of the noise. An estimator whose velocity disagrees with
+its position (``velocity_scale_error``, ``velocity_rotation_rad``, ``velocity_bias_m_s``)
+reports ``(1 + s) R(psi) v + b`` for the horizontal velocity ``v`` (vertical: ``v_z +
+b_z``) before the noise.
 """
 
 from __future__ import annotations
@@ -101,6 +104,10 @@ class Sensors:
             config.gyro_noise_rad_s,
             config.accel_noise_m_s2,
         )
+        k = 1.0 + config.velocity_scale_error
+        psi = config.velocity_rotation_rad
+        self._v_gain = (k * math.cos(psi), k * math.sin(psi))  # (1 + s) R(psi), 2 x 2
+        self._v_bias = config.velocity_bias_m_s
 
     def record(self, plant: _Truth) -> None:
         """Store the plant's current truth (call once per plant step)."""
@@ -133,10 +140,13 @@ class Sensors:
         buf = self._buffer
         t_s, (px, py, pz), (vx, vy, vz), q, (gx, gy, gz), (ax, ay, az) = buf[
             max(0, len(buf) - 1 - age_steps)]
+        c, s = self._v_gain
+        bx, by, bz = self._v_bias
         return Measurement(
             t_s=t_s,
             position_m=(px + e[0], py + e[1], pz + e[2]),
-            velocity_m_s=(vx + e[3], vy + e[4], vz + e[5]),
+            velocity_m_s=(c * vx - s * vy + bx + e[3], s * vx + c * vy + by + e[4],
+                          vz + bz + e[5]),
             attitude_q=_perturb(q, e[6], e[7], e[8]),
             gyro_rad_s=(gx + e[9], gy + e[10], gz + e[11]),
             accel_body_m_s2=(ax + e[12], ay + e[13], az + e[14]),
