@@ -12,7 +12,6 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from offboard.control.pid import px4_attitude_rates
 from offboard.control.rotation import q_body_z, q_conj, q_mul, q_normalize
 from offboard.control.thrust_model import G_M_S2
 from offboard.mavlink.dialect import APM_MODES, Flavor, Mode
@@ -92,6 +91,10 @@ class RateController:
     ``attitude_controller_run_quat``, ``AC_AttitudeControl_Multi::rate_controller_run``)
     at the plant's 1 kHz (ArduCopter runs it at 400 Hz):
 
+    0. an attitude command (GUIDED's attitude target, its time-out's level attitude)
+       becomes a rate command first, ``input_quaternion`` / ``input_shaping_angle``:
+       ``sqrt_controller(angle from the attitude target, 1 / ATC_INPUT_TC, accel max)``
+       plus the feed-forward rates;
     1. input shaping: each axis' rate target moves towards the command by at most
        ``ATC_ACCEL_*_MAX`` dt (a pure slew limit, as with the default time constant 0;
        0 = no limit) and is clamped to ``ATC_RATE_*_MAX`` (0 = none);
@@ -120,11 +123,20 @@ class RateController:
         self._d_f = [0.0, 0.0, 0.0]
 
     def update(self, cmd: Vec3, meas: Measurement, params: dict[str, float],
-               dt: float) -> Vec3:
-        """Body torque [N m] for the body-rate command ``cmd`` [rad/s]."""
+               dt: float, q_desired: Quat | None = None) -> Vec3:
+        """Body torque [N m] for the body-rate command ``cmd`` [rad/s]; with
+        ``q_desired`` (body FRD -> NED) an attitude command with ``cmd`` as its
+        feed-forward (``input_quaternion``)."""
         accel = (params["ATC_ACCEL_R_MAX"] * CDEG, params["ATC_ACCEL_P_MAX"] * CDEG,
                  params["ATC_ACCEL_Y_MAX"] * CDEG)
         rmax = (params["ATC_RATE_R_MAX"], params["ATC_RATE_P_MAX"], params["ATC_RATE_Y_MAX"])
+        if q_desired is not None:
+            # input_quaternion -> input_shaping_angle: the angle from the attitude target
+            # to the desired attitude becomes a rate by sqrt_controller(error, 1 /
+            # ATC_INPUT_TC, accel max), plus the feed-forward; then shaped as any rate.
+            err = _rotation_vector(q_mul(q_conj(self.q_target), q_desired))
+            p_in = 1.0 / max(params["ATC_INPUT_TC"], 0.01)
+            cmd = tuple(cmd[i] + sqrt_controller(err[i], p_in, accel[i], dt) for i in range(3))
         w_t = self.rate_target
         for i in range(3):
             c = cmd[i]
@@ -193,6 +205,17 @@ def _lpf_alpha(cutoff_hz: float, dt: float) -> float:
     return dt / (dt + rc)
 
 
+def _rotation_vector(q: Quat) -> Vec3:
+    """The rotation vector [rad] (axis times angle, the short way) of a unit quaternion:
+    ``Quaternion::to_axis_angle``."""
+    w, x, y, z = q if q[0] >= 0.0 else (-q[0], -q[1], -q[2], -q[3])
+    n = math.sqrt(x * x + y * y + z * z)
+    if n < 1e-12:
+        return (2.0 * x, 2.0 * y, 2.0 * z)
+    k = 2.0 * math.atan2(n, w) / n
+    return (k * x, k * y, k * z)
+
+
 def _q_exp(w: list[float], dt: float) -> Quat:
     """The rotation of body rates ``w`` [rad/s] over ``dt`` as a quaternion."""
     rx, ry, rz = w[0] * dt, w[1] * dt, w[2] * dt
@@ -241,6 +264,7 @@ class ArduPilotAutopilot(Autopilot):
                  startup: Startup = FAST_STARTUP) -> None:
         self.startup = startup
         self.rate_controller = RateController(vehicle)
+        self._q_desired: Quat | None = None  # GUIDED's attitude command (None: rates)
         self._booted = False
         self._origin_announced = False
         self._position_announced = False
@@ -381,27 +405,22 @@ class ArduPilotAutopilot(Autopilot):
         sp = self._attitude_sp
         dt = OUTER_EVERY * PLANT_DT_S
         if self.t_s - sp.t_s > self.params["GUID_TIMEOUT"]:
-            # Time-out: roll/pitch level, yaw rate zero, climb rate zero.
-            yaw = yaw_of(meas.attitude_q)
+            # Time-out (mode_guided.cpp): input_euler_angle_roll_pitch_euler_rate_yaw(0, 0,
+            # 0): roll and pitch level, the yaw target held; climb rate zero.
+            yaw = yaw_of(self.rate_controller.q_target)
             q_level = (math.cos(0.5 * yaw), 0.0, 0.0, math.sin(0.5 * yaw))
-            g = self.builtin_cfg.pid
-            self._rate_cmd = px4_attitude_rates(meas.attitude_q, q_level, g.att_p_per_s, 0.0,
-                                                g.max_rate_rad_s)
+            self._rate_cmd, self._q_desired = ZERO3, q_level
             climb, u = 0.0, None
             self._att_echo = AttitudeTargetEcho(self.t_s, q_level, ZERO3, 0.5, 0)
         elif sp.attitude_q is not None:
-            # AC_AttitudeControl input_quaternion with the rates as feed-forward; the
-            # attitude P law is PX4's here (one attitude loop for both flavours).
-            g = self.builtin_cfg.pid
-            fb = px4_attitude_rates(meas.attitude_q, sp.attitude_q, g.att_p_per_s, 0.0,
-                                    g.max_rate_rad_s)
-            ff = sp.body_rates_rad_s
-            self._rate_cmd = (fb[0] + ff[0], fb[1] + ff[1], fb[2] + ff[2])
+            # set_angle -> AC_AttitudeControl::input_quaternion with the rates as its
+            # feed-forward (RateController.update).
+            self._rate_cmd, self._q_desired = sp.body_rates_rad_s, sp.attitude_q
             climb, u = sp.climb_rate_m_s, sp.thrust_normalized
-            self._att_echo = AttitudeTargetEcho(sp.t_s, sp.attitude_q, ff, sp.thrust_field,
-                                                sp.type_mask)
+            self._att_echo = AttitudeTargetEcho(sp.t_s, sp.attitude_q, sp.body_rates_rad_s,
+                                                sp.thrust_field, sp.type_mask)
         else:
-            self._rate_cmd = sp.body_rates_rad_s
+            self._rate_cmd, self._q_desired = sp.body_rates_rad_s, None
             climb, u = sp.climb_rate_m_s, sp.thrust_normalized
             self._att_echo = AttitudeTargetEcho(sp.t_s, NAN4, sp.body_rates_rad_s,
                                                 sp.thrust_field, sp.type_mask)
@@ -426,7 +445,10 @@ class ArduPilotAutopilot(Autopilot):
     no_position_text = "Arm: Need Position Estimate"
 
     def _rate_control(self, meas: Measurement) -> Vec3:
-        return self.rate_controller.update(self._rate_cmd, meas, self.params, PLANT_DT_S)
+        guided_attitude = (self.mode is Mode.OFFBOARD and self._position_sp is None
+                           and self._attitude_sp is not None)  # Autopilot.step's branch
+        q_d = self._q_desired if guided_attitude else None
+        return self.rate_controller.update(self._rate_cmd, meas, self.params, PLANT_DT_S, q_d)
 
     def _rate_applied(self, alloc) -> None:
         pass  # ArduPilot's PIDs take no torque feedback
