@@ -114,6 +114,51 @@ def test_ardupilot_guided_attitude_target_unit_q_flown_non_unit_refused():
     assert echo is not None and echo.thrust == 0.5 and echo.q == pytest.approx(q)
 
 
+# -- 1b. PX4's rate loop -------------------------------------------------------------------
+
+def test_px4_rate_gains_are_px4s_defaults_on_px4s_x500():
+    # GIVEN a vehicle with PX4's gz x500 numbers: Ixx = Iyy 0.0217, Izz 0.04 kg m^2, rotors at
+    #       (+-0.174, +-0.174) m (arm 0.174 sqrt 2), 8.55 N each, moment constant 0.016 m
+    import dataclasses
+
+    from sitl_plant.autopilot.px4 import RateController
+
+    x500 = dataclasses.replace(VEHICLE, mass_kg=2.0, inertia_kg_m2=(0.0217, 0.0217, 0.04),
+                               arm_length_m=0.174 * math.sqrt(2.0), torque_ratio_m=0.016,
+                               thrust_coeff_n_s2_rad2=8.55 / VEHICLE.rotor_speed_max_rad_s**2)
+    # THEN the gains are mc_rate_control_params.yaml's defaults
+    g = RateController.scaled_defaults(x500)
+    assert (g["MC_ROLLRATE_P"], g["MC_ROLLRATE_I"], g["MC_ROLLRATE_D"]) == pytest.approx(
+        (0.15, 0.2, 0.003), rel=1e-3)
+    assert (g["MC_YAWRATE_P"], g["MC_YAWRATE_I"], g["MC_YAWRATE_D"]) == pytest.approx(
+        (0.2, 0.1, 0.0), rel=1e-3)
+    # AND PX4's allocator normalization: a unit roll setpoint moves each of the 4 motors by
+    #     1/sqrt 2 of 8.55 N at 0.174 m: 4 0.174 8.55 / sqrt 2 = 4.208 N m
+    assert RateController(x500).torque_scale[0] == pytest.approx(4.208, abs=1e-3)
+
+
+def test_px4_rate_loop_follows_a_roll_rate_step_like_a_tuned_px4():
+    # GIVEN PX4 hovering in OFFBOARD on body rates (x390: 30 ms motors)
+    ap = _hovering("px4")
+    hover_u = VEHICLE.hover_thrust_linear
+    for _ in range(1200):  # proof of life, then OFFBOARD
+        ap.set_attitude_target(128, (0.0, 0.0, 0.0), hover_u)
+        ap.step()
+    assert ap.set_mode(Mode.OFFBOARD).result == RESULT_ACCEPTED
+    # WHEN the roll rate setpoint steps to 1 rad/s for 0.3 s
+    t0, trace = ap.t_s, []
+    for _ in range(300):
+        ap.set_attitude_target(128, (1.0, 0.0, 0.0), hover_u)
+        ap.step()
+        trace.append((ap.t_s - t0, ap.plant.body_rates_rad_s[0]))
+    # THEN it reaches 63 % in 35-75 ms (loop gain as PX4's defaults on the x500, 29 /s,
+    #      plus the 30 ms motors: about 34 + 30 ms) and overshoots by less than 15 %
+    t63 = next(t for t, w in trace if w >= 0.632)
+    assert 0.035 <= t63 <= 0.075, t63
+    assert max(w for _, w in trace) < 1.15
+    assert trace[-1][1] == pytest.approx(1.0, abs=0.1)
+
+
 # -- 2. echoed targets ------------------------------------------------------------------------
 
 def test_position_target_echo_builtin_hold_offboard_target_and_none_when_disarmed():
@@ -248,7 +293,7 @@ def test_failed_motor_4_while_hovering_yaws_and_loses_altitude():
     assert ap.fault_log[0].text == "Fault start: motor 4 at 0%"
 
 
-def test_weakened_motor_70_percent_flown_out_by_aneso_rate_loop():
+def test_weakened_motor_70_percent_flown_out_by_px4s_rate_loop():
     # GIVEN a hover at 3 m  WHEN motor 2 drops to 70 % for 3 s
     ap = _hovering("px4")
     ap.schedule_fault(parse_fault("motor:2:0.7@6.5+3"))
@@ -259,12 +304,13 @@ def test_weakened_motor_70_percent_flown_out_by_aneso_rate_loop():
         ap.run_for(0.01)
         max_tilt = max(max_tilt, math.degrees(tilt_angle_rad(ap.plant.attitude_q)))
         max_dz = max(max_dz, abs(ap.plant.position_m[2] + 3.0))
-    # THEN the ANESO rate loop estimates the lost torque as d_l: tilt stays < 8 deg
-    #      (seen: ~4 deg) and altitude within 0.3 m (seen: 0.16 m); the rates settle
+    # THEN PX4's rate PID integrates the lost torque away: tilt stays < 8 deg (seen:
+    #      6.3 deg) and altitude within 0.3 m (seen: 0.15 m); the rates settle
     assert max_tilt < 8.0 and max_dz < 0.3
     assert max(abs(w) for w in ap.plant.body_rates_rad_s) < 0.2
-    # and after the end (9.5 s) the motor is nominal again and the hold recovers
-    ap.run_for(2.0)
+    # and after the end (9.5 s) the motor is nominal again; the integrator that held the
+    # weak motor unwinds (a kick of ~0.4 m) and the hold is back within 0.2 m in 4 s
+    ap.run_for(4.0)
     assert ap.plant.motor_efficiency == (1.0, 1.0, 1.0, 1.0)
     assert math.dist(ap.plant.position_m, (0.0, 0.0, -3.0)) < 0.2
     assert [e.phase for e in ap.fault_log] == ["start", "end"]

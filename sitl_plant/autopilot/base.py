@@ -1,4 +1,4 @@
-"""What both emulated autopilots share: plant, sensors, rate loop, modes, arming, takeoff,
+"""What both emulated autopilots share: plant, sensors, mixer, modes, arming, takeoff,
 land, RTL, faults. Each autopilot's own rules (parameters, mode encoding, offboard/guided
 setpoint semantics, failsafes) are in ``px4.py`` and ``ardupilot.py``, which cite the
 autopilot's source they follow; :func:`sitl_plant.autopilot.make_autopilot` picks one.
@@ -7,11 +7,14 @@ Pure: no sockets, no clock. :meth:`Autopilot.step` advances simulated time by on
 step (1 ms); every time-out (setpoint loss, auto-disarm) is in simulated time, so the
 MAVLink server can run it in real time, accelerated, or in lockstep from a test.
 
-Per step, as ``sitl_plant.lockstep`` wires it: the sensors' measurement feeds the paper's
-rotational subsystem (``make_rate_loop("proposed", ...)``: ANESO (31) + (36)) and the G1
-allocation (7) at 1 kHz. The rate setpoint and normalized thrust come either from the
-offboard stream (PX4 OFFBOARD) or from the autopilot's own PX4-style position
-controller (``PidPositionController``, 250 Hz) for takeoff, hold, land and RTL.
+Per step: the sensors' measurement feeds the flavour's own rate controller (PX4's
+``mc_rate_control`` in ``px4.py``, ArduPilot's ``AC_AttitudeControl`` rate path in
+``ardupilot.py``; ``_rate_control``) and the allocation at 1 kHz. The rate setpoint and
+normalized thrust come either from the offboard stream (PX4 OFFBOARD, ArduPilot GUIDED)
+or from the autopilot's own PX4-style position controller (``PidPositionController``,
+250 Hz) for takeoff, hold, land and RTL. The allocation is still the paper's G1^-1 (7)
+with tilt-first desaturation (``offboard.control.allocation``), not PX4's control
+allocator or ArduPilot's AP_MotorsMatrix.
 Normalized thrust becomes newtons through the vehicle's true thrust curve, as an ESC and
 motor would; the built-in controller maps newtons back through its own thrust model,
 built from the flavour's parameters (MPC_THR_HOVER/THR_MDL_FAC or
@@ -19,7 +22,7 @@ MOT_THST_HOVER/MOT_THST_EXPO), so setting those changes behaviour.
 
 Attitude targets (SET_ATTITUDE_TARGET with the attitude used) are flown by PX4's
 attitude P law (``px4_attitude_rates``, MC_ROLL_P/MC_PITCH_P/MC_YAW_P 6.5/6.5/2.8) at
-250 Hz into the same rate loop. The built-in controllers use PX4's default gains
+250 Hz into the flavour's rate loop. The built-in controllers use PX4's default gains
 (``BUILTIN_PID_OVERRIDES``), not the ``[pid]`` gains tuned for the paper's 2 g circle.
 Faults (``offboard.config.faults``) are scheduled with :meth:`Autopilot.schedule_fault`.
 Disarmed, the rotors are commanded 0 and spin down through the plant's motor model, then
@@ -43,7 +46,7 @@ from typing import Any, ClassVar, NamedTuple
 from offboard.config.controller import load_controller_config
 from offboard.config.faults import FaultEvent, FaultKind, FaultLogEntry
 from offboard.control.allocation import Allocator
-from offboard.control.cascade import ControllerConfig, make_rate_loop
+from offboard.control.cascade import ControllerConfig
 from offboard.control.pid import PidPositionController
 from offboard.control.thrust_model import ThrustModel
 from offboard.mavlink.dialect import Flavor, Mode
@@ -201,9 +204,11 @@ class Autopilot:
     ``set_custom_mode``, ``set_attitude_target`` and the ``_attitude_control`` that flies
     it, and the small ``_*_denial`` / ``_*_mode`` rules).
 
-    ``cfg`` supplies the rate loop (the paper's rotational subsystem); the built-in
-    position and attitude controllers use :func:`builtin_controller_config` (PX4
-    defaults), available as ``builtin_cfg``.
+    ``cfg`` (the companion's controller configuration) decides nothing here any more:
+    each flavour runs its autopilot's own rate controller with the autopilot's
+    parameters; it is kept as ``cfg`` for callers. The built-in position and attitude
+    controllers use :func:`builtin_controller_config` (PX4 defaults), available as
+    ``builtin_cfg``.
 
     For the link layer (read-only): ``attitude_target`` and ``position_target`` (the
     targets being applied, to echo as ATTITUDE_TARGET / POSITION_TARGET_LOCAL_NED),
@@ -242,8 +247,6 @@ class Autopilot:
         self.measurement = self.sensors.measure()
         self.reported = self.measurement  # what telemetry reports (``[sensors]
         # telemetry_delay_s`` older than what the autopilot's own loops use)
-        self.rate_loop = make_rate_loop("proposed", cfg, vehicle.inertia_kg_m2,
-                                        vehicle.motor_time_constant_s)
         self.allocator = Allocator(rotor_geometry(vehicle))
         self.builtin_cfg = builtin_controller_config()
         self._specs = self.param_specs(vehicle)
@@ -626,12 +629,11 @@ class Autopilot:
                                      ThrustModel(self.vehicle.mass_kg, hover), gains)
 
     def _rate_control(self, meas: Measurement) -> Vec3:
-        """The inner loop: body torque [N m] for ``_rate_cmd`` (default: the paper's
-        rotational subsystem, ANESO (31) + (36))."""
-        return self.rate_loop.update(meas.gyro_rad_s, self._rate_cmd, PLANT_DT_S)
+        """The inner loop: body torque [N m] for ``_rate_cmd`` (the flavour's)."""
+        raise NotImplementedError
 
     def _rate_applied(self, alloc) -> None:
-        self.rate_loop.applied(alloc.torque_n_m, alloc.saturated)
+        """What the mixer did (``Allocation``), for the rate loop's anti-windup."""
 
     def _motor_outputs(self, rotor_speeds_rad_s: tuple[float, ...]) -> tuple[float, ...]:
         """Output stage and motors: each rotor's share of linear thrust (the mixer's) goes
@@ -673,7 +675,6 @@ class Autopilot:
     def _start_flying(self) -> None:
         self.airborne = True
         self._landed_since = None
-        self.rate_loop.reset(self.measurement.gyro_rad_s)
         self._pos_ctrl.reset()
 
     def _hold_here(self) -> None:

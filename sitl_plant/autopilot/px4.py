@@ -7,7 +7,10 @@ offboard availability ``HealthAndArmingChecks/checks/offboardCheck.cpp`` (a setp
 newer than COM_OF_LOSS_T, no minimum history); COM_OF_LOSS_T / COM_OBL_RC_ACT
 ``src/modules/commander/commander_params.c``; SET_ATTITUDE_TARGET
 ``src/modules/mavlink/mavlink_receiver.cpp``; takeoff/land speeds
-``mc_pos_control_params.c`` / ``land_detector``.
+``mc_pos_control_params.c`` / ``land_detector``; the body-rate loop
+``src/lib/rate_control/rate_control.cpp`` and ``MulticopterRateControl.cpp`` (yaw torque
+low-pass), its gains ``mc_rate_control_params.yaml``, the normalized torque's scale
+``ControlAllocationPseudoInverse.cpp``.
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ from offboard.types import Quat, Vec3
 from sitl_plant.autopilot.base import (
     NAN4,
     OUTER_EVERY,
+    PLANT_DT_S,
     RESULT_DENIED,
     RESULT_TEMPORARILY_REJECTED,
     RESULT_UNSUPPORTED,
@@ -44,6 +48,132 @@ _LOSS_ACTION: dict[int, Mode | None] = {
 }
 
 
+# PX4's gz x500 (Tools/simulation/gz/models/x500/model.sdf, read only): Ixx 0.0217,
+# Izz 0.04 kg m^2, rotors at (+-0.174, +-0.174) m, 8.55 N each at maxRotVelocity, moment
+# constant 0.016 m: the airframe PX4's default rate gains fly. Torque per unit of PX4's
+# normalized torque setpoint over inertia (RateController.torque_scale / I):
+X500_ROLL_AUTHORITY_RAD_S2 = 4.0 * 0.174 * 8.55 / math.sqrt(2.0) / 0.0217
+X500_YAW_AUTHORITY_RAD_S2 = 4.0 * 0.016 * 8.55 / 0.04
+RATE_PID_DEFAULTS = {  # mc_rate_control_params.yaml: (P, I, D, FF, K, INT_LIM)
+    "ROLL": (0.15, 0.2, 0.003, 0.0, 1.0, 0.3),
+    "PITCH": (0.15, 0.2, 0.003, 0.0, 1.0, 0.3),
+    "YAW": (0.2, 0.1, 0.0, 0.0, 1.0, 0.3),
+}
+_INT_LIM = {"ROLL": "MC_RR_INT_LIM", "PITCH": "MC_PR_INT_LIM", "YAW": "MC_YR_INT_LIM"}
+IMU_GYRO_CUTOFF_HZ = 40.0  # PX4 defaults: gyro low-pass, and of its derivative (D term)
+IMU_DGYRO_CUTOFF_HZ = 30.0
+MC_YAW_TQ_CUTOFF_HZ = 2.0
+
+
+class LowPass2p:
+    """PX4's ``math::LowPassFilter2p``: a second-order Butterworth low-pass by the
+    bilinear transform (pre-warped), at a fixed sample rate."""
+
+    def __init__(self, sample_hz: float, cutoff_hz: float) -> None:
+        fr = sample_hz / cutoff_hz
+        ohm = math.tan(math.pi / fr)
+        c = 1.0 + 2.0 * math.cos(math.pi / 4.0) * ohm + ohm * ohm
+        self.b0 = ohm * ohm / c
+        self.b1 = 2.0 * self.b0
+        self.a1 = 2.0 * (ohm * ohm - 1.0) / c
+        self.a2 = (1.0 - 2.0 * math.cos(math.pi / 4.0) * ohm + ohm * ohm) / c
+        self.reset(0.0)
+
+    def reset(self, value: float) -> None:
+        # delay elements for a steady input ``value`` (PX4's reset)
+        self._d1 = self._d2 = value / (self.b0 + self.b1 + self.b0)
+
+    def update(self, x: float) -> float:
+        d0 = x - self._d1 * self.a1 - self._d2 * self.a2
+        y = d0 * self.b0 + self._d1 * self.b1 + self._d2 * self.b0
+        self._d2, self._d1 = self._d1, d0
+        return y
+
+
+class RateController:
+    """PX4's multicopter body-rate path at the plant's 1 kHz: ``vehicle_angular_velocity``
+    (gyro low-passed at IMU_GYRO_CUTOFF, its derivative at IMU_DGYRO_CUTOFF),
+    ``RateControl::update`` (``src/lib/rate_control/rate_control.cpp``)::
+
+        torque = K P e + integral - K D d(rate)/dt + FF rate_sp,   e = rate_sp - rate
+
+    the integral ``K I e`` scaled by ``1 - (e / 400 deg/s)^2``, held against the
+    allocator's saturation in the direction that deepens it, within
+    ``MC_*_INT_LIM``; ``MulticopterRateControl`` low-passes the yaw torque at
+    MC_YAW_TQ_CUTOFF. The torque setpoint is normalized: PX4's control allocator
+    (``ControlAllocationPseudoInverse``, roll and pitch columns scaled so that one unit
+    moves each motor of a quad X by 1/sqrt(2) of its range, yaw so that the largest
+    entry is 1) turns it into ``torque_scale`` N m. Default gains: PX4's, carried over at
+    equal loop gain from PX4's x500 (``scaled_defaults``), as a user's tuning would."""
+
+    def __init__(self, vehicle: VehicleParams) -> None:
+        t_motor = vehicle.max_thrust_n / 4.0
+        a = vehicle.arm_moment_m
+        self.torque_scale = (4.0 * a * t_motor / math.sqrt(2.0),
+                             4.0 * a * t_motor / math.sqrt(2.0),
+                             4.0 * vehicle.torque_ratio_m * t_motor)
+        hz = 1.0 / PLANT_DT_S
+        self._gyro_f = [LowPass2p(hz, IMU_GYRO_CUTOFF_HZ) for _ in range(3)]
+        self._dgyro_f = [LowPass2p(hz, IMU_DGYRO_CUTOFF_HZ) for _ in range(3)]
+        self._yaw_f = LowPass2p(hz, MC_YAW_TQ_CUTOFF_HZ)
+        self.reset()
+
+    @staticmethod
+    def scaled_defaults(vehicle: VehicleParams) -> dict[str, float]:
+        """PX4's MC_*RATE_P/I/D for this vehicle: its defaults times the x500's control
+        authority over this vehicle's (torque per unit setpoint over inertia)."""
+        t_motor = vehicle.max_thrust_n / 4.0
+        ixx, iyy, izz = vehicle.inertia_kg_m2
+        roll = 4.0 * vehicle.arm_moment_m * t_motor / math.sqrt(2.0)
+        yaw = 4.0 * vehicle.torque_ratio_m * t_motor
+        scale = {"ROLL": X500_ROLL_AUTHORITY_RAD_S2 / (roll / ixx),
+                 "PITCH": X500_ROLL_AUTHORITY_RAD_S2 / (roll / iyy),
+                 "YAW": X500_YAW_AUTHORITY_RAD_S2 / (yaw / izz)}
+        out = {}
+        for axis, (p, i, d, _ff, _k, _lim) in RATE_PID_DEFAULTS.items():
+            k = scale[axis]
+            out.update({f"MC_{axis}RATE_P": round(p * k, 4), f"MC_{axis}RATE_I": round(i * k, 4),
+                        f"MC_{axis}RATE_D": round(d * k, 5)})
+        return out
+
+    def reset(self) -> None:
+        self._int = [0.0, 0.0, 0.0]
+        self._w_prev: list[float] | None = None
+        self.saturation = ((False, False, False), (False, False, False))  # (pos, neg)
+        self._yaw_f.reset(0.0)
+
+    def update(self, cmd: Vec3, gyro: Vec3, params: dict[str, float], dt: float,
+               landed: bool = False) -> Vec3:
+        """Body torque [N m] for the body-rate setpoint ``cmd`` [rad/s]."""
+        w = [self._gyro_f[i].update(gyro[i]) for i in range(3)]
+        if self._w_prev is None:
+            self._w_prev = w
+            for i in range(3):
+                self._dgyro_f[i].reset(0.0)
+        dw = [self._dgyro_f[i].update((w[i] - self._w_prev[i]) / dt) for i in range(3)]
+        self._w_prev = w
+        sat_pos, sat_neg = self.saturation
+        torque = []
+        for i, axis in enumerate(("ROLL", "PITCH", "YAW")):
+            k = params[f"MC_{axis}RATE_K"]
+            kp, ki, kd = (k * params[f"MC_{axis}RATE_P"], k * params[f"MC_{axis}RATE_I"],
+                          k * params[f"MC_{axis}RATE_D"])
+            e = cmd[i] - w[i]
+            torque.append(kp * e + self._int[i] - kd * dw[i] + params[f"MC_{axis}RATE_FF"]
+                          * cmd[i])
+            if not landed:
+                if sat_pos[i]:
+                    e = min(e, 0.0)
+                if sat_neg[i]:
+                    e = max(e, 0.0)
+                i_factor = max(0.0, 1.0 - (e / math.radians(400.0)) ** 2)
+                lim = params[_INT_LIM[axis]]
+                self._int[i] = max(-lim, min(lim, self._int[i] + i_factor * ki * e * dt))
+        torque[2] = self._yaw_f.update(torque[2])
+        s = self.torque_scale
+        return (torque[0] * s[0], torque[1] * s[1], torque[2] * s[2])
+
+
 @dataclass(frozen=True, slots=True)
 class RateSetpoint:
     """PX4 OFFBOARD SET_ATTITUDE_TARGET: body rates, or with ``attitude_q`` an attitude
@@ -57,12 +187,57 @@ class RateSetpoint:
 
 
 
+def rate_pid_specs(vehicle: VehicleParams) -> dict[str, ParamSpec]:
+    """mc_rate_control's parameters (ranges from mc_rate_control_params.yaml), the gains'
+    defaults scaled to the vehicle (``RateController.scaled_defaults``)."""
+    gains = RateController.scaled_defaults(vehicle)
+    specs = {}
+    for axis, (_p, _i, _d, ff, k, lim) in RATE_PID_DEFAULTS.items():
+        specs.update({
+            f"MC_{axis}RATE_P": ParamSpec(gains[f"MC_{axis}RATE_P"], 0.0, 0.6, False,
+                                          f"{axis.lower()} rate P"),
+            f"MC_{axis}RATE_I": ParamSpec(gains[f"MC_{axis}RATE_I"], 0.0, 1.0, False,
+                                          f"{axis.lower()} rate I"),
+            f"MC_{axis}RATE_D": ParamSpec(gains[f"MC_{axis}RATE_D"], 0.0, 0.01, False,
+                                          f"{axis.lower()} rate D"),
+            f"MC_{axis}RATE_FF": ParamSpec(ff, 0.0, 1.0, False, f"{axis.lower()} rate FF"),
+            f"MC_{axis}RATE_K": ParamSpec(k, 0.01, 5.0, False, f"{axis.lower()} rate K"),
+            _INT_LIM[axis]: ParamSpec(lim, 0.0, 1.0, False,
+                                      f"{axis.lower()} rate integrator limit"),
+        })
+    return specs
+
+
 class Px4Autopilot(Autopilot):
-    """PX4 multicopter (v1.15-ish commander and mavlink receiver)."""
+    """PX4 multicopter (v1.15-ish commander and mavlink receiver, mc_rate_control)."""
 
     flavor = Flavor.PX4
     initial_mode = Mode.POSCTL
     land_disarm_s = 2.0  # COM_DISARM_LAND
+
+    def __init__(self, vehicle: VehicleParams, *args, **kwargs) -> None:
+        self.rate_controller = RateController(vehicle)
+        super().__init__(vehicle, *args, **kwargs)
+
+    # -- inner loop: mc_rate_control (RateController) -------------------------------------
+
+    def _rate_control(self, meas: Measurement) -> Vec3:
+        return self.rate_controller.update(self._rate_cmd, meas.gyro_rad_s, self.params,
+                                           PLANT_DT_S, landed=not self.airborne)
+
+    def _rate_applied(self, alloc) -> None:
+        # control_allocator_status: an axis is saturated in the direction of its torque
+        # (the plant's allocator reports saturation for all axes at once)
+        if alloc.saturated:
+            tau = alloc.torque_n_m
+            self.rate_controller.saturation = (tuple(t > 0.0 for t in tau),
+                                               tuple(t < 0.0 for t in tau))
+        else:
+            self.rate_controller.saturation = ((False,) * 3, (False,) * 3)
+
+    def _start_flying(self) -> None:
+        super()._start_flying()
+        self.rate_controller.reset()
 
     @classmethod
     def param_specs(cls, vehicle: VehicleParams) -> dict[str, ParamSpec]:
@@ -81,6 +256,7 @@ class Px4Autopilot(Autopilot):
             "MC_ROLLRATE_MAX": ParamSpec(220.0, 0.0, 1800.0, False, "max roll rate, deg/s"),
             "MC_PITCHRATE_MAX": ParamSpec(220.0, 0.0, 1800.0, False, "max pitch rate, deg/s"),
             "MC_YAWRATE_MAX": ParamSpec(200.0, 0.0, 1800.0, False, "max yaw rate, deg/s"),
+            **rate_pid_specs(vehicle),
         }
 
     @property
