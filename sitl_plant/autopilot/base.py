@@ -20,10 +20,11 @@ motor would; the built-in controller maps newtons back through its own thrust mo
 built from the flavour's parameters (MPC_THR_HOVER/THR_MDL_FAC or
 MOT_THST_HOVER/MOT_THST_EXPO), so setting those changes behaviour.
 
-Attitude targets (SET_ATTITUDE_TARGET with the attitude used) are flown by PX4's
-attitude P law (``px4_attitude_rates``, MC_ROLL_P/MC_PITCH_P/MC_YAW_P 6.5/6.5/2.8) at
-250 Hz into the flavour's rate loop. The built-in controllers use PX4's default gains
-(``BUILTIN_PID_OVERRIDES``), not the ``[pid]`` gains tuned for the paper's 2 g circle.
+Attitude targets (SET_ATTITUDE_TARGET with the attitude used) are flown by the
+flavour's attitude law into its rate loop: PX4's P law (``px4_attitude_rates``,
+MC_ROLL_P/MC_PITCH_P/MC_YAW_P 6.5/6.5/2.8, 250 Hz), ArduPilot's ``input_quaternion``.
+The built-in controllers use PX4's default gains (``BUILTIN_PID_OVERRIDES``), not the
+``[pid]`` gains tuned for the paper's 2 g circle.
 Faults (``offboard.config.faults``) are scheduled with :meth:`Autopilot.schedule_fault`.
 Disarmed, the rotors are commanded 0 and spin down through the plant's motor model, then
 stop (``motor_efficiency`` 0, see :meth:`Autopilot._apply_motor_efficiency`).

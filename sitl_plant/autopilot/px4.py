@@ -60,6 +60,9 @@ RATE_PID_DEFAULTS = {  # mc_rate_control_params.yaml: (P, I, D, FF, K, INT_LIM)
     "YAW": (0.2, 0.1, 0.0, 0.0, 1.0, 0.3),
 }
 _INT_LIM = {"ROLL": "MC_RR_INT_LIM", "PITCH": "MC_PR_INT_LIM", "YAW": "MC_YR_INT_LIM"}
+_GAIN_KEYS = tuple((f"MC_{a}RATE_K", f"MC_{a}RATE_P", f"MC_{a}RATE_I", f"MC_{a}RATE_D",
+                    f"MC_{a}RATE_FF", _INT_LIM[a]) for a in ("ROLL", "PITCH", "YAW"))
+_I_FACTOR_RATE_RAD_S = math.radians(400.0)  # rate error at which the I gain reaches 0
 IMU_GYRO_CUTOFF_HZ = 40.0  # PX4 defaults: gyro low-pass, and of its derivative (D term)
 IMU_DGYRO_CUTOFF_HZ = 30.0
 MC_YAW_TQ_CUTOFF_HZ = 2.0
@@ -154,21 +157,20 @@ class RateController:
         self._w_prev = w
         sat_pos, sat_neg = self.saturation
         torque = []
-        for i, axis in enumerate(("ROLL", "PITCH", "YAW")):
-            k = params[f"MC_{axis}RATE_K"]
-            kp, ki, kd = (k * params[f"MC_{axis}RATE_P"], k * params[f"MC_{axis}RATE_I"],
-                          k * params[f"MC_{axis}RATE_D"])
+        for i, (k_key, p_key, i_key, d_key, ff_key, lim_key) in enumerate(_GAIN_KEYS):
+            k = params[k_key]
             e = cmd[i] - w[i]
-            torque.append(kp * e + self._int[i] - kd * dw[i] + params[f"MC_{axis}RATE_FF"]
-                          * cmd[i])
+            torque.append(k * (params[p_key] * e - params[d_key] * dw[i]) + self._int[i]
+                          + params[ff_key] * cmd[i])
             if not landed:
                 if sat_pos[i]:
                     e = min(e, 0.0)
                 if sat_neg[i]:
                     e = max(e, 0.0)
-                i_factor = max(0.0, 1.0 - (e / math.radians(400.0)) ** 2)
-                lim = params[_INT_LIM[axis]]
-                self._int[i] = max(-lim, min(lim, self._int[i] + i_factor * ki * e * dt))
+                i_factor = max(0.0, 1.0 - (e / _I_FACTOR_RATE_RAD_S) ** 2)
+                lim = params[lim_key]
+                self._int[i] = max(-lim, min(lim, self._int[i]
+                                             + i_factor * k * params[i_key] * e * dt))
         torque[2] = self._yaw_f.update(torque[2])
         s = self.torque_scale
         return (torque[0] * s[0], torque[1] * s[1], torque[2] * s[2])
