@@ -264,7 +264,6 @@ class ArduPilotAutopilot(Autopilot):
                  startup: Startup = FAST_STARTUP) -> None:
         self.startup = startup
         self.rate_controller = RateController(vehicle)
-        self._q_desired: Quat | None = None  # GUIDED's attitude command (None: rates)
         self._booted = False
         self._origin_announced = False
         self._position_announced = False
@@ -409,18 +408,18 @@ class ArduPilotAutopilot(Autopilot):
             # 0): roll and pitch level, the yaw target held; climb rate zero.
             yaw = yaw_of(self.rate_controller.q_target)
             q_level = (math.cos(0.5 * yaw), 0.0, 0.0, math.sin(0.5 * yaw))
-            self._rate_cmd, self._q_desired = ZERO3, q_level
+            self._rate_cmd, self._att_cmd = ZERO3, q_level
             climb, u = 0.0, None
             self._att_echo = AttitudeTargetEcho(self.t_s, q_level, ZERO3, 0.5, 0)
         elif sp.attitude_q is not None:
             # set_angle -> AC_AttitudeControl::input_quaternion with the rates as its
             # feed-forward (RateController.update).
-            self._rate_cmd, self._q_desired = sp.body_rates_rad_s, sp.attitude_q
+            self._rate_cmd, self._att_cmd = sp.body_rates_rad_s, sp.attitude_q
             climb, u = sp.climb_rate_m_s, sp.thrust_normalized
             self._att_echo = AttitudeTargetEcho(sp.t_s, sp.attitude_q, sp.body_rates_rad_s,
                                                 sp.thrust_field, sp.type_mask)
         else:
-            self._rate_cmd, self._q_desired = sp.body_rates_rad_s, None
+            self._rate_cmd, self._att_cmd = sp.body_rates_rad_s, None
             climb, u = sp.climb_rate_m_s, sp.thrust_normalized
             self._att_echo = AttitudeTargetEcho(sp.t_s, NAN4, sp.body_rates_rad_s,
                                                 sp.thrust_field, sp.type_mask)
@@ -445,10 +444,8 @@ class ArduPilotAutopilot(Autopilot):
     no_position_text = "Arm: Need Position Estimate"
 
     def _rate_control(self, meas: Measurement) -> Vec3:
-        guided_attitude = (self.mode is Mode.OFFBOARD and self._position_sp is None
-                           and self._attitude_sp is not None)  # Autopilot.step's branch
-        q_d = self._q_desired if guided_attitude else None
-        return self.rate_controller.update(self._rate_cmd, meas, self.params, PLANT_DT_S, q_d)
+        return self.rate_controller.update(self._rate_cmd, meas, self.params, PLANT_DT_S,
+                                           self._att_cmd)
 
     def _rate_applied(self, alloc) -> None:
         pass  # ArduPilot's PIDs take no torque feedback

@@ -265,6 +265,10 @@ class Autopilot:
         self._ref_z = 0.0
         self._ref_vz = 0.0
         self._rate_cmd: Vec3 = ZERO3
+        # An attitude command for the flavour's inner loop, with ``_rate_cmd`` as its
+        # feed-forward (ArduPilot's input_quaternion); None: ``_rate_cmd`` alone. Only the
+        # offboard attitude branch of :meth:`step` sets it.
+        self._att_cmd: Quat | None = None
         self._thrust_u = 0.0
         self._landed_since: float | None = None
         self._takeoff_target_z: float | None = None
@@ -306,6 +310,7 @@ class Autopilot:
         self.reported = meas if rep is None else rep
         rotor_cmd: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0)  # clamped to idle by the plant
         if self.armed and self.mode is Mode.OFFBOARD and self._position_sp is not None:
+            self._att_cmd = None
             if k % OUTER_EVERY == 0:
                 self._position_target_control(meas)
             fly = self.airborne
@@ -313,6 +318,7 @@ class Autopilot:
             self._attitude_control(k, meas)
             fly = self.airborne
         elif self.armed and self.airborne:
+            self._att_cmd = None
             if k % OUTER_EVERY == 0:
                 self._position_control(meas)
             fly = True
