@@ -19,6 +19,7 @@ import json
 import math
 import os
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -57,9 +58,12 @@ def sitl_process(tmp_path_factory):
 
 @pytest.fixture
 def sitl(sitl_process):
-    """The module's SITL, running (started here when the first test did not run)."""
+    """The module's SITL, running (started here when the first test did not run), the
+    vehicle disarmed on the ground with ArduPilot's defaults (but TEST_PARAMS)."""
     if sitl_process.proc is None:
         sitl_process.start()
+    else:
+        _on_the_ground_at_defaults(sitl_process)
     return sitl_process
 
 
@@ -388,6 +392,12 @@ def test_bundled_plant_agrees_with_real_sitl(sitl, tmp_path, profile, configure)
 # -- the pilot's ground station (serial 1) ------------------------------------------------
 
 class _gcs:
+    """A ground station on ArduPilot's serial 1 (system 255, component 190), as the pilot.
+
+    It leaves gracefully: a close with unread data in its receive buffer would send ArduPilot
+    a TCP reset, and ArduPilot's SITL UART then drops what it had not yet read of ours (a
+    command sent just before the close can be lost that way)."""
+
     def __init__(self, port: int) -> None:
         self.port = port
 
@@ -400,32 +410,78 @@ class _gcs:
         return self.m
 
     def __exit__(self, *exc) -> None:
+        sock = self.m.port
+        try:
+            sock.shutdown(socket.SHUT_WR)  # our FIN after everything we sent
+            sock.settimeout(0.2)
+            deadline = time.monotonic() + 2.0
+            while time.monotonic() < deadline and sock.recv(65536):
+                pass  # read to ArduPilot's end of stream, so nothing is left unread
+        except OSError:
+            pass
         self.m.close()
 
 
+def _command(m, component: int, command: int, params: tuple[float, ...], attempts: int = 3,
+             wait_s: float = 2.0) -> tuple[int, list[str]]:
+    """COMMAND_LONG to 1/``component`` as the MAVLink command protocol sends it (retried
+    with the confirmation field counting up while no ACK comes); the COMMAND_ACK result for
+    this command and the STATUSTEXTs from that component meanwhile."""
+    params = (*params, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)[:7]
+    texts: list[str] = []
+    for confirmation in range(attempts):
+        m.mav.command_long_send(1, component, command, confirmation, *params)
+        deadline = time.monotonic() + wait_s
+        while time.monotonic() < deadline:
+            msg = m.recv_match(type=["COMMAND_ACK", "STATUSTEXT"], blocking=True, timeout=0.5)
+            if msg is None or msg.get_srcSystem() != 1 or msg.get_srcComponent() != component:
+                continue
+            if msg.get_type() == "STATUSTEXT":
+                texts.append(msg.text)
+            elif msg.command == command:
+                return msg.result, texts
+    pytest.fail(f"no COMMAND_ACK for command {command} from 1/{component} after {attempts} "
+                f"attempts {wait_s:g} s apart")
+
+
 def _gcs_set_mode(port: int, custom_mode: int) -> None:
+    """MAV_CMD_DO_SET_MODE, accepted, and the autopilot's HEARTBEAT showing the mode."""
     with _gcs(port) as m:
-        m.mav.command_long_send(1, 1, 176, 0, 1, custom_mode, 0, 0, 0, 0, 0)
-        ack = m.recv_match(type="COMMAND_ACK", blocking=True, timeout=5)
-        assert ack is not None and ack.result == 0
+        result, _ = _command(m, 1, 176, (1, custom_mode))
+        assert result == 0, f"DO_SET_MODE {custom_mode}: MAV_RESULT {result}"
+        deadline = time.monotonic() + 5.0
+        while time.monotonic() < deadline:
+            hb = m.recv_match(type="HEARTBEAT", blocking=True, timeout=1)
+            if hb is not None and hb.get_srcComponent() == 1 and hb.custom_mode == custom_mode:
+                return
+        pytest.fail(f"ArduPilot accepted mode {custom_mode} but its HEARTBEAT does not show it")
 
 
 def _gcs_command(port: int, command: int, param1: float) -> tuple[int, list[str]]:
     """COMMAND_LONG from the ground station to the companion (1/191), through ArduPilot;
     the companion's COMMAND_ACK result and its STATUSTEXTs."""
     with _gcs(port) as m:
-        m.mav.command_long_send(1, 191, command, 0, param1, 0, 0, 0, 0, 0, 0)
-        texts = []
-        deadline = time.monotonic() + 5.0
-        while time.monotonic() < deadline:
-            msg = m.recv_match(type=["COMMAND_ACK", "STATUSTEXT"], blocking=True, timeout=1)
-            if msg is None or msg.get_srcComponent() != 191:
-                continue
-            if msg.get_type() == "STATUSTEXT":
-                texts.append(msg.text)
-            elif msg.command == command:
-                return msg.result, texts
-    pytest.fail(f"no COMMAND_ACK for {command} from the companion through ArduPilot")
+        return _command(m, 191, command, (param1,))
+
+
+def _armed(m) -> bool:
+    while True:
+        hb = m.recv_match(type="HEARTBEAT", blocking=True, timeout=5)
+        assert hb is not None, "no HEARTBEAT from ArduPilot"
+        if hb.get_srcComponent() == 1:
+            return bool(hb.base_mode & mavutil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+
+
+def _on_the_ground_at_defaults(sitl: ArduPilotSitl) -> None:
+    """Undo what an earlier test may have left when it failed mid-flight (armed, in the
+    air, parameters as --configure set them), so that no test depends on another passing."""
+    if sitl.proc.poll() is not None:
+        pytest.fail(f"ArduPilot SITL exited (rc {sitl.proc.returncode}): "
+                    f"{sitl.output()[-2000:]}")
+    with _gcs(sitl.gcs_port) as m:
+        if _armed(m):
+            _land_and_wait(m)
+        _restore_defaults(m)
 
 
 def _fresh(m, kind: str):
@@ -450,19 +506,25 @@ ARDUPILOT_DEFAULTS = {"GUID_TIMEOUT": 3.0, "ATC_ANGLE_BOOST": 1.0, "ATC_ACCEL_R_
 def _restore_defaults(m) -> None:
     """After a flight that ended armed (--restore-params then refuses, rightly)."""
     for name, value in ARDUPILOT_DEFAULTS.items():
-        m.mav.param_set_send(1, 1, name.encode(), value, mavutil.mavlink.MAV_PARAM_TYPE_REAL32)
-        deadline = time.monotonic() + 5.0
-        while time.monotonic() < deadline:
-            v = m.recv_match(type="PARAM_VALUE", blocking=True, timeout=1)
-            if v is not None and v.param_id == name:
-                assert v.param_value == value
-                break
+        for _attempt in range(3):  # PARAM_SET is retried while no PARAM_VALUE answers
+            m.mav.param_set_send(1, 1, name.encode(), value,
+                                 mavutil.mavlink.MAV_PARAM_TYPE_REAL32)
+            deadline = time.monotonic() + 2.0
+            while time.monotonic() < deadline:
+                v = m.recv_match(type="PARAM_VALUE", blocking=True, timeout=0.5)
+                if v is not None and v.param_id == name:
+                    assert v.param_value == value
+                    break
+            else:
+                continue
+            break
         else:
             pytest.fail(f"no PARAM_VALUE for {name}")
 
 
 def _land_and_wait(m, timeout_s: float = 60.0) -> None:
-    m.mav.command_long_send(1, 1, 176, 0, 1, 9, 0, 0, 0, 0, 0)  # LAND
+    result, _ = _command(m, 1, 176, (1, 9))  # LAND
+    assert result == 0, f"LAND: MAV_RESULT {result}"
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         hb = m.recv_match(type="HEARTBEAT", blocking=True, timeout=2)
