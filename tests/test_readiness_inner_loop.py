@@ -134,13 +134,13 @@ def test_plant_output_stage_inverts_the_autopilots_curve_not_the_true_one():
 
     v = load_vehicle("x390")  # true curve f = 0.65, r_max 1400 rad/s
     ap = make_autopilot("px4", v, load_controller_config())
-    w = 1400.0 * math.sqrt(0.2832)  # the mixer asks a rotor for 28.32 % of its thrust
+    asked = (0.2832,) * 4  # the mixer asks each motor for 28.32 % of its thrust
     # THR_MDL_FAC = f: the inversion is exact, the rotor gets what the mixer asked
-    assert ap._motor_outputs((w,) * 4)[0] == pytest.approx(w)
+    assert ap._motor_outputs(asked)[0] == pytest.approx(1400.0 * math.sqrt(0.2832))
     # THR_MDL_FAC = 0 (linear model of a curved motor): actuator a = 0.2832, true thrust
     # 0.65 a^2 + 0.35 a = 0.1513 of the maximum: 53 % of what was asked
     assert ap.set_param("THR_MDL_FAC", 0.0)
-    out = ap._motor_outputs((w,) * 4)[0]
+    out = ap._motor_outputs(asked)[0]
     assert (out / 1400.0) ** 2 == pytest.approx(0.65 * 0.2832**2 + 0.35 * 0.2832, rel=1e-9)
 
 

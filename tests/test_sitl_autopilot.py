@@ -137,6 +137,25 @@ def test_px4_rate_gains_are_px4s_defaults_on_px4s_x500():
     assert RateController(x500).torque_scale[0] == pytest.approx(4.208, abs=1e-3)
 
 
+def test_px4_attitude_law_is_mc_att_controls_with_its_defaults():
+    # GIVEN PX4's defaults: MC_ROLL_P 6.5, MC_YAW_P 2.8, MC_YAW_WEIGHT 0.4, MC_ROLLRATE_MAX
+    #       220 deg/s (mc_att_control_params.c)
+    from sitl_plant.autopilot.px4 import attitude_control
+
+    params = make_autopilot("px4", VEHICLE, CFG, seed=0).params
+    level = (1.0, 0.0, 0.0, 0.0)
+    # THEN a 0.1 rad roll error asks 6.5 x 2 sin(0.05) rad/s of roll rate, nothing else
+    roll = attitude_control(level, q_from_euler(0.1, 0.0, 0.0), 0.0, params)
+    assert roll == pytest.approx((6.5 * 2 * math.sin(0.05), 0.0, 0.0), abs=1e-12)
+    # AND a 0.2 rad yaw error: the weight takes 0.4 of the angle and P is divided by it,
+    #     7 x 2 sin(0.04) = 0.560 rad/s (small-angle: MC_YAW_P x error)
+    yaw = attitude_control(level, q_from_euler(0.0, 0.0, 0.2), 0.0, params)
+    assert yaw == pytest.approx((0.0, 0.0, 2.8 / 0.4 * 2 * math.sin(0.04)), abs=1e-12)
+    # AND a 1 rad roll error is limited to 220 deg/s; the yaw-rate feed-forward adds
+    big = attitude_control(level, q_from_euler(1.0, 0.0, 0.0), 0.5, params)
+    assert big == pytest.approx((math.radians(220.0), 0.0, 0.5), abs=1e-12)
+
+
 def test_px4_rate_loop_follows_a_roll_rate_step_like_a_tuned_px4():
     # GIVEN PX4 hovering in OFFBOARD on body rates (x390: 30 ms motors)
     ap = _hovering("px4")

@@ -3,8 +3,10 @@
 
 Followed from ArduPilot's code (``ArduCopter/mode.h`` mode numbers,
 ``ArduCopter/GCS_MAVLink_Copter.cpp`` SET_ATTITUDE_TARGET handling, ``mode_guided.cpp``
-timeouts and takeoff), as cited in ``../shared/PROTOCOL_NOTES.md``; the reference it is
-checked against is real ArduCopter SITL (``../shared/ardupilot-sitl/``).
+timeouts and takeoff), as cited in ``../shared/PROTOCOL_NOTES.md``; the rate path
+``AC_AttitudeControl.cpp`` / ``AC_AttitudeControl_Multi.cpp`` / ``AC_PID.cpp``; the mixer
+``AP_Motors/AP_MotorsMatrix.cpp`` (``output_armed_stabilizing``, quad X factors); the
+reference it is checked against is real ArduCopter SITL (``../shared/ardupilot-sitl/``).
 """
 
 from __future__ import annotations
@@ -86,6 +88,89 @@ RATE_PID_DEFAULTS = {  # (P, I, D, IMAX, FLTT, FLTD) as ArduCopter SITL reports 
 }
 
 
+# AP_MotorsMatrix::setup_quad_matrix, MOTOR_FRAME_TYPE_X: motors at 45, -135, -45, 135 deg
+# (CCW, CCW, CW, CW: the plant's order), roll factor cos(angle + 90), pitch cos(angle),
+# yaw +-1, then normalise_rpy_factors to a largest magnitude of 0.5 per axis.
+ROLL_FACTOR = (-0.5, 0.5, 0.5, -0.5)
+PITCH_FACTOR = (0.5, -0.5, 0.5, -0.5)
+YAW_FACTOR = (0.5, 0.5, -0.5, -0.5)
+
+
+@dataclass(frozen=True, slots=True)
+class MotorLimits:
+    """``AP_Motors::limit``: what the mixer could not give this loop (the rate PIDs' I
+    term only shrinks on a limited axis)."""
+
+    roll: bool = False
+    pitch: bool = False
+    yaw: bool = False
+    throttle_lower: bool = False
+    throttle_upper: bool = False
+
+
+NO_LIMITS = MotorLimits()
+
+
+def output_armed_stabilizing(roll: float, pitch: float, yaw: float, throttle: float,
+                             throttle_avg_max: float, yaw_headroom: float,
+                             throttle_thrust_max: float = 1.0
+                             ) -> tuple[tuple[float, ...], MotorLimits]:
+    """``AP_MotorsMatrix::output_armed_stabilizing`` (no lost-motor thrust boost; the
+    battery and air-density compensation gain 1): roll, pitch, yaw (-1..1) and throttle
+    (0..1) to each motor's linear thrust (0..1; ``thr_lin.thrust_to_actuator`` applies
+    MOT_THST_EXPO after it).
+
+    Yaw gets the room left at the best throttle for roll and pitch (``min(0.5,
+    throttle_avg_max)``), but at least ``yaw_headroom`` (MOT_YAW_HEADROOM / 1000); when
+    roll, pitch and yaw span more than the full range they are scaled together to fit;
+    throttle is then raised no higher than needed to keep the lowest motor at 0, and
+    lowered below the demand when the highest motor would pass 1 (attitude before
+    thrust)."""
+    throttle_lower = throttle_upper = limit_yaw = False
+    if throttle <= 0.0:
+        throttle, throttle_lower = 0.0, True
+    if throttle >= throttle_thrust_max:
+        throttle, throttle_upper = throttle_thrust_max, True
+    throttle_avg_max = min(max(throttle_avg_max, throttle), throttle_thrust_max)
+    best_rpy = min(0.5, throttle_avg_max)
+    rp = [roll * ROLL_FACTOR[i] + pitch * PITCH_FACTOR[i] for i in range(4)]
+    yaw_allowed = 1.0
+    for i in range(4):
+        at_best = best_rpy + rp[i]
+        room = 1.0 - at_best if yaw * YAW_FACTOR[i] > 0.0 else at_best
+        yaw_allowed = min(yaw_allowed, max(room, 0.0) / abs(YAW_FACTOR[i]))
+    yaw_allowed = max(yaw_allowed, yaw_headroom)
+    if abs(yaw) > yaw_allowed:
+        yaw = max(-yaw_allowed, min(yaw_allowed, yaw))
+        limit_yaw = True
+    rpy = [rp[i] + yaw * YAW_FACTOR[i] for i in range(4)]
+    rpy_low = min(1.0, *rpy)
+    rpy_high = max(-1.0, *rpy)
+    rpy_scale = 1.0
+    if rpy_high - rpy_low > 1.0:
+        rpy_scale = 1.0 / (rpy_high - rpy_low)
+    if throttle_avg_max + rpy_low < 0.0:
+        rpy_scale = min(rpy_scale, -throttle_avg_max / rpy_low)
+    rpy_high *= rpy_scale
+    rpy_low *= rpy_scale
+    best_rpy = -rpy_low
+    thr_adj = throttle - best_rpy
+    limit_rp = False
+    if rpy_scale < 1.0:  # the whole range is used by roll, pitch and yaw
+        limit_rp = limit_yaw = True
+        if thr_adj > 0.0:
+            throttle_upper = True
+        thr_adj = 0.0
+    elif thr_adj < 0.0:  # throttle cannot be reduced to the demand
+        thr_adj = 0.0
+    elif thr_adj > 1.0 - (best_rpy + rpy_high):  # nor increased to it
+        thr_adj = 1.0 - (best_rpy + rpy_high)
+        throttle_upper = True
+    base = best_rpy + thr_adj
+    return (tuple(base + rpy_scale * x for x in rpy),
+            MotorLimits(limit_rp, limit_rp, limit_yaw, throttle_lower, throttle_upper))
+
+
 class RateController:
     """ArduPilot's body-rate path (``AC_AttitudeControl::input_rate_bf_roll_pitch_yaw``,
     ``attitude_controller_run_quat``, ``AC_AttitudeControl_Multi::rate_controller_run``)
@@ -102,9 +187,11 @@ class RateController:
        adds ``sqrt_controller(error, ATC_ANG_*_P, clamp(ACCEL/2, ...))``: rate commands are
        flown with attitude hold;
     3. rate PIDs (``ATC_RAT_*_P/I/D/IMAX``, target and derivative low-passed at
-       ``ATC_RAT_*_FLTT``/``FLTD``), output -1..1 per axis, which the mixer turns into
-       torque with its factors (+-0.5 per motor): roll/pitch torque ``out * 2 a T_motor``
-       (``a`` the roll/pitch lever), yaw ``out * 2 c_r T_motor``.
+       ``ATC_RAT_*_FLTT``/``FLTD``; the I term held on an axis the mixer limited),
+       output nominally -1..1 per axis (not clamped: the mixer scales what does not fit),
+       which :func:`output_armed_stabilizing` turns into motor thrust with its factors
+       (+-0.5 per motor): unsaturated, roll/pitch torque ``out * 2 a T_motor`` (``a`` the
+       roll/pitch lever), yaw ``out * 2 c_r T_motor`` (``torque_scale``).
     """
 
     def __init__(self, vehicle: VehicleParams) -> None:
@@ -115,6 +202,7 @@ class RateController:
         self.reset()
 
     def reset(self, attitude_q: Quat = (1.0, 0.0, 0.0, 0.0)) -> None:
+        self.limits = NO_LIMITS  # the mixer's, from the previous loop
         self.rate_target: list[float] = [0.0, 0.0, 0.0]
         self.q_target = attitude_q
         self._integ = [0.0, 0.0, 0.0]
@@ -124,9 +212,10 @@ class RateController:
 
     def update(self, cmd: Vec3, meas: Measurement, params: dict[str, float],
                dt: float, q_desired: Quat | None = None) -> Vec3:
-        """Body torque [N m] for the body-rate command ``cmd`` [rad/s]; with
-        ``q_desired`` (body FRD -> NED) an attitude command with ``cmd`` as its
-        feed-forward (``input_quaternion``)."""
+        """Roll, pitch, yaw outputs (the mixer's inputs, nominally -1..1; ``torque_scale``
+        N m per unit while no motor saturates) for the body-rate command ``cmd``
+        [rad/s]; with ``q_desired`` (body FRD -> NED) an attitude command with ``cmd`` as
+        its feed-forward (``input_quaternion``)."""
         accel = (params["ATC_ACCEL_R_MAX"] * CDEG, params["ATC_ACCEL_P_MAX"] * CDEG,
                  params["ATC_ACCEL_Y_MAX"] * CDEG)
         rmax = (params["ATC_RATE_R_MAX"], params["ATC_RATE_P_MAX"], params["ATC_RATE_Y_MAX"])
@@ -161,6 +250,8 @@ class RateController:
             a_lim = min(hi, max(lo, 0.5 * accel[i])) if accel[i] > 0.0 else 0.0
             rate_sp.append(w_t[i] + sqrt_controller(err[i], ang_p[i], a_lim, dt))
         # Rate PIDs (AC_PID::update_all): filtered target, derivative on the error.
+        limits = self.limits
+        limited = (limits.roll, limits.pitch, limits.yaw)
         out = []
         for i, axis in enumerate(("RLL", "PIT", "YAW")):
             kp, ki, kd = (params[f"ATC_RAT_{axis}_P"], params[f"ATC_RAT_{axis}_I"],
@@ -172,10 +263,12 @@ class RateController:
             e = self._tgt_f[i] - meas.gyro_rad_s[i]
             self._d_f[i] += a_d * ((e - self._err_prev[i]) / dt - self._d_f[i])
             self._err_prev[i] = e
-            self._integ[i] = max(-imax, min(imax, self._integ[i] + ki * e * dt))
-            out.append(max(-1.0, min(1.0, kp * e + self._integ[i] + kd * self._d_f[i])))
-        s = self.torque_scale
-        return (out[0] * s[0], out[1] * s[1], out[2] * s[2])
+            # AC_PID::update_i: on an axis the mixer limited, the I term may only shrink
+            integ = self._integ[i]
+            if not limited[i] or integ * e < 0.0:
+                self._integ[i] = max(-imax, min(imax, integ + ki * e * dt))
+            out.append(kp * e + self._integ[i] + kd * self._d_f[i])
+        return (out[0], out[1], out[2])
 
 
 def sqrt_controller(error: float, p: float, second_ord_lim: float, dt: float) -> float:
@@ -330,6 +423,11 @@ class ArduPilotAutopilot(Autopilot):
                for axis, gains in RATE_PID_DEFAULTS.items()
                for (k, hi), v in zip((("P", 2.0), ("I", 2.0), ("D", 0.1), ("IMAX", 1.0),
                                       ("FLTT", 100.0), ("FLTD", 100.0)), gains, strict=True)},
+            # AP_MotorsMatrix / AC_AttitudeControl_Multi: the mixer's priorities
+            "MOT_YAW_HEADROOM": ParamSpec(200, 0, 1000, True,
+                                          "yaw headroom the mixer keeps, in 1/1000"),
+            "ATC_THR_MIX_MAX": ParamSpec(0.5, 0.5, 0.9, False,
+                                         "throttle vs attitude priority in flight"),
         }
 
     @property
@@ -447,8 +545,17 @@ class ArduPilotAutopilot(Autopilot):
         return self.rate_controller.update(self._rate_cmd, meas, self.params, PLANT_DT_S,
                                            self._att_cmd)
 
-    def _rate_applied(self, alloc) -> None:
-        pass  # ArduPilot's PIDs take no torque feedback
+    def _mix(self, thrust: float, control: Vec3) -> tuple[float, ...]:
+        # AC_AttitudeControl_Multi::get_throttle_avg_max: how far the mixer may raise the
+        # average throttle for roll and pitch, towards hover by ATC_THR_MIX_MAX (the mix
+        # ArduCopter's update_throttle_mix sets in flight with no descent demanded)
+        mix = self.params["ATC_THR_MIX_MAX"]
+        avg_max = max(thrust, thrust * max(0.0, 1.0 - mix) + self.params["MOT_THST_HOVER"] * mix)
+        motors, limits = output_armed_stabilizing(
+            control[0], control[1], control[2], thrust, avg_max,
+            self.params["MOT_YAW_HEADROOM"] * 0.001)
+        self.rate_controller.limits = limits
+        return motors
 
     def motors_held(self) -> bool:
         return self.t_s - self.armed_at_s < ARMING_DELAY_S

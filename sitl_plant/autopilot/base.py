@@ -9,12 +9,12 @@ MAVLink server can run it in real time, accelerated, or in lockstep from a test.
 
 Per step: the sensors' measurement feeds the flavour's own rate controller (PX4's
 ``mc_rate_control`` in ``px4.py``, ArduPilot's ``AC_AttitudeControl`` rate path in
-``ardupilot.py``; ``_rate_control``) and the allocation at 1 kHz. The rate setpoint and
-normalized thrust come either from the offboard stream (PX4 OFFBOARD, ArduPilot GUIDED)
-or from the autopilot's own PX4-style position controller (``PidPositionController``,
-250 Hz) for takeoff, hold, land and RTL. The allocation is still the paper's G1^-1 (7)
-with tilt-first desaturation (``offboard.control.allocation``), not PX4's control
-allocator or ArduPilot's AP_MotorsMatrix.
+``ardupilot.py``; ``_rate_control``) and the flavour's own mixer at 1 kHz (PX4's
+``ControlAllocationSequentialDesaturation``, ArduPilot's ``AP_MotorsMatrix``; ``_mix``),
+which hands each motor its share of linear thrust. The rate setpoint and normalized
+thrust come either from the offboard stream (PX4 OFFBOARD, ArduPilot GUIDED) or from the
+autopilot's own PX4-style position controller (``PidPositionController``, 250 Hz) for
+takeoff, hold, land and RTL.
 Normalized thrust becomes newtons through the vehicle's true thrust curve, as an ESC and
 motor would; the built-in controller maps newtons back through its own thrust model,
 built from the flavour's parameters (MPC_THR_HOVER/THR_MDL_FAC or
@@ -46,13 +46,12 @@ from typing import Any, ClassVar, NamedTuple
 
 from offboard.config.controller import load_controller_config
 from offboard.config.faults import FaultEvent, FaultKind, FaultLogEntry
-from offboard.control.allocation import Allocator
 from offboard.control.cascade import ControllerConfig
 from offboard.control.pid import PidPositionController
 from offboard.control.thrust_model import ThrustModel
 from offboard.mavlink.dialect import Flavor, Mode
 from offboard.types import ZERO3, Quat, Reference, Vec3
-from sitl_plant.lockstep import measured_state, rotor_geometry
+from sitl_plant.lockstep import measured_state
 from sitl_plant.physics import (
     GustEvent,
     Measurement,
@@ -248,7 +247,6 @@ class Autopilot:
         self.measurement = self.sensors.measure()
         self.reported = self.measurement  # what telemetry reports (``[sensors]
         # telemetry_delay_s`` older than what the autopilot's own loops use)
-        self.allocator = Allocator(rotor_geometry(vehicle))
         self.builtin_cfg = builtin_controller_config()
         self._specs = self.param_specs(vehicle)
         self.params: dict[str, float] = {k: s.default for k, s in self._specs.items()}
@@ -325,13 +323,11 @@ class Autopilot:
         else:
             fly = False
         if fly:
-            tau = self._rate_control(meas)
+            control = self._rate_control(meas)
             # Setpoint thrust is linear thrust, a fraction of the maximum (both autopilots);
             # the mixer splits it, then the output stage applies the thrust curve per motor.
-            thrust_n = self.vehicle.max_thrust_n * min(1.0, max(0.0, self._thrust_u))
-            alloc = self.allocator.allocate(thrust_n, tau)
-            self._rate_applied(alloc)
-            rotor_cmd = self._motor_outputs(alloc.rotor_speeds_rad_s)
+            motors = self._mix(min(1.0, max(0.0, self._thrust_u)), control)
+            rotor_cmd = self._motor_outputs(motors)
         if not self.armed and not self._spun_down:
             self._apply_motor_efficiency()
         self.wind.step(PLANT_DT_S)
@@ -636,28 +632,38 @@ class Autopilot:
                                      ThrustModel(self.vehicle.mass_kg, hover), gains)
 
     def _rate_control(self, meas: Measurement) -> Vec3:
-        """The inner loop: body torque [N m] for ``_rate_cmd`` (the flavour's)."""
+        """The inner loop: the flavour's roll, pitch, yaw torque outputs for ``_rate_cmd``
+        (or ``_att_cmd``), in its own normalized units (what its mixer takes)."""
         raise NotImplementedError
 
-    def _rate_applied(self, alloc) -> None:
-        """What the mixer did (``Allocation``), for the rate loop's anti-windup."""
+    def _mix(self, thrust: float, control: Vec3) -> tuple[float, ...]:
+        """The flavour's mixer: collective linear thrust (0..1 of the maximum) and the rate
+        loop's outputs to each motor's linear thrust (0..1 of one motor's maximum), in the
+        plant's motor order (1 front right CCW, 2 rear left CCW, 3 front left CW, 4 rear
+        right CW: PX4's quad X and ArduPilot's MOTOR_FRAME_TYPE_X number them alike). It
+        reports what it could not give to the rate loop (anti-windup)."""
+        raise NotImplementedError
 
-    def _motor_outputs(self, rotor_speeds_rad_s: tuple[float, ...]) -> tuple[float, ...]:
-        """Output stage and motors: each rotor's share of linear thrust (the mixer's) goes
+    def _motor_outputs(self, motor_thrust: tuple[float, ...]) -> tuple[float, ...]:
+        """Output stage and motors: each motor's share of linear thrust (the mixer's) goes
         through the autopilot's inverse thrust curve (``_curve_param``) to an actuator
         command, which the motor turns into thrust by its *true* curve
-        (``VehicleParams.thrust_fraction``). Rotor speeds out [rad/s]; linear when the
-        parameter matches the motors, off by the mismatch when it does not."""
+        (``VehicleParams.thrust_fraction``). Rotor speeds out [rad/s] (the plant holds a
+        spinning motor at its idle speed); linear when the parameter matches the motors,
+        off by the mismatch when it does not."""
         p = self._curve_param()
         v = self.vehicle
-        if p == v.thrust_curve_factor:
-            return rotor_speeds_rad_s
         w_max = v.rotor_speed_max_rad_s
+        if p == v.thrust_curve_factor:
+            return tuple(w_max * math.sqrt(min(1.0, max(0.0, r))) for r in motor_thrust)
         b = 1.0 - p
         out = []
-        for w in rotor_speeds_rad_s:
-            r = (w / w_max) ** 2  # linear thrust fraction asked of this motor
-            a = 2.0 * r / (b + math.sqrt(max(0.0, b * b + 4.0 * p * r)))  # p a^2 + b a = r
+        for r in motor_thrust:
+            if r <= 0.0:
+                out.append(0.0)
+                continue
+            r = min(1.0, r)  # linear thrust fraction asked of this motor
+            a = 2.0 * r / (b + math.sqrt(b * b + 4.0 * p * r))  # p a^2 + b a = r
             out.append(w_max * math.sqrt(max(0.0, v.thrust_fraction(min(1.0, a)))))
         return tuple(out)
 

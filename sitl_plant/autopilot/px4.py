@@ -9,8 +9,10 @@ newer than COM_OF_LOSS_T, no minimum history); COM_OF_LOSS_T / COM_OBL_RC_ACT
 ``src/modules/mavlink/mavlink_receiver.cpp``; takeoff/land speeds
 ``mc_pos_control_params.c`` / ``land_detector``; the body-rate loop
 ``src/lib/rate_control/rate_control.cpp`` and ``MulticopterRateControl.cpp`` (yaw torque
-low-pass), its gains ``mc_rate_control_params.yaml``, the normalized torque's scale
-``ControlAllocationPseudoInverse.cpp``.
+low-pass), its gains ``mc_rate_control_params.yaml``; the mixer
+``src/modules/control_allocator/ControlAllocation/ControlAllocationSequentialDesaturation.cpp``
+(MC_AIRMODE 0) on ``ControlAllocationPseudoInverse.cpp``'s normalized matrix, its
+saturation fed back as ``ControlAllocator.cpp`` publishes ``control_allocator_status``.
 """
 
 from __future__ import annotations
@@ -18,8 +20,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from offboard.control.pid import px4_attitude_rates
-from offboard.control.rotation import q_normalize
+from offboard.control.rotation import cross, dot, q_body_z, q_conj, q_mul, q_normalize, q_rotate_inv
 from offboard.mavlink.dialect import PX4_MODES, Flavor, Mode, px4_custom_mode
 from offboard.types import Quat, Vec3
 from sitl_plant.autopilot.base import (
@@ -93,6 +94,137 @@ class LowPass2p:
         return y
 
 
+# ControlAllocationPseudoInverse's mix for a quad X in PX4's motor order (1 front right
+# CCW, 2 rear left CCW, 3 front left CW, 4 rear right CW) after
+# normalizeControlAllocationMatrix: roll and pitch columns scaled to 1/sqrt(2) per motor
+# (sqrt(sum of squares / (motors / 2))), yaw to a largest entry of 1, thrust to 1 per motor
+# (MC thrust is along -z: a collective setpoint c is thrust_z = -c).
+_R2 = math.sqrt(0.5)
+MIX_ROLL = (-_R2, _R2, _R2, -_R2)
+MIX_PITCH = (_R2, -_R2, _R2, -_R2)
+MIX_YAW = (1.0, 1.0, -1.0, -1.0)
+MIX_THRUST_Z = (-1.0, -1.0, -1.0, -1.0)
+MINIMUM_YAW_MARGIN = 0.15  # mixYaw: the upper bound raised by 15 % of the range for yaw
+_TORQUE_ACHIEVED_SQ = 1e-6  # ControlAllocator: torque_setpoint_achieved below this
+
+
+def _desaturation_gain(vec: tuple[float, ...], u: list[float], lo: float, hi: float) -> float:
+    """``computeDesaturationGain``: the sum of the most negative and the most positive
+    step along ``vec`` that brings a saturated motor back to its bound."""
+    k_min = k_max = 0.0
+    for v, x in zip(vec, u, strict=True):
+        if abs(v) < 1.1920929e-07:  # FLT_EPSILON
+            continue
+        if x < lo:
+            k = (lo - x) / v
+            k_min, k_max = min(k_min, k), max(k_max, k)
+        if x > hi:
+            k = (hi - x) / v
+            k_min, k_max = min(k_min, k), max(k_max, k)
+    return k_min + k_max
+
+
+def _desaturate(u: list[float], vec: tuple[float, ...], lo: float, hi: float,
+                increase_only: bool = False) -> None:
+    """``desaturateActuators``: the full step, then half of what is left (the second step
+    without the ``increase_only`` check, as PX4 has it)."""
+    gain = _desaturation_gain(vec, u, lo, hi)
+    if increase_only and gain < 0.0:
+        return
+    for i, v in enumerate(vec):
+        u[i] += gain * v
+    gain = 0.5 * _desaturation_gain(vec, u, lo, hi)
+    for i, v in enumerate(vec):
+        u[i] += gain * v
+
+
+def sequential_desaturation(torque: Vec3, thrust: float) -> tuple[list[float], Vec3]:
+    """PX4's ``ControlAllocationSequentialDesaturation::allocate`` with MC_AIRMODE 0
+    (``mixAirmodeDisabled``, then ``mixYaw``) for the normalized torque setpoint and
+    collective thrust (0..1): mix roll, pitch and thrust; only ever *reduce* thrust to
+    unsaturate; then give up roll, then pitch; add yaw and desaturate it alone against a
+    bound 15 % above full; reduce thrust again if still needed; clip to 0..1.
+
+    Returns each motor's setpoint (0..1, linear thrust: THR_MDL_FAC is applied after, by
+    the output driver) and the unallocated torque (setpoint - what the clipped motors
+    give, normalized), whose signs are ``control_allocator_status``'s saturation flags."""
+    roll, pitch, yaw = torque
+    tz = -thrust
+    u = [MIX_ROLL[i] * roll + MIX_PITCH[i] * pitch + MIX_THRUST_Z[i] * tz for i in range(4)]
+    if min(u) >= 0.0 and max(u) <= 1.0:
+        full = [x + m * yaw for x, m in zip(u, MIX_YAW, strict=True)]
+        if min(full) >= 0.0 and max(full) <= 1.0:
+            return full, (0.0, 0.0, 0.0)  # nothing saturates: every gain below is 0
+    _desaturate(u, MIX_THRUST_Z, 0.0, 1.0, increase_only=True)
+    _desaturate(u, MIX_ROLL, 0.0, 1.0)
+    _desaturate(u, MIX_PITCH, 0.0, 1.0)
+    for i in range(4):  # mixYaw
+        u[i] += MIX_YAW[i] * yaw
+    _desaturate(u, MIX_YAW, 0.0, 1.0 + MINIMUM_YAW_MARGIN)
+    _desaturate(u, MIX_THRUST_Z, 0.0, 1.0, increase_only=True)
+    u = [min(1.0, max(0.0, x)) for x in u]  # clipActuatorSetpoint
+    # _control_allocated = effectiveness * actuators: the columns are orthogonal, so each
+    # axis is its column's projection (|roll|^2 = |pitch|^2 = 2, |yaw|^2 = 4)
+    achieved = (sum(m * x for m, x in zip(MIX_ROLL, u, strict=True)) / 2.0,
+                sum(m * x for m, x in zip(MIX_PITCH, u, strict=True)) / 2.0,
+                sum(m * x for m, x in zip(MIX_YAW, u, strict=True)) / 4.0)
+    return u, (roll - achieved[0], pitch - achieved[1], yaw - achieved[2])
+
+
+def quaternion_between(src: Vec3, dst: Vec3) -> Quat:
+    """``matrix::Quaternion(src, dst)``: the shortest rotation taking ``src`` to ``dst``
+    (half-way quaternion; for opposite vectors a half turn about the axis of ``src``'s
+    smallest component crossed with ``src``)."""
+    cr = cross(src, dst)
+    d = dot(src, dst)
+    if math.sqrt(dot(cr, cr)) < 1e-5 and d < 0.0:
+        a = (abs(src[0]), abs(src[1]), abs(src[2]))
+        if a[0] < a[1]:
+            axis = (1.0, 0.0, 0.0) if a[0] < a[2] else (0.0, 0.0, 1.0)
+        else:
+            axis = (0.0, 1.0, 0.0) if a[1] < a[2] else (0.0, 0.0, 1.0)
+        cr = cross(src, axis)
+        w = 0.0
+    else:
+        w = d + math.sqrt(dot(src, src) * dot(dst, dst))
+    return q_normalize((w, cr[0], cr[1], cr[2]))
+
+
+def attitude_control(q: Quat, q_d: Quat, yawspeed_rad_s: float, params: dict[str, float]
+                     ) -> Vec3:
+    """PX4's ``AttitudeControl::update`` (``mc_att_control``): the body-rate setpoint
+    [rad/s] for attitude ``q`` to reach ``q_d``: the tilt first (the reduced attitude that
+    only turns the thrust axis), the yaw mixed in by MC_YAW_WEIGHT, the error's
+    ``2 imag(q_e)`` times MC_ROLL_P / MC_PITCH_P / MC_YAW_P (yaw P divided by the weight,
+    ``setProportionalGain``), the yaw-rate feed-forward about the world z axis, each
+    axis limited to MC_*RATE_MAX."""
+    yaw_w = min(1.0, max(0.0, params["MC_YAW_WEIGHT"]))
+    gain = (params["MC_ROLL_P"], params["MC_PITCH_P"],
+            params["MC_YAW_P"] / yaw_w if yaw_w > 1e-4 else params["MC_YAW_P"])
+    qd_red = quaternion_between(q_body_z(q), q_body_z(q_d))
+    if abs(qd_red[1]) > 1.0 - 1e-5 or abs(qd_red[2]) > 1.0 - 1e-5:
+        qd_red = q_d
+    else:
+        qd_red = q_mul(qd_red, q)
+    q_mix = q_mul(q_conj(qd_red), q_d)
+    if q_mix[0] < 0.0:  # canonicalize
+        q_mix = (-q_mix[0], -q_mix[1], -q_mix[2], -q_mix[3])
+    mw = max(-1.0, min(1.0, q_mix[0]))
+    mz = max(-1.0, min(1.0, q_mix[3]))
+    qd = q_mul(qd_red, (math.cos(yaw_w * math.acos(mw)), 0.0, 0.0,
+                        math.sin(yaw_w * math.asin(mz))))
+    qe = q_mul(q_conj(q), qd)
+    k = 2.0 if qe[0] >= 0.0 else -2.0  # 2 qe.canonical().imag()
+    ff = q_rotate_inv(q, (0.0, 0.0, yawspeed_rad_s)) if math.isfinite(yawspeed_rad_s) \
+        else (0.0, 0.0, 0.0)
+    limits = (params["MC_ROLLRATE_MAX"], params["MC_PITCHRATE_MAX"], params["MC_YAWRATE_MAX"])
+    out = []
+    for i in range(3):
+        lim = math.radians(limits[i])
+        out.append(max(-lim, min(lim, k * qe[i + 1] * gain[i] + ff[i])))
+    return (out[0], out[1], out[2])
+
+
 class RateController:
     """PX4's multicopter body-rate path at the plant's 1 kHz: ``vehicle_angular_velocity``
     (gyro low-passed at IMU_GYRO_CUTOFF, its derivative at IMU_DGYRO_CUTOFF),
@@ -103,10 +235,10 @@ class RateController:
     the integral ``K I e`` scaled by ``1 - (e / 400 deg/s)^2``, held against the
     allocator's saturation in the direction that deepens it, within
     ``MC_*_INT_LIM``; ``MulticopterRateControl`` low-passes the yaw torque at
-    MC_YAW_TQ_CUTOFF. The torque setpoint is normalized: PX4's control allocator
-    (``ControlAllocationPseudoInverse``, roll and pitch columns scaled so that one unit
-    moves each motor of a quad X by 1/sqrt(2) of its range, yaw so that the largest
-    entry is 1) turns it into ``torque_scale`` N m. Default gains: PX4's, carried over at
+    MC_YAW_TQ_CUTOFF. The torque setpoint is normalized: PX4's mixer
+    (:func:`sequential_desaturation`: one unit moves each motor of a quad X by 1/sqrt(2)
+    of its range in roll or pitch, by all of it in yaw) turns it into ``torque_scale``
+    N m while no motor saturates. Default gains: PX4's, carried over at
     equal loop gain from PX4's x500 (``scaled_defaults``), as a user's tuning would."""
 
     def __init__(self, vehicle: VehicleParams) -> None:
@@ -147,7 +279,8 @@ class RateController:
 
     def update(self, cmd: Vec3, gyro: Vec3, params: dict[str, float], dt: float,
                landed: bool = False) -> Vec3:
-        """Body torque [N m] for the body-rate setpoint ``cmd`` [rad/s]."""
+        """PX4's normalized torque setpoint (the mixer's input; ``torque_scale`` N m per
+        unit when no motor saturates) for the body-rate setpoint ``cmd`` [rad/s]."""
         w = [self._gyro_f[i].update(gyro[i]) for i in range(3)]
         if self._w_prev is None:
             self._w_prev = w
@@ -172,8 +305,7 @@ class RateController:
                 self._int[i] = max(-lim, min(lim, self._int[i]
                                              + i_factor * k * params[i_key] * e * dt))
         torque[2] = self._yaw_f.update(torque[2])
-        s = self.torque_scale
-        return (torque[0] * s[0], torque[1] * s[1], torque[2] * s[2])
+        return (torque[0], torque[1], torque[2])
 
 
 @dataclass(frozen=True, slots=True)
@@ -227,15 +359,16 @@ class Px4Autopilot(Autopilot):
         return self.rate_controller.update(self._rate_cmd, meas.gyro_rad_s, self.params,
                                            PLANT_DT_S, landed=not self.airborne)
 
-    def _rate_applied(self, alloc) -> None:
-        # control_allocator_status: an axis is saturated in the direction of its torque
-        # (the plant's allocator reports saturation for all axes at once)
-        if alloc.saturated:
-            tau = alloc.torque_n_m
-            self.rate_controller.saturation = (tuple(t > 0.0 for t in tau),
-                                               tuple(t < 0.0 for t in tau))
-        else:
+    def _mix(self, thrust: float, control: Vec3) -> tuple[float, ...]:
+        motors, unallocated = sequential_desaturation(control, thrust)
+        # MulticopterRateControl: with the torque setpoint not achieved, an axis is
+        # saturated in the sign of its unallocated torque (the integrator stops there)
+        if sum(x * x for x in unallocated) < _TORQUE_ACHIEVED_SQ:
             self.rate_controller.saturation = ((False,) * 3, (False,) * 3)
+        else:
+            self.rate_controller.saturation = (tuple(x > 1.1920929e-07 for x in unallocated),
+                                               tuple(x < -1.1920929e-07 for x in unallocated))
+        return tuple(motors)
 
     def _start_flying(self) -> None:
         super()._start_flying()
@@ -259,6 +392,11 @@ class Px4Autopilot(Autopilot):
             "MC_PITCHRATE_MAX": ParamSpec(220.0, 0.0, 1800.0, False, "max pitch rate, deg/s"),
             "MC_YAWRATE_MAX": ParamSpec(200.0, 0.0, 1800.0, False, "max yaw rate, deg/s"),
             **rate_pid_specs(vehicle),
+            # mc_att_control_params.c: PX4's attitude P law (AttitudeControl.cpp)
+            "MC_ROLL_P": ParamSpec(6.5, 0.0, 12.0, False, "roll attitude P, 1/s"),
+            "MC_PITCH_P": ParamSpec(6.5, 0.0, 12.0, False, "pitch attitude P, 1/s"),
+            "MC_YAW_P": ParamSpec(2.8, 0.0, 5.0, False, "yaw attitude P, 1/s"),
+            "MC_YAW_WEIGHT": ParamSpec(0.4, 0.0, 1.0, False, "yaw weight of the attitude"),
         }
 
     @property
@@ -299,8 +437,8 @@ class Px4Autopilot(Autopilot):
         (``yaw_sp_move_rate``, unless bit 4); otherwise it uses body rates when neither
         the roll- nor the pitch-rate ignore bit (1, 2) is set. It reads the thrust unless
         bit 64 is set, and only a setpoint with thrust counts as an offboard signal
-        (PR 27627). The attitude loop is PX4's P law (``px4_attitude_rates``, MC_*_P
-        6.5/6.5/2.8) into the rate loop.
+        (PR 27627). The attitude loop is PX4's P law (:func:`attitude_control`, MC_*_P
+        6.5/6.5/2.8, MC_YAW_WEIGHT 0.4) into the rate loop.
         """
         use_att = not type_mask & 128
         if type_mask & 64 or (use_att and q is None) or (not use_att and type_mask & 0b11):
@@ -342,10 +480,8 @@ class Px4Autopilot(Autopilot):
             self._rate_cmd = sp.body_rates_rad_s
         elif step % OUTER_EVERY == 0:
             # PX4 mc_att_control (AttitudeControl::update) at 250 Hz, yaw-rate ff.
-            g = self.builtin_cfg.pid
-            self._rate_cmd = px4_attitude_rates(meas.attitude_q, sp.attitude_q,
-                                                g.att_p_per_s, sp.body_rates_rad_s[2],
-                                                g.max_rate_rad_s)
+            self._rate_cmd = attitude_control(meas.attitude_q, sp.attitude_q,
+                                              sp.body_rates_rad_s[2], self.params)
         self._thrust_u = sp.thrust_normalized
         if self._thrust_u > 0.0 and not self.airborne:
             self._start_flying()
