@@ -6,7 +6,9 @@ project but ``offboard.types``; ``offboard.companion``, ``offboard.mission``,
 ``offboard.mavlink`` and ``offboard.config`` never import ``sitl_plant``; only
 ``offboard.lab`` may import ``sitl_plant`` (the demo wiring in ``offboard.companion.app``
 starts the plant as a separate process and imports none of it). ``sitl_plant`` may import
-``offboard``.
+``offboard``, but its autopilots and physics take nothing of the companion's control but
+rotation math (and the type of the ``cfg`` callers pass, which decides nothing): what a
+setpoint does is the autopilot's code (issue 9, "independent truth").
 """
 
 from __future__ import annotations
@@ -17,6 +19,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 PURE = ("offboard.control", "offboard.trajectory")
 MAY_USE_PLANT = ("offboard.lab",)
+PLANT_TRUTH = ("sitl_plant.autopilot", "sitl_plant.physics")
+TRUTH_MAY_USE = ("offboard.control.rotation", "offboard.control.cascade")
 
 
 def _module_name(path: Path) -> str:
@@ -62,6 +66,12 @@ def _violations() -> list[str]:
                 bad.append(f"{where} (control/trajectory import only each other and types)")
             if _within(name, ("sitl_plant",)) and not _within(mod, MAY_USE_PLANT):
                 bad.append(f"{where} (only offboard.lab may drive the plant)")
+    for package in PLANT_TRUTH:
+        for path in _modules(package):
+            for line, name in _imports(path):
+                if _within(name, ("offboard.control",)) and not _within(name, TRUTH_MAY_USE):
+                    bad.append(f"{path.relative_to(ROOT)}:{line} imports {name} (the "
+                               "autopilots follow their own code, not the companion's)")
     return bad
 
 

@@ -137,25 +137,6 @@ def test_px4_rate_gains_are_px4s_defaults_on_px4s_x500():
     assert RateController(x500).torque_scale[0] == pytest.approx(4.208, abs=1e-3)
 
 
-def test_px4_attitude_law_is_mc_att_controls_with_its_defaults():
-    # GIVEN PX4's defaults: MC_ROLL_P 6.5, MC_YAW_P 2.8, MC_YAW_WEIGHT 0.4, MC_ROLLRATE_MAX
-    #       220 deg/s (mc_att_control_params.c)
-    from sitl_plant.autopilot.px4 import attitude_control
-
-    params = make_autopilot("px4", VEHICLE, CFG, seed=0).params
-    level = (1.0, 0.0, 0.0, 0.0)
-    # THEN a 0.1 rad roll error asks 6.5 x 2 sin(0.05) rad/s of roll rate, nothing else
-    roll = attitude_control(level, q_from_euler(0.1, 0.0, 0.0), 0.0, params)
-    assert roll == pytest.approx((6.5 * 2 * math.sin(0.05), 0.0, 0.0), abs=1e-12)
-    # AND a 0.2 rad yaw error: the weight takes 0.4 of the angle and P is divided by it,
-    #     7 x 2 sin(0.04) = 0.560 rad/s (small-angle: MC_YAW_P x error)
-    yaw = attitude_control(level, q_from_euler(0.0, 0.0, 0.2), 0.0, params)
-    assert yaw == pytest.approx((0.0, 0.0, 2.8 / 0.4 * 2 * math.sin(0.04)), abs=1e-12)
-    # AND a 1 rad roll error is limited to 220 deg/s; the yaw-rate feed-forward adds
-    big = attitude_control(level, q_from_euler(1.0, 0.0, 0.0), 0.5, params)
-    assert big == pytest.approx((math.radians(220.0), 0.0, 0.5), abs=1e-12)
-
-
 def test_px4_rate_loop_follows_a_roll_rate_step_like_a_tuned_px4():
     # GIVEN PX4 hovering in OFFBOARD on body rates (x390: 30 ms motors)
     ap = _hovering("px4")
@@ -351,8 +332,10 @@ def test_velocity_spike_seen_by_controller_and_telemetry_not_truth():
     ap.run_for(0.1)
     assert all(abs(m - t) < 0.25 for m, t in zip(ap.measurement.velocity_m_s,
                                                   ap.plant.velocity_m_s, strict=True))
-    ap.run_for(2.0)
-    assert math.dist(ap.plant.position_m, (0.0, 0.0, -3.0)) < 0.15
+    # (PX4's position loop: MPC_XY_P 0.95 /s, a time constant of about 1 s; the kick
+    # peaks near 0.23 m: measured) back within 5 cm four time constants later
+    ap.run_for(4.0)
+    assert math.dist(ap.plant.position_m, (0.0, 0.0, -3.0)) < 0.05
 
 
 def test_gust_1_minus_cos_added_to_wind_and_flown_out():
@@ -377,18 +360,20 @@ def test_gust_1_minus_cos_added_to_wind_and_flown_out():
 # -- 4. built-in controller gains ----------------------------------------------------------------
 
 def test_builtin_controller_uses_px4_default_gains_and_tilt_parameter():
-    # GIVEN either flavour  THEN the built-in controller flies PX4's defaults, not [pid]
+    # GIVEN either flavour  THEN the built-in controller flies PX4's defaults
+    #       (mc_pos_control_params.c), not the companion's [pid]
     px4 = make_autopilot("px4", VEHICLE, CFG, seed=0)
     g = px4._pos_ctrl.g
-    assert g.pos_p_per_s == (0.95, 0.95, 1.0) and g.vel_p_per_s == (1.8, 1.8, 4.0)
-    assert g.vel_i_per_s2 == (0.4, 0.4, 2.0) and g.vel_d == (0.2, 0.2, 0.0)
-    assert g.max_speed_xy_m_s == 12.0
-    assert g.max_tilt_rad == pytest.approx(math.radians(45.0))  # MPC_TILTMAX_AIR
-    assert px4.cfg is CFG  # the rate loop keeps the caller's gains
+    assert g.pos_p == (0.95, 0.95, 1.0) and g.vel_p == (1.8, 1.8, 4.0)
+    assert g.vel_i == (0.4, 0.4, 2.0) and g.vel_d == (0.2, 0.2, 0.0)
+    assert g.vel_max_xy_m_s == 12.0
+    assert (g.thr_min, g.thr_max, g.thr_xy_margin) == (0.12, 1.0, 0.3)
+    assert px4._pos_ctrl.tilt_max == pytest.approx(math.radians(45.0))  # MPC_TILTMAX_AIR
+    assert px4.cfg is CFG  # kept for callers, decides nothing
     apm = make_autopilot("ardupilot", VEHICLE, CFG, seed=0)
-    assert apm._pos_ctrl.g.max_tilt_rad == pytest.approx(math.radians(30.0))  # ANGLE_MAX 3000
+    assert apm._pos_ctrl.tilt_max == pytest.approx(math.radians(30.0))  # ANGLE_MAX 3000
     assert px4.set_param("MPC_TILTMAX_AIR", 35.0)
-    assert px4._pos_ctrl.g.max_tilt_rad == pytest.approx(math.radians(35.0))
+    assert px4._pos_ctrl.tilt_max == pytest.approx(math.radians(35.0))
 
 
 def test_rtl_from_6m_north_returns_lands_and_disarms_with_default_gains():

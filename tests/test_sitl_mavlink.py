@@ -317,7 +317,7 @@ def test_udp_param_read_and_set_change_value(px4):
     v = px4.wait_for("PARAM_VALUE", lambda m: m.param_id == "MPC_THR_HOVER")
     assert v.param_value == pytest.approx(0.55)
     assert px4.ap.params["MPC_THR_HOVER"] == pytest.approx(0.55)
-    assert px4.ap._pos_ctrl.thrust_model.hover_thrust == pytest.approx(0.55)
+    assert px4.ap._pos_ctrl.hover == pytest.approx(0.55)
     # INT32 the PX4 way: the int's bytes in the float field
     as_float = struct.unpack("<f", struct.pack("<i", 4))[0]
     px4.send(mavlink.MAVLink_param_set_message(1, 1, b"COM_OBL_RC_ACT", as_float, 6))

@@ -21,7 +21,6 @@ from sitl_plant.autopilot.base import (
     Autopilot,
     CommandResult,
     ParamSpec,
-    builtin_controller_config,
 )
 from sitl_plant.autopilot.px4 import Px4Autopilot
 from sitl_plant.physics import VehicleParams
@@ -49,5 +48,5 @@ __all__ = [
     "AUTOPILOTS", "CMD_DO_SET_MODE", "ESTIMATOR_INIT_S", "HOME_ALT_AMSL_M", "PLANT_DT_S",
     "RESULT_ACCEPTED", "RESULT_DENIED", "RESULT_FAILED", "RESULT_TEMPORARILY_REJECTED",
     "RESULT_UNSUPPORTED", "ArduPilotAutopilot", "Autopilot", "CommandResult", "Flavor",
-    "Mode", "ParamSpec", "Px4Autopilot", "builtin_controller_config", "make_autopilot",
+    "Mode", "ParamSpec", "Px4Autopilot", "make_autopilot",
 ]

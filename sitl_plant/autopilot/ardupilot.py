@@ -14,8 +14,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from offboard.control.rotation import q_body_z, q_conj, q_mul, q_normalize
-from offboard.control.thrust_model import G_M_S2
+from offboard.control.rotation import q_body_z, q_conj, q_mul, q_normalize, q_rotate_inv
 from offboard.mavlink.dialect import APM_MODES, Flavor, Mode
 from offboard.types import ZERO3, Quat, Vec3
 from sitl_plant.autopilot.base import (
@@ -30,8 +29,10 @@ from sitl_plant.autopilot.base import (
     ParamSpec,
     yaw_of,
 )
+from sitl_plant.autopilot.px4_control import AttitudeSetpoint
 from sitl_plant.physics import Measurement, VehicleParams
 
+GRAVITY_MSS = 9.80665  # AP_Math/definitions.h
 SPEED_UP_M_S = 2.5  # WPNAV_SPEED_UP default 250 cm/s
 SPEED_DN_M_S = 1.5  # WPNAV_SPEED_DN default 150 cm/s
 UNIT_Q_TOL = 1e-3
@@ -522,15 +523,16 @@ class ArduPilotAutopilot(Autopilot):
             self._att_echo = AttitudeTargetEcho(sp.t_s, NAN4, sp.body_rates_rad_s,
                                                 sp.thrust_field, sp.type_mask)
         if u is None:
-            # Vertical velocity PI (NED, down positive) -> collective thrust.
-            g = self.builtin_cfg.pid
+            # Vertical velocity PI (NED, down positive) -> collective thrust, linear and
+            # scaled by MOT_THST_HOVER (a stand-in for AC_PosControl's z loop, with the
+            # plant's position law's vertical gains).
+            g = self._pos_ctrl.g
             e = -climb - meas.velocity_m_s[2]
-            self._climb_int = min(G_M_S2, max(-G_M_S2, self._climb_int
-                                               + g.vel_i_per_s2[2] * e * dt))
-            a_down = g.vel_p_per_s[2] * e + self._climb_int
+            self._climb_int = min(GRAVITY_MSS, max(-GRAVITY_MSS, self._climb_int
+                                                   + g.vel_i[2] * e * dt))
+            a_down = g.vel_p[2] * e + self._climb_int
             r33 = max(0.3, q_body_z(meas.attitude_q)[2])
-            thrust_n = self.vehicle.mass_kg * (G_M_S2 - a_down) / r33
-            u = self._pos_ctrl.thrust_model.to_normalized(thrust_n)
+            u = self.params["MOT_THST_HOVER"] * (GRAVITY_MSS - a_down) / (GRAVITY_MSS * r33)
         else:  # set_throttle_out(thrust, apply_angle_boost = true): mode_guided.cpp
             u = min(1.0, u * self.angle_boost(meas))
         self._thrust_u = u
@@ -594,6 +596,15 @@ class ArduPilotAutopilot(Autopilot):
 
     def _builtin_hover_and_tilt(self) -> tuple[float, float]:
         return self.params["MOT_THST_HOVER"], math.radians(self.params["ANGLE_MAX"] / 100.0)
+
+    def _fly_attitude(self, sp: AttitudeSetpoint, meas: Measurement) -> Vec3:
+        # The position law's attitude and thrust go to AC_AttitudeControl as a target
+        # (input_quaternion, its yaw rate as feed-forward); its thrust already carries
+        # 1 / cos(tilt), so no angle boost on top.
+        self._att_cmd = sp.attitude_q
+        self._rate_cmd = q_rotate_inv(meas.attitude_q, (0.0, 0.0, sp.yawspeed_rad_s))
+        self._thrust_u = sp.thrust
+        return self._rate_cmd
 
     def _curve_param(self) -> float:
         # Thrust_Linearization::thrust_to_actuator, after the mixer

@@ -13,18 +13,18 @@ Per step: the sensors' measurement feeds the flavour's own rate controller (PX4'
 ``ControlAllocationSequentialDesaturation``, ArduPilot's ``AP_MotorsMatrix``; ``_mix``),
 which hands each motor its share of linear thrust. The rate setpoint and normalized
 thrust come either from the offboard stream (PX4 OFFBOARD, ArduPilot GUIDED) or from the
-autopilot's own PX4-style position controller (``PidPositionController``, 250 Hz) for
-takeoff, hold, land and RTL.
-Normalized thrust becomes newtons through the vehicle's true thrust curve, as an ESC and
-motor would; the built-in controller maps newtons back through its own thrust model,
-built from the flavour's parameters (MPC_THR_HOVER/THR_MDL_FAC or
-MOT_THST_HOVER/MOT_THST_EXPO), so setting those changes behaviour.
+autopilot's own position controller for takeoff, hold, land, RTL and position targets:
+PX4's ``PositionControl`` with its defaults (``px4_control.py``, 250 Hz; the ArduPilot
+flavour flies it too, ArduPilot's ``AC_PosControl`` is not modelled), whose thrust is
+linear and scaled by the flavour's hover parameter (MPC_THR_HOVER / MOT_THST_HOVER), so
+setting it changes behaviour; the linear thrust reaches the motors through the
+flavour's thrust curve parameter (THR_MDL_FAC / MOT_THST_EXPO) and their true curve.
 
-Attitude targets (SET_ATTITUDE_TARGET with the attitude used) are flown by the
-flavour's attitude law into its rate loop: PX4's P law (``px4_attitude_rates``,
-MC_ROLL_P/MC_PITCH_P/MC_YAW_P 6.5/6.5/2.8, 250 Hz), ArduPilot's ``input_quaternion``.
-The built-in controllers use PX4's default gains (``BUILTIN_PID_OVERRIDES``), not the
-``[pid]`` gains tuned for the paper's 2 g circle.
+Attitude targets (SET_ATTITUDE_TARGET with the attitude used, and the built-in
+controller's) are flown by the flavour's attitude law into its rate loop
+(``_fly_attitude``): PX4's ``AttitudeControl`` (MC_ROLL_P / MC_PITCH_P / MC_YAW_P
+6.5 / 6.5 / 2.8, MC_YAW_WEIGHT 0.4, 250 Hz), ArduPilot's ``input_quaternion``.
+Nothing here uses the companion's controllers or thrust model.
 Faults (``offboard.config.faults``) are scheduled with :meth:`Autopilot.schedule_fault`.
 Disarmed, the rotors are commanded 0 and spin down through the plant's motor model, then
 stop (``motor_efficiency`` 0, see :meth:`Autopilot._apply_motor_efficiency`).
@@ -41,17 +41,13 @@ import dataclasses
 import math
 from collections import deque
 from dataclasses import dataclass
-from functools import cache
 from typing import Any, ClassVar, NamedTuple
 
-from offboard.config.controller import load_controller_config
 from offboard.config.faults import FaultEvent, FaultKind, FaultLogEntry
 from offboard.control.cascade import ControllerConfig
-from offboard.control.pid import PidPositionController
-from offboard.control.thrust_model import ThrustModel
 from offboard.mavlink.dialect import Flavor, Mode
-from offboard.types import ZERO3, Quat, Reference, Vec3
-from sitl_plant.lockstep import measured_state
+from offboard.types import ZERO3, Quat, Vec3
+from sitl_plant.autopilot.px4_control import AttitudeSetpoint, PositionControl
 from sitl_plant.physics import (
     GustEvent,
     Measurement,
@@ -103,37 +99,6 @@ SPUN_DOWN_FRACTION = 1.01
 NAN3: Vec3 = (math.nan, math.nan, math.nan)
 NAN4: Quat = (math.nan, math.nan, math.nan, math.nan)
 _HALF_STEP_S = 0.5 * PLANT_DT_S  # fault windows are compared to the clock with this slack
-
-BUILTIN_PID_OVERRIDES: dict[str, Any] = {
-    "pid": {
-        # PX4 defaults (mc_pos_control_params.c): MPC_XY_P 0.95, MPC_Z_P 1 [m/s per m];
-        # MPC_XY_VEL_P_ACC 1.8, MPC_Z_VEL_P_ACC 4 [m/s^2 per m/s]; MPC_XY_VEL_I_ACC 0.4,
-        # MPC_Z_VEL_I_ACC 2 [m/s^2 per m]; MPC_XY_VEL_D_ACC 0.2, MPC_Z_VEL_D_ACC 0;
-        # MPC_XY_VEL_MAX 12 m/s; MPC_TILTMAX_AIR 45 deg (the tilt is then taken from the
-        # flavour's MPC_TILTMAX_AIR / ANGLE_MAX parameter). Attitude: MC_ROLL_P,
-        # MC_PITCH_P 6.5, MC_YAW_P 2.8 [rad/s per rad]; MC_ROLLRATE_MAX, MC_PITCHRATE_MAX
-        # 220 deg/s, MC_YAWRATE_MAX 200 deg/s.
-        "pos_p_per_s": [0.95, 0.95, 1.0],
-        "vel_p_per_s": [1.8, 1.8, 4.0],
-        "vel_i_per_s2": [0.4, 0.4, 2.0],
-        "vel_d": [0.2, 0.2, 0.0],
-        "max_speed_xy_m_s": 12.0,
-        "max_tilt_deg": 45.0,
-        "att_p_per_s": [6.5, 6.5, 2.8],
-        "max_rate_deg_s": [220.0, 220.0, 200.0],
-    },
-}
-"""Gains of the autopilot's own controller (takeoff, hold, land, RTL, position targets,
-the attitude loop of attitude targets), merged over ``offboard/defaults/controller.toml``
-whose ``[pid]`` section is tuned for the paper's 2 g circle (20 m/s, 70 deg): a real
-autopilot flies its defaults, and this controller is the comparator for offboard flight."""
-
-
-@cache
-def builtin_controller_config() -> ControllerConfig:
-    """The controller config with ``BUILTIN_PID_OVERRIDES`` (loaded once, frozen)."""
-    return load_controller_config(BUILTIN_PID_OVERRIDES, "<autopilot>")
-
 
 @dataclass(frozen=True, slots=True)
 class ParamSpec:
@@ -205,10 +170,8 @@ class Autopilot:
     it, and the small ``_*_denial`` / ``_*_mode`` rules).
 
     ``cfg`` (the companion's controller configuration) decides nothing here any more:
-    each flavour runs its autopilot's own rate controller with the autopilot's
-    parameters; it is kept as ``cfg`` for callers. The built-in position and attitude
-    controllers use :func:`builtin_controller_config` (PX4 defaults), available as
-    ``builtin_cfg``.
+    each flavour runs its autopilot's own controllers with the autopilot's parameters;
+    it is kept as ``cfg`` for callers.
 
     For the link layer (read-only): ``attitude_target`` and ``position_target`` (the
     targets being applied, to echo as ATTITUDE_TARGET / POSITION_TARGET_LOCAL_NED),
@@ -247,7 +210,6 @@ class Autopilot:
         self.measurement = self.sensors.measure()
         self.reported = self.measurement  # what telemetry reports (``[sensors]
         # telemetry_delay_s`` older than what the autopilot's own loops use)
-        self.builtin_cfg = builtin_controller_config()
         self._specs = self.param_specs(vehicle)
         self.params: dict[str, float] = {k: s.default for k, s in self._specs.items()}
         self._pos_ctrl = self._make_pos_ctrl()
@@ -308,7 +270,6 @@ class Autopilot:
         self.reported = meas if rep is None else rep
         rotor_cmd: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0)  # clamped to idle by the plant
         if self.armed and self.mode is Mode.OFFBOARD and self._position_sp is not None:
-            self._att_cmd = None
             if k % OUTER_EVERY == 0:
                 self._position_target_control(meas)
             fly = self.airborne
@@ -316,7 +277,6 @@ class Autopilot:
             self._attitude_control(k, meas)
             fly = self.airborne
         elif self.armed and self.airborne:
-            self._att_cmd = None
             if k % OUTER_EVERY == 0:
                 self._position_control(meas)
             fly = True
@@ -623,13 +583,17 @@ class Autopilot:
 
     # -- internals -----------------------------------------------------------------------
 
-    def _make_pos_ctrl(self) -> PidPositionController:
-        # The autopilot's own position controller (takeoff, hold, land) outputs linear
-        # thrust scaled by its hover parameter, as PX4's and ArduPilot's do.
+    def _make_pos_ctrl(self) -> PositionControl:
+        # The autopilot's own position controller (takeoff, hold, land, position targets)
+        # outputs linear thrust scaled by its hover parameter, as PX4's and ArduPilot's do.
         hover, tilt = self._builtin_hover_and_tilt()
-        gains = dataclasses.replace(self.builtin_cfg.pid, max_tilt_rad=tilt)
-        return PidPositionController(self.vehicle.mass_kg,
-                                     ThrustModel(self.vehicle.mass_kg, hover), gains)
+        return PositionControl(hover, tilt)
+
+    def _fly_attitude(self, sp: AttitudeSetpoint, meas: Measurement) -> Vec3:
+        """The flavour's attitude law for its own controller's attitude setpoint: sets
+        ``_rate_cmd`` / ``_att_cmd`` and ``_thrust_u``; returns the body-rate command
+        it starts from (for the echoed target)."""
+        raise NotImplementedError
 
     def _rate_control(self, meas: Measurement) -> Vec3:
         """The inner loop: the flavour's roll, pitch, yaw torque outputs for ``_rate_cmd``
@@ -704,7 +668,7 @@ class Autopilot:
     def _position_control(self, meas) -> None:
         if self.motors_held():  # a take-off starts when the motors may run
             self._pos_ctrl.reset()
-            self._rate_cmd, self._thrust_u = ZERO3, 0.0
+            self._rate_cmd, self._att_cmd, self._thrust_u = ZERO3, None, 0.0
             return
         dt = OUTER_EVERY * PLANT_DT_S
         z = self._ref_z + self._ref_vz * dt
@@ -714,11 +678,14 @@ class Autopilot:
         if self.mode is Mode.LAND:
             z = min(z, 1.0)  # bound the reference 1 m below ground: bounded wind-up
         self._ref_z = z
-        ref = Reference(self.t_s, (self._target[0], self._target[1], z), (0.0, 0.0, vz),
-                        yaw_rad=self._target_yaw)
-        sp = self._pos_ctrl.update(measured_state(meas), ref, dt)
-        self._rate_cmd, self._thrust_u = sp.body_rates_rad_s, sp.thrust_normalized
-        self._echo_builtin(ref, sp)
+        position = (self._target[0], self._target[1], z)
+        velocity = (0.0, 0.0, vz)
+        sp = self._pos_ctrl.update(meas.position_m, meas.velocity_m_s, position, velocity,
+                                   ZERO3, self._target_yaw, 0.0, dt)
+        rates = self._fly_attitude(sp, meas)
+        self._att_echo = AttitudeTargetEcho(self.t_s, sp.attitude_q, rates, sp.thrust, 0)
+        self._pos_echo = PositionTargetEcho(self.t_s, 0, position, velocity, ZERO3,
+                                            self._target_yaw, 0.0)
 
     def _position_target_control(self, meas) -> None:
         sp = self._position_sp
@@ -729,19 +696,11 @@ class Autopilot:
         if not self.airborne:
             return
         yaw = self._target_yaw if sp.yaw_rad is None else sp.yaw_rad
-        ref = Reference(self.t_s, p, sp.velocity_m_s, sp.acceleration_m_s2, yaw_rad=yaw,
-                        yaw_rate_rad_s=sp.yaw_rate_rad_s)
-        out = self._pos_ctrl.update(measured_state(meas), ref, OUTER_EVERY * PLANT_DT_S)
-        self._rate_cmd, self._thrust_u = out.body_rates_rad_s, out.thrust_normalized
-        self._att_echo = AttitudeTargetEcho(self.t_s, out.attitude_q, out.body_rates_rad_s,
-                                            out.thrust_normalized, 0)
-
-    def _echo_builtin(self, ref: Reference, sp) -> None:
-        self._att_echo = AttitudeTargetEcho(self.t_s, sp.attitude_q, sp.body_rates_rad_s,
-                                            sp.thrust_normalized, 0)
-        self._pos_echo = PositionTargetEcho(self.t_s, 0, ref.position_m, ref.velocity_m_s,
-                                            ref.acceleration_m_s2, ref.yaw_rad,
-                                            ref.yaw_rate_rad_s)
+        att = self._pos_ctrl.update(meas.position_m, meas.velocity_m_s, p, sp.velocity_m_s,
+                                    sp.acceleration_m_s2, yaw, sp.yaw_rate_rad_s,
+                                    OUTER_EVERY * PLANT_DT_S)
+        rates = self._fly_attitude(att, meas)
+        self._att_echo = AttitudeTargetEcho(self.t_s, att.attitude_q, rates, att.thrust, 0)
 
     # -- faults --------------------------------------------------------------------------
 

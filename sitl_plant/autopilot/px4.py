@@ -20,7 +20,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from offboard.control.rotation import cross, dot, q_body_z, q_conj, q_mul, q_normalize, q_rotate_inv
+from offboard.control.rotation import q_normalize
 from offboard.mavlink.dialect import PX4_MODES, Flavor, Mode, px4_custom_mode
 from offboard.types import Quat, Vec3
 from sitl_plant.autopilot.base import (
@@ -34,6 +34,11 @@ from sitl_plant.autopilot.base import (
     Autopilot,
     CommandResult,
     ParamSpec,
+)
+from sitl_plant.autopilot.px4_control import (
+    ATTITUDE_DEFAULTS,
+    AttitudeSetpoint,
+    attitude_control,
 )
 from sitl_plant.physics import Measurement, VehicleParams
 
@@ -169,60 +174,6 @@ def sequential_desaturation(torque: Vec3, thrust: float) -> tuple[list[float], V
                 sum(m * x for m, x in zip(MIX_PITCH, u, strict=True)) / 2.0,
                 sum(m * x for m, x in zip(MIX_YAW, u, strict=True)) / 4.0)
     return u, (roll - achieved[0], pitch - achieved[1], yaw - achieved[2])
-
-
-def quaternion_between(src: Vec3, dst: Vec3) -> Quat:
-    """``matrix::Quaternion(src, dst)``: the shortest rotation taking ``src`` to ``dst``
-    (half-way quaternion; for opposite vectors a half turn about the axis of ``src``'s
-    smallest component crossed with ``src``)."""
-    cr = cross(src, dst)
-    d = dot(src, dst)
-    if math.sqrt(dot(cr, cr)) < 1e-5 and d < 0.0:
-        a = (abs(src[0]), abs(src[1]), abs(src[2]))
-        if a[0] < a[1]:
-            axis = (1.0, 0.0, 0.0) if a[0] < a[2] else (0.0, 0.0, 1.0)
-        else:
-            axis = (0.0, 1.0, 0.0) if a[1] < a[2] else (0.0, 0.0, 1.0)
-        cr = cross(src, axis)
-        w = 0.0
-    else:
-        w = d + math.sqrt(dot(src, src) * dot(dst, dst))
-    return q_normalize((w, cr[0], cr[1], cr[2]))
-
-
-def attitude_control(q: Quat, q_d: Quat, yawspeed_rad_s: float, params: dict[str, float]
-                     ) -> Vec3:
-    """PX4's ``AttitudeControl::update`` (``mc_att_control``): the body-rate setpoint
-    [rad/s] for attitude ``q`` to reach ``q_d``: the tilt first (the reduced attitude that
-    only turns the thrust axis), the yaw mixed in by MC_YAW_WEIGHT, the error's
-    ``2 imag(q_e)`` times MC_ROLL_P / MC_PITCH_P / MC_YAW_P (yaw P divided by the weight,
-    ``setProportionalGain``), the yaw-rate feed-forward about the world z axis, each
-    axis limited to MC_*RATE_MAX."""
-    yaw_w = min(1.0, max(0.0, params["MC_YAW_WEIGHT"]))
-    gain = (params["MC_ROLL_P"], params["MC_PITCH_P"],
-            params["MC_YAW_P"] / yaw_w if yaw_w > 1e-4 else params["MC_YAW_P"])
-    qd_red = quaternion_between(q_body_z(q), q_body_z(q_d))
-    if abs(qd_red[1]) > 1.0 - 1e-5 or abs(qd_red[2]) > 1.0 - 1e-5:
-        qd_red = q_d
-    else:
-        qd_red = q_mul(qd_red, q)
-    q_mix = q_mul(q_conj(qd_red), q_d)
-    if q_mix[0] < 0.0:  # canonicalize
-        q_mix = (-q_mix[0], -q_mix[1], -q_mix[2], -q_mix[3])
-    mw = max(-1.0, min(1.0, q_mix[0]))
-    mz = max(-1.0, min(1.0, q_mix[3]))
-    qd = q_mul(qd_red, (math.cos(yaw_w * math.acos(mw)), 0.0, 0.0,
-                        math.sin(yaw_w * math.asin(mz))))
-    qe = q_mul(q_conj(q), qd)
-    k = 2.0 if qe[0] >= 0.0 else -2.0  # 2 qe.canonical().imag()
-    ff = q_rotate_inv(q, (0.0, 0.0, yawspeed_rad_s)) if math.isfinite(yawspeed_rad_s) \
-        else (0.0, 0.0, 0.0)
-    limits = (params["MC_ROLLRATE_MAX"], params["MC_PITCHRATE_MAX"], params["MC_YAWRATE_MAX"])
-    out = []
-    for i in range(3):
-        lim = math.radians(limits[i])
-        out.append(max(-lim, min(lim, k * qe[i + 1] * gain[i] + ff[i])))
-    return (out[0], out[1], out[2])
 
 
 class RateController:
@@ -392,11 +343,15 @@ class Px4Autopilot(Autopilot):
             "MC_PITCHRATE_MAX": ParamSpec(220.0, 0.0, 1800.0, False, "max pitch rate, deg/s"),
             "MC_YAWRATE_MAX": ParamSpec(200.0, 0.0, 1800.0, False, "max yaw rate, deg/s"),
             **rate_pid_specs(vehicle),
-            # mc_att_control_params.c: PX4's attitude P law (AttitudeControl.cpp)
-            "MC_ROLL_P": ParamSpec(6.5, 0.0, 12.0, False, "roll attitude P, 1/s"),
-            "MC_PITCH_P": ParamSpec(6.5, 0.0, 12.0, False, "pitch attitude P, 1/s"),
-            "MC_YAW_P": ParamSpec(2.8, 0.0, 5.0, False, "yaw attitude P, 1/s"),
-            "MC_YAW_WEIGHT": ParamSpec(0.4, 0.0, 1.0, False, "yaw weight of the attitude"),
+            # mc_att_control_params.c: PX4's attitude P law (px4_control.attitude_control)
+            "MC_ROLL_P": ParamSpec(ATTITUDE_DEFAULTS["MC_ROLL_P"], 0.0, 12.0, False,
+                                   "roll attitude P, 1/s"),
+            "MC_PITCH_P": ParamSpec(ATTITUDE_DEFAULTS["MC_PITCH_P"], 0.0, 12.0, False,
+                                    "pitch attitude P, 1/s"),
+            "MC_YAW_P": ParamSpec(ATTITUDE_DEFAULTS["MC_YAW_P"], 0.0, 5.0, False,
+                                  "yaw attitude P, 1/s"),
+            "MC_YAW_WEIGHT": ParamSpec(ATTITUDE_DEFAULTS["MC_YAW_WEIGHT"], 0.0, 1.0, False,
+                                       "yaw weight of the attitude"),
         }
 
     @property
@@ -488,6 +443,14 @@ class Px4Autopilot(Autopilot):
 
     def _builtin_hover_and_tilt(self) -> tuple[float, float]:
         return self.params["MPC_THR_HOVER"], math.radians(self.params["MPC_TILTMAX_AIR"])
+
+    def _fly_attitude(self, sp: AttitudeSetpoint, meas: Measurement) -> Vec3:
+        # mc_pos_control -> vehicle_attitude_setpoint -> mc_att_control
+        self._rate_cmd = attitude_control(meas.attitude_q, sp.attitude_q, sp.yawspeed_rad_s,
+                                          self.params)
+        self._att_cmd = None
+        self._thrust_u = sp.thrust
+        return self._rate_cmd
 
     def _curve_param(self) -> float:
         return self.params["THR_MDL_FAC"]  # inverted in PX4's output stage (mixer_module)
