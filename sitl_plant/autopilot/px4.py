@@ -37,6 +37,7 @@ from sitl_plant.autopilot.base import (
 )
 from sitl_plant.autopilot.px4_control import (
     ATTITUDE_DEFAULTS,
+    FLT_EPSILON,
     AttitudeSetpoint,
     attitude_control,
 )
@@ -118,7 +119,7 @@ def _desaturation_gain(vec: tuple[float, ...], u: list[float], lo: float, hi: fl
     step along ``vec`` that brings a saturated motor back to its bound."""
     k_min = k_max = 0.0
     for v, x in zip(vec, u, strict=True):
-        if abs(v) < 1.1920929e-07:  # FLT_EPSILON
+        if abs(v) < FLT_EPSILON:
             continue
         if x < lo:
             k = (lo - x) / v
@@ -317,8 +318,8 @@ class Px4Autopilot(Autopilot):
         if sum(x * x for x in unallocated) < _TORQUE_ACHIEVED_SQ:
             self.rate_controller.saturation = ((False,) * 3, (False,) * 3)
         else:
-            self.rate_controller.saturation = (tuple(x > 1.1920929e-07 for x in unallocated),
-                                               tuple(x < -1.1920929e-07 for x in unallocated))
+            self.rate_controller.saturation = (tuple(x > FLT_EPSILON for x in unallocated),
+                                               tuple(x < -FLT_EPSILON for x in unallocated))
         return tuple(motors)
 
     def _start_flying(self) -> None:

@@ -33,6 +33,7 @@ from offboard.control.rotation import (
 from offboard.types import Quat, Vec3
 
 ONE_G_M_S2 = 9.80665  # CONSTANTS_ONE_G
+FLT_EPSILON = 1.1920929e-07  # PX4's comparisons with float epsilon
 VELD_LP_HZ = 5.0  # MPC_VELD_LP: the velocity derivative's low-pass (the D term's input)
 
 
@@ -171,7 +172,7 @@ def limit_tilt(body_z: Vec3, tilt_max_rad: float) -> Vec3:
     angle = min(math.acos(cos_tilt), tilt_max_rad)
     rej = (body_z[0], body_z[1])  # body_z - (body_z . e_z) e_z
     n = math.hypot(*rej)
-    if n * n < 1.1920929e-07:
+    if n * n < FLT_EPSILON:
         rej, n = (1.0, 0.0), 1.0
     s = math.sin(angle)
     return (s * rej[0] / n, s * rej[1] / n, math.cos(angle))
@@ -180,7 +181,7 @@ def limit_tilt(body_z: Vec3, tilt_max_rad: float) -> Vec3:
 def bodyz_to_attitude(body_z: Vec3, yaw_rad: float) -> Quat:
     """``ControlMath::bodyzToAttitude``: the attitude whose body z axis is ``body_z``
     (NED, down through the vehicle) and whose nose points to ``yaw_rad``."""
-    if dot(body_z, body_z) < 1.1920929e-07:
+    if dot(body_z, body_z) < FLT_EPSILON:
         body_z = (0.0, 0.0, 1.0)
     bz = _normalized(body_z)
     y_c = (-math.sin(yaw_rad), math.cos(yaw_rad), 0.0)
