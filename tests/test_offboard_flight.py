@@ -126,6 +126,26 @@ def test_telemetry_dropout_triggers_hold_then_land(tmp_path):
     assert plant.saw("autopilot hold commanded") and plant.saw("autopilot land commanded")
 
 
+def test_telemetry_gap_during_the_autopilots_landing_does_not_command_hold(px4_plant):
+    # GIVEN a flight handed to the autopilot's LAND (the companion streams nothing then)
+    # WHEN telemetry stops for 0.4 s (the plant process paused), four times the 100 ms at
+    #      which the control loop's watchdog trips
+    async def scenario():
+        task = asyncio.create_task(fly(px4_plant.args(), log=px4_plant.log))
+        await _when(px4_plant, "phase land")
+        px4_plant.proc.send_signal(signal.SIGSTOP)
+        await asyncio.sleep(0.4)
+        px4_plant.proc.send_signal(signal.SIGCONT)
+        return await task
+
+    s = _run(scenario())
+    # THEN the companion says so and waits: no FAILSAFE, no HOLD over the landing, DONE
+    phases = [p for _, p, _ in s["transitions"]]
+    assert phases[-2:] == ["land", "done"] and "failsafe" not in phases, s["transitions"]
+    assert px4_plant.saw("during the autopilot's landing: waiting for it to disarm")
+    assert not px4_plant.saw("autopilot hold commanded")
+
+
 # (log line that marks the phase, the phases that must end the flight)
 CTRL_C_CASES = {
     "prime": ("phase prime", ["prime", "aborted"]),

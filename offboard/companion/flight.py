@@ -203,6 +203,7 @@ class FlightManager:
         self._last_send_s = -math.inf
         self._land_requested = False
         self._guard_task: asyncio.Task | None = None
+        self._land_gap_logged = False  # a telemetry gap in LAND is said once
         self._track_rows: list[tuple[float, tuple, tuple]] = []
         session.on_state = self._on_state
 
@@ -625,6 +626,14 @@ class FlightManager:
                 return
         age = s.intake.age_s(now)
         imu_age = s.intake.imu_age_s(now)
+        if self.phase is Phase.LAND:
+            # The autopilot lands on its own and nothing is streamed: a telemetry gap here
+            # must not command HOLD over its LAND (_wait_landed bounds the wait).
+            if age > self.opt.stale_s and not self._land_gap_logged:
+                self._land_gap_logged = True
+                self.log(f"telemetry stale ({age * 1e3:.0f} ms) during the autopilot's "
+                         "landing: waiting for it to disarm")
+            return
         if age > self.opt.stale_s:
             await self._failsafe(f"telemetry stale ({age * 1e3:.0f} ms)")
         elif imu_age > self.opt.imu_stale_s:
