@@ -192,14 +192,10 @@ class RateController:
        output nominally -1..1 per axis (not clamped: the mixer scales what does not fit),
        which :func:`output_armed_stabilizing` turns into motor thrust with its factors
        (+-0.5 per motor): unsaturated, roll/pitch torque ``out * 2 a T_motor`` (``a`` the
-       roll/pitch lever), yaw ``out * 2 c_r T_motor`` (``torque_scale``).
+       roll/pitch lever), yaw ``out * 2 c_r T_motor``.
     """
 
     def __init__(self, vehicle: VehicleParams) -> None:
-        t_motor = vehicle.max_thrust_n / 4.0
-        a = vehicle.arm_moment_m
-        self.torque_scale = (2.0 * a * t_motor, 2.0 * a * t_motor,
-                             2.0 * vehicle.torque_ratio_m * t_motor)
         self.reset()
 
     def reset(self, attitude_q: Quat = (1.0, 0.0, 0.0, 0.0)) -> None:
@@ -213,10 +209,10 @@ class RateController:
 
     def update(self, cmd: Vec3, meas: Measurement, params: dict[str, float],
                dt: float, q_desired: Quat | None = None) -> Vec3:
-        """Roll, pitch, yaw outputs (the mixer's inputs, nominally -1..1; ``torque_scale``
-        N m per unit while no motor saturates) for the body-rate command ``cmd``
-        [rad/s]; with ``q_desired`` (body FRD -> NED) an attitude command with ``cmd`` as
-        its feed-forward (``input_quaternion``)."""
+        """Roll, pitch, yaw outputs (the mixer's inputs, nominally -1..1; the class
+        docstring gives their torque while no motor saturates) for the body-rate command
+        ``cmd`` [rad/s]; with ``q_desired`` (body FRD -> NED) an attitude command with
+        ``cmd`` as its feed-forward (``input_quaternion``)."""
         accel = (params["ATC_ACCEL_R_MAX"] * CDEG, params["ATC_ACCEL_P_MAX"] * CDEG,
                  params["ATC_ACCEL_Y_MAX"] * CDEG)
         rmax = (params["ATC_RATE_R_MAX"], params["ATC_RATE_P_MAX"], params["ATC_RATE_Y_MAX"])

@@ -177,6 +177,15 @@ def sequential_desaturation(torque: Vec3, thrust: float) -> tuple[list[float], V
     return u, (roll - achieved[0], pitch - achieved[1], yaw - achieved[2])
 
 
+def unit_torque_n_m(vehicle: VehicleParams) -> Vec3:
+    """What one unit of PX4's normalized torque setpoint becomes while no motor saturates
+    [N m]: the mix moves each of the 4 motors by 1/sqrt(2) of its thrust in roll or
+    pitch (lever ``arm_moment_m``), by all of it in yaw (``torque_ratio_m``)."""
+    t_motor = vehicle.max_thrust_n / 4.0
+    roll = 4.0 * vehicle.arm_moment_m * t_motor * _R2
+    return (roll, roll, 4.0 * vehicle.torque_ratio_m * t_motor)
+
+
 class RateController:
     """PX4's multicopter body-rate path at the plant's 1 kHz: ``vehicle_angular_velocity``
     (gyro low-passed at IMU_GYRO_CUTOFF, its derivative at IMU_DGYRO_CUTOFF),
@@ -194,11 +203,7 @@ class RateController:
     equal loop gain from PX4's x500 (``scaled_defaults``), as a user's tuning would."""
 
     def __init__(self, vehicle: VehicleParams) -> None:
-        t_motor = vehicle.max_thrust_n / 4.0
-        a = vehicle.arm_moment_m
-        self.torque_scale = (4.0 * a * t_motor / math.sqrt(2.0),
-                             4.0 * a * t_motor / math.sqrt(2.0),
-                             4.0 * vehicle.torque_ratio_m * t_motor)
+        self.torque_scale = unit_torque_n_m(vehicle)
         hz = 1.0 / PLANT_DT_S
         self._gyro_f = [LowPass2p(hz, IMU_GYRO_CUTOFF_HZ) for _ in range(3)]
         self._dgyro_f = [LowPass2p(hz, IMU_DGYRO_CUTOFF_HZ) for _ in range(3)]
@@ -209,10 +214,8 @@ class RateController:
     def scaled_defaults(vehicle: VehicleParams) -> dict[str, float]:
         """PX4's MC_*RATE_P/I/D for this vehicle: its defaults times the x500's control
         authority over this vehicle's (torque per unit setpoint over inertia)."""
-        t_motor = vehicle.max_thrust_n / 4.0
         ixx, iyy, izz = vehicle.inertia_kg_m2
-        roll = 4.0 * vehicle.arm_moment_m * t_motor / math.sqrt(2.0)
-        yaw = 4.0 * vehicle.torque_ratio_m * t_motor
+        roll, _, yaw = unit_torque_n_m(vehicle)
         scale = {"ROLL": X500_ROLL_AUTHORITY_RAD_S2 / (roll / ixx),
                  "PITCH": X500_ROLL_AUTHORITY_RAD_S2 / (roll / iyy),
                  "YAW": X500_YAW_AUTHORITY_RAD_S2 / (yaw / izz)}
