@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import asyncio
 import math
+import random
 
 import pytest
 from pymavlink import mavutil
@@ -37,6 +38,53 @@ def test_clock_map_resets_on_autopilot_reboot():
     cm.update(50.0, 1000.0)
     cm.update(0.1, 1001.0)  # remote clock went back: reboot
     assert cm.offset_s == pytest.approx(1000.9)
+
+
+def _simulate_clock(skew: float, duration_s: float, rate_hz: float, seed: int = 0):
+    """A remote clock running ``1 + skew`` times as fast as ours (remote = (1 + skew)
+    local_send, from 42 s), samples sent every 1 / rate_hz s of local time and received
+    1 ms + an exponential latency (mean 1.5 ms) later, with a 150 ms stall (everything
+    queued, then delivered at once) every 10 s. Yields (remote_s, local_rx_s, local_send_s)."""
+    rng = random.Random(seed)
+    stall_until = -1.0
+    for k in range(int(duration_s * rate_hz)):
+        send = 100.0 + k / rate_hz
+        if k % int(10 * rate_hz) == int(5 * rate_hz):
+            stall_until = send + 0.150
+        rx = max(send + 0.001 + rng.expovariate(1 / 0.0015), stall_until)
+        yield 42.0 + (send - 100.0) * (1.0 + skew), rx, send
+
+
+@pytest.mark.parametrize("skew", [-0.05, -0.02, -0.015, 0.0, 0.02, 0.05])
+def test_clock_map_follows_a_remote_clock_drifting_by_percent(skew):
+    # GIVEN an autopilot clock 2-5 % slower or faster than ours (PX4 SITL: 1.5 % slower,
+    #       measured), jittery latency and 150 ms stalls, 250 Hz for 60 s
+    # WHEN each sample is mapped as it arrives
+    cm = ClockMap()
+    worst = 0.0
+    for remote, rx, send in _simulate_clock(skew, 60.0, 250.0, seed=1):
+        cm.update(remote, rx)
+        mapped = cm.to_local(remote)
+        # THEN no sample is ever mapped to after its own arrival
+        assert mapped <= rx + 1e-9
+        # AND after 2 s it maps to its send time plus the least latency (1 ms) within 2 ms
+        # (an offset-only map is off by |skew| x its window: 300 ms for 10 s at 3 %)
+        if send > 102.0:
+            worst = max(worst, abs(mapped - (send + 0.001)))
+    assert worst < 0.002, worst
+    assert cm.skew == pytest.approx(1 / (1 + skew) - 1, abs=2e-4)
+
+
+def test_clock_map_follows_a_crystal_50_ppm_off_for_hours():
+    # GIVEN a flight controller's crystal 50 ppm fast, for three hours (50 Hz samples)
+    cm = ClockMap()
+    worst = 0.0
+    for remote, rx, send in _simulate_clock(50e-6, 3 * 3600.0, 50.0, seed=2):
+        cm.update(remote, rx)
+        if send > 102.0:
+            worst = max(worst, abs(cm.to_local(remote) - (send + 0.001)))
+    # THEN the map never strays by more than 2 ms (the clocks part by 0.54 s in that time)
+    assert worst < 0.002, worst
 
 
 def _pos(t_ms, p=(1.0, 2.0, -3.0), v=(0.5, 0.0, 0.0)):
@@ -104,15 +152,20 @@ def test_intake_rejects_nan_and_non_unit_quaternions():
     assert intake.state() is None  # attitude never accepted
 
 
-def test_intake_odometry_body_velocity_rotated_to_ned():
-    # GIVEN ODOMETRY with pose in LOCAL_NED, velocity in BODY_FRD, yawed 90 deg (east)
-    # THEN body-forward 2 m/s is 2 m/s east in NED.
+def test_intake_ignores_odometry():
+    # GIVEN PX4's ODOMETRY (30 Hz, stamped timestamp_sample) besides the pose and attitude
+    #       streams (stamped with the publication time)
     c = math.cos(math.pi / 4)
-    msg = mavlink.MAVLink_odometry_message(
-        2_000_000, 1, 12, 0.0, 0.0, -5.0, [c, 0.0, 0.0, c], 2.0, 0.0, 0.0, 0.0, 0.0, 0.0,
+    odom = mavlink.MAVLink_odometry_message(
+        2_000_000, 1, 12, 9.0, 9.0, -5.0, [c, 0.0, 0.0, c], 2.0, 0.0, 0.0, 0.0, 0.0, 0.0,
         [math.nan] * 21, [math.nan] * 21, 0, 0, 0)
-    st = TelemetryIntake().handle(msg, 3.0)
-    assert st.velocity_m_s == pytest.approx((0.0, 2.0, 0.0), abs=1e-9)
+    intake = TelemetryIntake()
+    intake.handle(_pos(1996), 3.0)
+    intake.handle(_att(1996), 3.0)
+    # WHEN it arrives THEN it is no tick and changes nothing of the picture
+    assert intake.handle(odom, 3.001) is None
+    assert intake.state().position_m == (1.0, 2.0, -3.0)
+    assert intake.state().attitude_q == (1.0, 0.0, 0.0, 0.0)
 
 
 def test_stream_rate_and_age_tracked():

@@ -58,6 +58,35 @@ def test_flag_1024_means_uninitialized_on_ardupilot_and_gps_glitch_on_px4():
     assert px4 == ["ESTIMATOR_STATUS flags 0x73f: GPS glitch"]
 
 
+def _px4(**kw) -> AutopilotStatus:
+    # PX4 SITL on the ground with a GPS fix (measured): ESTIMATOR_STATUS flags 0x3ff, GPS
+    # present; PX4 never sets MAV_SYS_STATUS_PREARM_CHECK present (SYS_STATUS.hpp)
+    base = dict(flavor=Flavor.PX4, system_status=3, sensors_present=GPS,
+                sensors_enabled=GPS, sensors_health=GPS | PREARM, estimator_flags=0x3FF,
+                gps_fix_type=3)
+    return AutopilotStatus(**(base | kw))
+
+
+def test_px4_at_rest_is_ready_though_ekf2_says_constant_position():
+    # 0x3ff includes CONST_POS_MODE (128), which EKF2 sets for vehicle_at_rest
+    assert estimator_waits(_px4(), position_age_s=0.01) == []
+
+
+def test_px4_uninit_means_its_preflight_checks_fail_not_booting():
+    # HEARTBEAT.hpp: STANDBY only with pre_flight_checks_pass; UNINIT otherwise (no BOOT)
+    assert estimator_waits(_px4(system_status=0), 0.01) == [
+        "PX4 pre-flight checks failing (HEARTBEAT system_status UNINIT)"]
+    assert estimator_waits(_px4(system_status=4), 0.01) == []  # armed: ACTIVE
+
+
+def test_px4_dead_reckoning_on_a_fake_position_is_not_ready():
+    # GIVEN EKF2 without horizontal aiding (no GPS yet): fake_pos sets CONST_POS_MODE and
+    #       PRED_POS_HORIZ_REL (256) and the positions are cleared: 0x3ff & ~(8|16|256|512)
+    waits = estimator_waits(_px4(estimator_flags=0x3FF & ~(8 | 16 | 256 | 512)), 0.01)
+    assert waits == ["ESTIMATOR_STATUS flags 0xe7: no horizontal aiding, no horizontal "
+                     "position"]
+
+
 def test_angle_boost_divided_out_exactly_down_to_84_deg():
     loop = InnerLoop(0.4, angle_boost=True)
     # ArduPilot multiplies by clamp(10 c, 0, 1) / clamp(c, 0.1, 1): at 60 deg c = 0.5, so

@@ -191,6 +191,7 @@ async def fly(args: FlyArgs, log=print) -> dict[str, Any]:
                           land_on_failsafe=args.land_on_failsafe, prime_s=args.prime_s,
                           geofence=profile.geofence, limits=profile.limits,
                           drag_coefficient_n_s2_m2=airframe.drag_coefficient_n_s2_m2,
+                          linear_drag_n_s_m=airframe.linear_drag_n_s_m,
                           connect_timeout_s=args.startup_timeout_s,
                           startup_timeout_s=args.startup_timeout_s, dry_run=args.dry_run),
             trace=trace, log=log)

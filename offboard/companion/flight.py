@@ -36,6 +36,7 @@ ARM) the law is "idle": zero rates, zero thrust, the controller held in reset.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import math
 import time
 from collections.abc import Callable
@@ -49,9 +50,9 @@ import numpy as np
 from offboard import metrics
 from offboard.companion.ground import Refused
 from offboard.companion.inner_loop import InnerLoop, InnerLoopError, prepare_inner_loop
-from offboard.companion.readiness import estimator_waits
+from offboard.companion.readiness import PX4_READY_STATES, estimator_waits
 from offboard.companion.trace import TraceWriter
-from offboard.companion.vehicle import CommandError, ParamError, VehicleSession
+from offboard.companion.vehicle import CommandError, ParamError, VehicleSession, texts_since
 from offboard.config.geofence import Geofence
 from offboard.control.cascade import PositionController
 from offboard.control.rotation import q_body_z
@@ -138,6 +139,7 @@ class FlightOptions:
     geofence: Geofence | None = None
     limits: Limits | None = None  # checked on the whole trajectory before flight
     drag_coefficient_n_s2_m2: float = 0.0  # the airframe's, for the feasibility check
+    linear_drag_n_s_m: float = 0.0  # likewise
     thrust_headroom: float = 0.9
     """Fraction of the maximum thrust the feasibility check lets the trajectory use: the
     rest is the mixer's room for attitude control (both autopilots give attitude priority
@@ -498,6 +500,7 @@ class FlightManager:
             problems = check_feasibility(
                 self.trajectory, o.limits, self.thrust_model.max_thrust_n, self.mass_kg,
                 drag_coefficient_n_s2_m2=o.drag_coefficient_n_s2_m2,
+                linear_drag_n_s_m=o.linear_drag_n_s_m,
                 thrust_headroom=o.thrust_headroom)
             if problems:
                 raise FlightError(Phase.CHECKS, "trajectory not feasible: "
@@ -511,26 +514,43 @@ class FlightManager:
 
     async def _wait_ready(self) -> None:
         """Until the estimator is ready (``readiness.estimator_waits``), reporting what is
-        awaited when it changes (and every ``startup_report_s``); FlightError after
-        ``startup_timeout_s``."""
+        awaited when it changes (and every ``startup_report_s``), and what the autopilot
+        says meanwhile (its STATUSTEXTs of WARNING and worse); FlightError after
+        ``startup_timeout_s``. PX4 reports its failing pre-flight checks only when they
+        change or when asked: while they fail it is asked (MAV_CMD_RUN_PREARM_CHECKS) at
+        every report."""
         s = self.session
         o = self.opt
         t0 = self.clock()
         shown: list[str] | None = None
         shown_at = t0
+        said_at = t0  # autopilot texts from here on are still to be shown
+        said: list[str] = []  # what it said since the last report
         while True:
             now = self.clock()
             waits = estimator_waits(s.status, s.intake.position_age_s(now))
+            new = texts_since(s.status_texts, said_at)
+            said_at = now
+            for text in new:
+                if text not in said:
+                    self.log(f"autopilot: {text}")
+                    said.append(text)
             if not waits:
                 if shown:
                     self.log(f"estimator ready after {now - t0:.1f} s")
                 return
             if now - t0 > o.startup_timeout_s:
+                why = f" (the autopilot said: {'; '.join(said)})" if said else ""
                 raise FlightError(Phase.CHECKS, f"autopilot not ready after "
-                                  f"{o.startup_timeout_s:.0f} s: " + "; ".join(waits))
+                                  f"{o.startup_timeout_s:.0f} s: " + "; ".join(waits) + why)
             if waits != shown or now - shown_at >= o.startup_report_s:
                 self.log("waiting for the autopilot: " + "; ".join(waits))
                 shown, shown_at = waits, now
+                said = []
+                if s.status.flavor is Flavor.PX4 and s.status.system_status not in \
+                        PX4_READY_STATES:
+                    with contextlib.suppress(CommandError):  # the texts are the answer
+                        await s.request_prearm_report()
             await asyncio.sleep(0.2)
 
     async def _lift_off(self) -> bool:

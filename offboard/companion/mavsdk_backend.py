@@ -83,9 +83,12 @@ from offboard.companion.telemetry import StreamStats, TelemetryIntake
 from offboard.companion.vehicle import (
     MAV_CMD_COMPONENT_ARM_DISARM,
     MAV_CMD_DO_SET_MODE,
+    MAV_CMD_RUN_PREARM_CHECKS,
     MAV_CMD_SET_MESSAGE_INTERVAL,
+    STATUS_TEXTS_KEPT,
     AutopilotStatus,
     CommandError,
+    StatusText,
 )
 from offboard.control.rotation import q_normalize
 from offboard.mavlink.dialect import Flavor, Mode
@@ -100,6 +103,9 @@ MAV_STATE_STANDBY = 3
 POSE = "LOCAL_POSITION_NED"
 ATTITUDE = "ATTITUDE_QUATERNION"
 IMU = "HIGHRES_IMU"
+# MAVSDK's StatusTextType names -> MAV_SEVERITY.
+_SEVERITY = {"EMERGENCY": 0, "ALERT": 1, "CRITICAL": 2, "ERROR": 3, "WARNING": 4, "NOTICE": 5,
+             "INFO": 6, "DEBUG": 7}
 # MAV_RESULT codes (offboard.companion.vehicle.MAV_RESULT_NAMES) nearest to MAVSDK's result names.
 _RESULT_CODES = {"BUSY": 1, "COMMAND_DENIED": 2, "COMMAND_DENIED_LANDED_STATE_UNKNOWN": 2,
                  "COMMAND_DENIED_NOT_LANDED": 2, "NO_SETPOINT_SET": 2, "UNSUPPORTED": 3,
@@ -137,7 +143,7 @@ class MavsdkIntake(TelemetryIntake):
             return None
         self._seen(POSE, local_s, local_s)
         self._p, self._v = vals[:3], vals[3:]
-        self._t_pose = local_s
+        self._t_pose = self._rx_pose = local_s
         return None  # the attitude stream ticks the loop (offboard.companion.telemetry)
 
     def attitude(self, q, local_s: float) -> VehicleState | None:
@@ -149,7 +155,7 @@ class MavsdkIntake(TelemetryIntake):
         t = self._mapped(q.timestamp_us, local_s)
         self._seen(ATTITUDE, local_s, t)
         self._q = q_normalize(vals)
-        self._t_att = t
+        self._t_att, self._rx_att = t, local_s
         return self.state()
 
     def angular_velocity(self, w) -> None:
@@ -169,7 +175,7 @@ class MavsdkIntake(TelemetryIntake):
             return
         t = self._mapped(imu.timestamp_us, local_s)
         self._seen(IMU, local_s, t)
-        self._t_imu = t
+        self._t_imu, self._rx_imu = t, local_s
         self._f_body = vals
 
 
@@ -192,7 +198,7 @@ class MavsdkSession:
         self.intake = MavsdkIntake()
         self.status = AutopilotStatus()
         self.on_state: Callable[[VehicleState, float], None] | None = None
-        self.status_texts: list[str] = []
+        self.status_texts: list[StatusText] = []
         self.stale_resends_dropped = 0  # times MAVSDK's re-send timer was dropped
         self.system = None
         self._raw = None  # mavsdk.system.System (the plugins' constructor argument)
@@ -263,7 +269,7 @@ class MavsdkSession:
         tel.subscribe_flight_mode(relay(self._on_flight_mode))
         tel.subscribe_armed(relay(self._on_armed))
         tel.subscribe_landed_state(relay(self._on_landed_state))
-        tel.subscribe_status_text(relay(lambda t, _rx: self.status_texts.append(t.text)))
+        tel.subscribe_status_text(relay(self._on_status_text))
         tel.subscribe_home(relay(self._on_home))
 
     def _emit(self, state: VehicleState | None, rx_s: float) -> None:
@@ -286,6 +292,11 @@ class MavsdkSession:
         self.status.armed = bool(armed)
         self.status.last_heartbeat_s = rx_s
 
+    def _on_status_text(self, t, rx_s: float) -> None:
+        severity = _SEVERITY.get(getattr(t.type, "name", ""), 6)
+        self.status_texts.append(StatusText(rx_s, severity, t.text.rstrip("\t ")))
+        del self.status_texts[:-STATUS_TEXTS_KEPT]
+
     def _on_home(self, p, _rx_s: float) -> None:
         self.status.home = (p.latitude_deg, p.longitude_deg, p.absolute_altitude_m)
 
@@ -294,6 +305,10 @@ class MavsdkSession:
         arrives through the home subscription."""
         o = await self._blocking(self._tel.get_gps_global_origin)
         self.status.origin = (o.latitude_deg, o.longitude_deg, o.altitude_m)
+
+    async def request_prearm_report(self) -> None:
+        """MAVSDK has no call for MAV_CMD_RUN_PREARM_CHECKS: refused (UNSUPPORTED)."""
+        raise CommandError(MAV_CMD_RUN_PREARM_CHECKS, 3, "not available through MAVSDK")
 
     def _on_landed_state(self, ls, _rx_s: float) -> None:
         self.status.landed_state = int(ls)

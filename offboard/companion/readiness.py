@@ -4,19 +4,30 @@ A companion may start before the autopilot, while it boots, or long after. ArduP
 sends no LOCAL_POSITION_NED until its EKF has an origin and a position (about 40 s after
 an ArduCopter SITL start, measured: GPS fix at 10 s, origin at 20 s, EKF "using GPS" and
 the first local position at 41.7 s, the SYS_STATUS pre-arm bit healthy at 42.5 s) and
-refuses to arm before. PX4 likewise sends LOCAL_POSITION_NED only with a valid xy
-position and velocity. :func:`estimator_waits` lists what is still missing, from the
-messages both autopilots send:
+refuses to arm before. PX4 sends LOCAL_POSITION_NED whenever EKF2 publishes, valid or
+not (``streams/LOCAL_POSITION_NED.hpp``), so there only its flags tell. Each autopilot
+is read as its own code defines readiness; :func:`estimator_waits` lists what is still
+missing:
 
-- HEARTBEAT ``system_status`` past MAV_STATE_BOOT / CALIBRATING;
-- LOCAL_POSITION_NED arriving (fresh);
-- the estimator's own flags when it reports them: ArduPilot EKF_STATUS_REPORT (193,
-  ``EKF_STATUS_FLAGS``), PX4 ESTIMATOR_STATUS (230, ``ESTIMATOR_STATUS_FLAGS``): attitude,
-  horizontal and vertical velocity, a horizontal position (relative or absolute) and an
-  absolute vertical position, and none of the flags that make the estimate unusable
-  (constant-position mode, uninitialized, GPS glitch / accelerometer error);
+- HEARTBEAT ``system_status``. ArduPilot: past MAV_STATE_BOOT / CALIBRATING. PX4
+  (``streams/HEARTBEAT.hpp``) has no BOOT state: STANDBY means commander's
+  ``pre_flight_checks_pass`` (``canArm`` in the current mode, re-run at 10 Hz), anything
+  else disarmed is UNINIT, during boot and also long after it (seen after a landing),
+  so UNINIT reads "PX4's pre-flight checks fail", and PX4 says why in STATUSTEXT when
+  asked (MAV_CMD_RUN_PREARM_CHECKS, see ``FlightManager._wait_ready``);
+- LOCAL_POSITION_NED arriving (fresh, by arrival time);
+- the estimator's own flags: ArduPilot EKF_STATUS_REPORT (193, ``EKF_STATUS_FLAGS``),
+  PX4 ESTIMATOR_STATUS (230, ``ESTIMATOR_STATUS_FLAGS``, EKF2 ``get_ekf_soln_status``):
+  attitude, horizontal and vertical velocity, a horizontal position (relative or
+  absolute) and an absolute vertical position, and none of the flags that make the
+  estimate unusable. ArduPilot: constant-position mode, uninitialized, GPS glitch. PX4:
+  GPS glitch, accelerometer error, and no horizontal aiding (PRED_POS_HORIZ_REL, 256,
+  EKF2's ``isHorizontalAidingActive``); not CONST_POS_MODE, which EKF2 also sets while
+  the vehicle is at rest (``fake_pos || valid_fake_pos || vehicle_at_rest``: 0x3ff on the
+  ground with a good GPS fix, measured on PX4 SITL), so on the ground it says nothing;
 - SYS_STATUS ``MAV_SYS_STATUS_PREARM_CHECK`` healthy when the autopilot reports it
-  (ArduPilot: "armed, or the last pre-arm check passed"; PX4: arming allowed);
+  present (ArduPilot: "armed, or the last pre-arm check passed"; PX4 never sets it
+  present, its health bit is HEARTBEAT's STANDBY again);
 - a 3-D GPS fix (GPS_RAW_INT ``fix_type`` >= 3) when SYS_STATUS lists a GPS.
 
 Pure: the caller passes the session's status and the position's age.
@@ -26,8 +37,13 @@ from __future__ import annotations
 
 from offboard.mavlink.dialect import Flavor
 
+MAV_STATE_UNINIT = 0
 MAV_STATE_BOOT = 1
 MAV_STATE_CALIBRATING = 2
+MAV_STATE_STANDBY = 3
+MAV_STATE_NAMES = {0: "UNINIT", 1: "BOOT", 2: "CALIBRATING", 3: "STANDBY", 4: "ACTIVE",
+                   5: "CRITICAL", 6: "EMERGENCY", 7: "POWEROFF", 8: "FLIGHT_TERMINATION"}
+PX4_READY_STATES = (3, 4, 5)  # STANDBY (checks pass), ACTIVE / CRITICAL (armed)
 PREARM_CHECK = 0x10000000  # MAV_SYS_STATUS_PREARM_CHECK
 SENSOR_GPS = 0x20  # MAV_SYS_STATUS_SENSOR_GPS
 GPS_FIX_3D = 3
@@ -42,13 +58,17 @@ EST_POS_HORIZ_REL = 8
 EST_POS_HORIZ_ABS = 16
 EST_POS_VERT_ABS = 32
 EST_CONST_POS_MODE = 128
-_NEEDED = {"attitude": EST_ATTITUDE, "horizontal velocity": EST_VELOCITY_HORIZ,
-           "vertical velocity": EST_VELOCITY_VERT, "vertical position": EST_POS_VERT_ABS}
+EST_PRED_POS_HORIZ_REL = 256
+_NEEDED_COMMON = {"attitude": EST_ATTITUDE, "horizontal velocity": EST_VELOCITY_HORIZ,
+                  "vertical velocity": EST_VELOCITY_VERT, "vertical position": EST_POS_VERT_ABS}
+_NEEDED = {
+    Flavor.ARDUPILOT: _NEEDED_COMMON,
+    Flavor.PX4: {**_NEEDED_COMMON, "horizontal aiding": EST_PRED_POS_HORIZ_REL},
+}
 _BAD = {
     Flavor.ARDUPILOT: {"constant-position mode": EST_CONST_POS_MODE,
                        "uninitialized": 1024, "GPS glitch": 32768},
-    Flavor.PX4: {"constant-position mode": EST_CONST_POS_MODE, "GPS glitch": 1024,
-                 "accelerometer error": 2048},
+    Flavor.PX4: {"GPS glitch": 1024, "accelerometer error": 2048},
 }
 _ESTIMATOR_MESSAGE = {Flavor.ARDUPILOT: "EKF_STATUS_REPORT", Flavor.PX4: "ESTIMATOR_STATUS"}
 
@@ -58,13 +78,19 @@ def estimator_waits(status, position_age_s: float) -> list[str]:
     lacks for offboard flight; empty when ready. ``position_age_s``: how old the newest
     LOCAL_POSITION_NED is (inf when none came)."""
     waits = []
-    if status.system_status in (0, MAV_STATE_BOOT, MAV_STATE_CALIBRATING):
+    if status.flavor is Flavor.PX4:
+        if status.system_status == MAV_STATE_CALIBRATING:
+            waits.append("PX4 calibrating (HEARTBEAT system_status CALIBRATING)")
+        elif status.system_status not in PX4_READY_STATES:
+            waits.append("PX4 pre-flight checks failing (HEARTBEAT system_status "
+                         f"{MAV_STATE_NAMES.get(status.system_status, status.system_status)})")
+    elif status.system_status in (0, MAV_STATE_BOOT, MAV_STATE_CALIBRATING):
         waits.append(f"autopilot booting (HEARTBEAT system_status {status.system_status})")
     if not position_age_s <= POSITION_FRESH_S:
         waits.append("LOCAL_POSITION_NED (no local position estimate yet)")
     flags = status.estimator_flags
     if flags is not None and status.flavor in _BAD:
-        missing = [name for name, bit in _NEEDED.items() if not flags & bit]
+        missing = [name for name, bit in _NEEDED[status.flavor].items() if not flags & bit]
         if not flags & (EST_POS_HORIZ_REL | EST_POS_HORIZ_ABS):
             missing.append("horizontal position")
         bad = [name for name, bit in _BAD[status.flavor].items() if flags & bit]

@@ -2,17 +2,28 @@
 
 PX4 and ArduPilot stamp telemetry with their boot time (``time_boot_ms``, ``time_usec``).
 The controller takes ``dt`` from these stamps (never from when a datagram happened to be
-read), and the watchdog compares their mapped time with the companion's monotonic
-clock to know how old the data is.
+read), and samples the reference at a sample's own time mapped onto the companion's
+monotonic clock. How old the data is (the watchdog, the readiness wait) is measured by
+arrival: the local time the newest sample of each stream was received.
 
 ``ClockMap``: ``offset = local - remote`` is the link latency plus the clocks'
-difference; its minimum over a sliding window is the least-delayed sample, so
-``remote + min_offset`` is the local time at which the sample was taken (within the
-minimum latency). A remote clock that jumps back (autopilot reboot) resets the window.
+difference, and the clocks do not run at one rate: PX4 SITL's runs about 1.5 % slower
+than the host's (measured: the offset grew 90 ms in 6 s), a plant that falls behind
+real time does the same, and a flight controller's crystal differs from the
+companion's by tens of ppm for hours. The map follows the lower envelope of the
+offsets (the least-delayed samples) as a line in remote time: the minimum of each
+``bucket_s`` is a point of it, the slope is fitted through the last ``window_s`` of
+points by least squares, the line is lowered onto the lowest of them, and a sample
+below the line moves it down at once, so no sample is ever mapped to after its own
+arrival. A remote clock that jumps back (autopilot reboot) starts it afresh.
 
-``TelemetryIntake.handle(msg, local_s)`` consumes LOCAL_POSITION_NED, ODOMETRY,
-ATTITUDE_QUATERNION and HIGHRES_IMU and returns a new ``VehicleState`` whenever a new
-position or attitude sample completes the picture; it tracks each stream's rate and age.
+``TelemetryIntake.handle(msg, local_s)`` consumes LOCAL_POSITION_NED, ATTITUDE_QUATERNION
+and HIGHRES_IMU and returns a new ``VehicleState`` on each new attitude sample; it tracks
+each stream's rate and arrival. ODOMETRY, which PX4 also sends (30 Hz by default on its
+onboard link), is not used: it is the same EKF2 output as those two, stamped with
+``timestamp_sample`` where they carry the publication ``timestamp``
+(``streams/ODOMETRY.hpp``, ``LOCAL_POSITION_NED.hpp``), so taking both would interleave
+samples of two time bases in one loop; the companion asks for the two at its loop rate.
 """
 
 from __future__ import annotations
@@ -25,44 +36,85 @@ from offboard.control.rotation import q_normalize, q_rotate
 from offboard.control.thrust_model import G_M_S2
 from offboard.types import ZERO3, Quat, Vec3, VehicleState
 
-MAV_FRAME_LOCAL_NED = 1
-MAV_FRAME_BODY_FRD = 12
-POSE_MESSAGES = ("LOCAL_POSITION_NED", "ODOMETRY")
-ATTITUDE_MESSAGES = ("ATTITUDE_QUATERNION", "ODOMETRY")
 POSE_PROPAGATION_MAX_S = 0.02
 """How old a pose sample may be (s, behind the attitude sample of a tick) and still be
 carried forward to the tick's time: a few telemetry periods at 200-250 Hz."""
+REBOOT_JUMP_S = 1.0
+"""A remote stamp this far (s) behind the previous one means the autopilot restarted."""
 
 
 class ClockMap:
-    """Remote boot time (s) -> local monotonic time (s), by a windowed minimum offset."""
+    """Remote boot time (s) -> local monotonic time (s): ``local = remote + offset(remote)``
+    with ``offset`` a line on the lower envelope of the observed offsets (module doc).
 
-    def __init__(self, window_s: float = 10.0) -> None:
-        self.window_s = window_s
-        self._mins: deque[tuple[float, float]] = deque()  # (local_s, offset), increasing
+    bucket_s: the span (s, local) of which each minimum offset becomes a point;
+    window_s: how far back (s) the points for the slope reach.
+    """
+
+    def __init__(self, bucket_s: float = 0.5, window_s: float = 10.0) -> None:
+        self.bucket_s = bucket_s
+        self._points: deque[tuple[float, float]] = deque(maxlen=max(2, round(window_s
+                                                                          / bucket_s)))
+        self._reset()
+
+    def _reset(self) -> None:
+        self._points.clear()
+        self._bucket_end = -math.inf  # local time at which the current bucket closes
+        self._low: tuple[float, float] | None = None  # (remote, offset): bucket minimum
+        self._r0 = 0.0  # the line: offset = _a + _b (remote - _r0)
+        self._a: float | None = None
+        self._b = 0.0
         self._last_remote: float | None = None
 
     @property
     def offset_s(self) -> float | None:
-        return self._mins[0][1] if self._mins else None
+        """The offset at the newest remote stamp (s), None before any sample."""
+        return None if self._a is None else self._line(self._last_remote)
+
+    @property
+    def skew(self) -> float:
+        """d offset / d remote: how much faster (+) the local clock runs than the remote."""
+        return self._b
+
+    def _line(self, remote_s: float) -> float:
+        return self._a + self._b * (remote_s - self._r0)
 
     def update(self, remote_s: float, local_s: float) -> None:
-        if self._last_remote is not None and remote_s < self._last_remote - 1.0:
-            self._mins.clear()  # the autopilot rebooted
+        if self._last_remote is not None and remote_s < self._last_remote - REBOOT_JUMP_S:
+            self._reset()
         self._last_remote = remote_s
         off = local_s - remote_s
-        mins = self._mins
-        while mins and mins[-1][1] >= off:
-            mins.pop()
-        mins.append((local_s, off))
-        while mins[0][0] < local_s - self.window_s:
-            mins.popleft()
+        if local_s >= self._bucket_end:
+            if self._low is not None:
+                self._points.append(self._low)
+                self._fit()
+            self._low = None
+            self._bucket_end = local_s + self.bucket_s
+        if self._low is None or off < self._low[1]:
+            self._low = (remote_s, off)
+        if self._a is None:
+            self._r0, self._a = remote_s, off
+        elif off < self._line(remote_s):
+            self._a -= self._line(remote_s) - off  # never map a sample after its arrival
+
+    def _fit(self) -> None:
+        pts = self._points
+        n = len(pts)
+        r0 = pts[-1][0]
+        if n >= 2:
+            mr = sum(r for r, _ in pts) / n - r0
+            mo = sum(o for _, o in pts) / n
+            srr = sum((r - r0 - mr) ** 2 for r, _ in pts)
+            b = (sum((r - r0 - mr) * (o - mo) for r, o in pts) / srr) if srr > 0.0 else 0.0
+        else:
+            b = 0.0
+        a = min(o - b * (r - r0) for r, o in pts)  # the line under every point
+        self._r0, self._a, self._b = r0, a, b
 
     def to_local(self, remote_s: float) -> float:
-        off = self.offset_s
-        if off is None:
+        if self._a is None:
             raise ValueError("ClockMap.to_local before any sample")
-        return remote_s + off
+        return remote_s + self._line(remote_s)
 
 
 @dataclass
@@ -94,9 +146,12 @@ class TelemetryIntake:
         self._q: Quat | None = None
         self._w: Vec3 = ZERO3
         self._f_body: Vec3 | None = None
-        self._t_pose = -math.inf
+        self._t_pose = -math.inf  # sample times (local clock, mapped from the stamps)
         self._t_att = -math.inf
         self._t_imu = -math.inf
+        self._rx_pose = -math.inf  # arrival times (local clock) of the same samples
+        self._rx_att = -math.inf
+        self._rx_imu = -math.inf
         self.rejected = 0
 
     def _stamp(self, name: str, remote_s: float, local_s: float) -> float:
@@ -107,7 +162,7 @@ class TelemetryIntake:
 
     def handle(self, msg, local_s: float) -> VehicleState | None:
         """Consume one decoded message; return a new state on each new attitude sample
-        (ATTITUDE_QUATERNION or ODOMETRY): the loop's tick. Pose samples are stored and
+        (ATTITUDE_QUATERNION): the loop's tick. Pose samples are stored and
         used by the next tick (carried forward to its time, see :meth:`state`): the
         autopilots send a tick's position and attitude together, stamped alike
         (ArduCopter SITL: identical time_boot_ms), so ticking on both would run the loop
@@ -121,7 +176,7 @@ class TelemetryIntake:
                 return None
             t = self._stamp(kind, msg.time_boot_ms * 1e-3, local_s)
             self._p, self._v = vals[:3], vals[3:]
-            self._t_pose = t
+            self._t_pose, self._rx_pose = t, local_s
             return None  # the attitude sample of the same tick runs the loop
         elif kind == "ATTITUDE_QUATERNION":
             vals = (msg.q1, msg.q2, msg.q3, msg.q4, msg.rollspeed, msg.pitchspeed, msg.yawspeed)
@@ -131,28 +186,14 @@ class TelemetryIntake:
             t = self._stamp(kind, msg.time_boot_ms * 1e-3, local_s)
             self._q = q_normalize(vals[:4])
             self._w = vals[4:]
-            self._t_att = t
-        elif kind == "ODOMETRY":
-            q = tuple(msg.q)
-            vals = (msg.x, msg.y, msg.z, *q, msg.vx, msg.vy, msg.vz, msg.rollspeed,
-                    msg.pitchspeed, msg.yawspeed)
-            if (not all(map(math.isfinite, vals)) or msg.frame_id != MAV_FRAME_LOCAL_NED
-                    or abs(sum(x * x for x in q) - 1) > 0.1):
-                self.rejected += 1
-                return None
-            t = self._stamp(kind, msg.time_usec * 1e-6, local_s)
-            self._q = q_normalize(q)
-            v = (msg.vx, msg.vy, msg.vz)
-            self._v = q_rotate(self._q, v) if msg.child_frame_id == MAV_FRAME_BODY_FRD else v
-            self._p = (msg.x, msg.y, msg.z)
-            self._w = (msg.rollspeed, msg.pitchspeed, msg.yawspeed)
-            self._t_pose = self._t_att = t
+            self._t_att, self._rx_att = t, local_s
         elif kind == "HIGHRES_IMU":
             vals = (msg.xacc, msg.yacc, msg.zacc, msg.xgyro, msg.ygyro, msg.zgyro)
             if not all(map(math.isfinite, vals)):
                 self.rejected += 1
                 return None
             self._t_imu = self._stamp(kind, msg.time_usec * 1e-6, local_s)
+            self._rx_imu = local_s
             self._f_body = vals[:3]
             return None
         else:
@@ -187,17 +228,18 @@ class TelemetryIntake:
         return VehicleState(t, p, v, a, self._q, self._w)
 
     def age_s(self, now_s: float) -> float:
-        """Age of the older of the pose and attitude samples (s, local clock)."""
-        return now_s - min(self._t_pose, self._t_att)
+        """Time since the older of the newest pose and attitude samples arrived (s, local
+        clock; inf before any)."""
+        return now_s - min(self._rx_pose, self._rx_att)
 
     def imu_age_s(self, now_s: float) -> float:
-        """Age of the newest IMU sample (s, local clock; inf before any): the acceleration
-        of every state comes from it (the tracking law's ``e_a``)."""
-        return now_s - self._t_imu
+        """Time since the newest IMU sample arrived (s, local clock; inf before any): the
+        acceleration of every state comes from it (the tracking law's ``e_a``)."""
+        return now_s - self._rx_imu
 
     def position_age_s(self, now_s: float) -> float:
-        """Age of the newest pose sample (s, local clock; inf before any)."""
-        return now_s - self._t_pose
+        """Time since the newest pose sample arrived (s, local clock; inf before any)."""
+        return now_s - self._rx_pose
 
     def rate_hz(self, name: str) -> float:
         s = self.streams.get(name)

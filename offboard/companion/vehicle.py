@@ -59,6 +59,8 @@ MAV_RESULT_NAMES = {0: "ACCEPTED", 1: "TEMPORARILY_REJECTED", 2: "DENIED", 3: "U
 
 
 MAV_CMD_REQUEST_MESSAGE = 512
+MAV_CMD_RUN_PREARM_CHECKS = 401
+STATUS_TEXTS_KEPT = 200
 MSG_GPS_GLOBAL_ORIGIN = 49
 MSG_HOME_POSITION = 242
 
@@ -72,6 +74,31 @@ def vehicle_frame(status: AutopilotStatus):
         return None
     origin = GeoPoint(*status.origin)
     return LocalFrame(origin, GeoPoint(*status.home) if status.home else origin)
+
+
+@dataclass(frozen=True)
+class StatusText:
+    """A STATUSTEXT from the autopilot: when it arrived (local clock, s), MAV_SEVERITY
+    (0 EMERGENCY .. 7 DEBUG) and the text (PX4's trailing event marker "\\t" removed)."""
+
+    rx_s: float
+    severity: int
+    text: str
+
+
+MAV_SEVERITY_WARNING = 4
+
+
+def texts_since(texts: list[StatusText], since_s: float,
+                max_severity: int = MAV_SEVERITY_WARNING) -> list[str]:
+    """The texts that arrived at or after ``since_s`` with severity up to ``max_severity``
+    (WARNING and worse by default: PX4's "Preflight Fail: ..." and "Arming denied: ..."
+    are CRITICAL), oldest first, duplicates dropped."""
+    out: list[str] = []
+    for t in texts:
+        if t.rx_s >= since_s and t.severity <= max_severity and t.text not in out:
+            out.append(t.text)
+    return out
 
 
 class ParamError(RuntimeError):
@@ -124,7 +151,7 @@ class VehicleSession:
         self.intake = TelemetryIntake()
         self.status = AutopilotStatus()
         self.on_state: Callable[[VehicleState, float], None] | None = None
-        self.status_texts: list[str] = []
+        self.status_texts: list[StatusText] = []
         self._waiters: list[tuple[Callable[[object], bool], asyncio.Future]] = []
         self._hb_task: asyncio.Task | None = None
 
@@ -166,7 +193,10 @@ class VehicleSession:
             st.home = (msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3)
         elif kind == "STATUSTEXT":
             text = msg.text if isinstance(msg.text, str) else msg.text.decode(errors="replace")
-            self.status_texts.append(text.rstrip("\x00"))
+            if msg.get_srcComponent() == MAV_COMP_ID_AUTOPILOT1:
+                self.status_texts.append(StatusText(rx_s, msg.severity,
+                                                    text.rstrip("\x00").rstrip("\t ")))
+                del self.status_texts[:-STATUS_TEXTS_KEPT]
         else:
             state = self.intake.handle(msg, rx_s)
             if state is not None and self.on_state is not None:
@@ -232,6 +262,7 @@ class VehicleSession:
         def is_ack(m) -> bool:
             return m.get_type() == "COMMAND_ACK" and m.command == command
 
+        sent_s = self.clock()
         for attempt in range(retries):
             self.send(self.mav.command_long_encode(sys_id, comp_id, command, attempt, *p))
             try:
@@ -246,8 +277,12 @@ class VehicleSession:
                                        f"in progress, no final ACK within "
                                        f"{progress_timeout_s:.0f} s") from None
             if ack.result != MAV_RESULT_ACCEPTED:
-                detail = self.status_texts[-1] if self.status_texts else ""
-                raise CommandError(command, ack.result, detail)
+                # The autopilot's reasons come as STATUSTEXT just before the ACK (PX4:
+                # "Preflight Fail: ...", then "Arming denied: ..."); a moment more for
+                # texts sent after it.
+                await asyncio.sleep(0.05)
+                raise CommandError(command, ack.result,
+                                   "; ".join(texts_since(self.status_texts, sent_s)))
             return ack.result
         raise CommandError(command, None, f"after {retries} tries")
 
@@ -261,6 +296,13 @@ class VehicleSession:
 
     async def set_message_interval(self, msg_id: int, rate_hz: float) -> None:
         await self.command(MAV_CMD_SET_MESSAGE_INTERVAL, (float(msg_id), 1e6 / rate_hz))
+
+    async def request_prearm_report(self) -> None:
+        """MAV_CMD_RUN_PREARM_CHECKS: PX4 runs its health and arming checks and reports
+        every failing one as STATUSTEXT ("Preflight Fail: ...", commander
+        ``HealthAndArmingChecks::update(force_reporting)``). ArduPilot answers it too
+        (its pre-arm failures as "PreArm: ..." texts)."""
+        await self.command(MAV_CMD_RUN_PREARM_CHECKS)
 
     async def request_origin(self) -> None:
         """Ask for GPS_GLOBAL_ORIGIN and HOME_POSITION (MAV_CMD_REQUEST_MESSAGE): the

@@ -10,6 +10,8 @@ which the observers have to absorb, as on a real aircraft.
     ``mass_kg``                   [kg] take-off mass, 0.05 .. 100 (required)
     ``drag_coefficient_n_s2_m2``  [N s^2/m^2] quadratic drag, |F| = c |v|^2, 0 .. 10,
                                   default 0 (unknown: the feasibility check assumes none)
+    ``linear_drag_n_s_m``         [N s/m] linear drag, F = -k v, 0 .. 20, default 0 (PX4's
+                                  SIH models its drag so: SIH_KDV, 1 N s/m by default)
 """
 
 from __future__ import annotations
@@ -25,6 +27,8 @@ AIRFRAME_FIELDS = (
     Field("mass_kg", float, min=0.05, max=100.0, unit="kg", doc="take-off mass"),
     Field("drag_coefficient_n_s2_m2", float, 0.0, 0.0, 10.0, "N s^2/m^2",
           doc="quadratic drag coefficient"),
+    Field("linear_drag_n_s_m", float, 0.0, 0.0, 20.0, "N s/m",
+          doc="linear drag coefficient (PX4 SIH's SIH_KDV)"),
 )
 
 
@@ -36,6 +40,8 @@ class Airframe:
     """Take-off mass [kg]."""
     drag_coefficient_n_s2_m2: float = 0.0
     """Quadratic drag [N s^2/m^2]: drag force ``c |v|^2`` at air speed ``|v|``."""
+    linear_drag_n_s_m: float = 0.0
+    """Linear drag [N s/m]: drag force ``k |v|``, as PX4's SIH models it."""
     source: str = ""
     """Where it came from (a file, ``--mass-kg``), for messages and the summary."""
 

@@ -66,6 +66,7 @@ def check_feasibility(
     dt_s: float = 0.01,
     drag_coefficient_n_s2_m2: float = 0.0,
     thrust_headroom: float = 1.0,
+    linear_drag_n_s_m: float = 0.0,
 ) -> list[str]:
     """The limits ``trajectory`` breaks, one line each; empty when it is feasible.
 
@@ -73,8 +74,9 @@ def check_feasibility(
     speed, acceleration, tilt, jerk (when ``limits.max_jerk_m_s3`` is set) and, when
     both ``vehicle_max_thrust_n`` [N] and ``mass_kg`` [kg] are given, the needed
     thrust-to-weight ratio against ``thrust_headroom * max_thrust / (m g)``: the thrust
-    vector ``m (a - g e3) + c |v| v`` (NED) with the quadratic drag
-    ``drag_coefficient_n_s2_m2`` (still air), and the fraction of the maximum the mixer
+    vector ``m (a - g e3) + c |v| v + k v`` (NED) with the quadratic drag
+    ``drag_coefficient_n_s2_m2`` and the linear drag ``linear_drag_n_s_m`` (still air;
+    PX4's SIH models drag as ``k v`` alone, SIH_KDV), and the fraction of the maximum the mixer
     leaves for the collective when attitude control needs its share. Each line names the
     quantity, its peak, the time of the peak and the limit, e.g.
     ``"peak speed 16.2 m/s at t = 5.30 s > max_speed_m_s = 15 m/s"``; the thrust line
@@ -93,6 +95,7 @@ def check_feasibility(
     n = max(1, math.ceil(trajectory.duration_s / dt_s))
     speed = accel = tilt = jerk = thrust = (-1.0, 0.0)  # (peak, time of peak)
     k_drag = drag_coefficient_n_s2_m2 / mass_kg if mass_kg else 0.0
+    k_lin = linear_drag_n_s_m / mass_kg if mass_kg else 0.0
     available = (thrust_headroom * vehicle_max_thrust_n / (mass_kg * G_M_S2)
                  if vehicle_max_thrust_n is not None and mass_kg else math.inf)
     short: list[float] = []  # sample times where the thrust falls short
@@ -107,7 +110,7 @@ def check_feasibility(
         j = math.sqrt(jn * jn + je * je + jd * jd)
         horizontal, vertical = math.hypot(an, ae), G_M_S2 - ad
         angle = math.atan2(horizontal, vertical)
-        kd = k_drag * s  # drag acceleration per unit velocity [1/s]
+        kd = k_drag * s + k_lin  # drag acceleration per unit velocity [1/s]
         ratio = math.sqrt((an + kd * vn) ** 2 + (ae + kd * ve) ** 2
                           + (ad + kd * vd - G_M_S2) ** 2) / G_M_S2
         if ratio > available:
@@ -148,6 +151,8 @@ def check_feasibility(
         if thrust[0] > available:
             drag = (f", drag {drag_coefficient_n_s2_m2:g} N s^2/m^2"
                     if drag_coefficient_n_s2_m2 else "")
+            if linear_drag_n_s_m:
+                drag += f", linear drag {linear_drag_n_s_m:g} N s/m"
             problems.append(
                 f"thrust-to-weight needed {thrust[0]:.2f} at t = {thrust[1]:.2f} s > "
                 f"available {available:.2f} (short by {thrust[0] - available:.2f} g over "
