@@ -5,7 +5,7 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 PYTHON ?= python3
 
-.PHONY: test test-ardupilot demo evaluate bench lint clean
+.PHONY: test test-ardupilot test-px4 demo evaluate bench lint clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -25,6 +25,12 @@ ARDUPILOT_SITL ?= $(abspath ../shared/ardupilot-sitl/arducopter-sitl)
 test-ardupilot: $(STAMP)
 	ARDUPILOT_SITL=$(ARDUPILOT_SITL) $(VENV)/bin/pytest -q -s -m ardupilot_sitl \
 		tests/test_ardupilot_sitl.py
+
+# Real PX4 SITL with SIH physics (../shared/px4-sitl/, or PX4_SITL=path): real time, one
+# boot (~25 s) and a few short flights, under 15 minutes.
+PX4_SITL ?= $(abspath ../shared/px4-sitl/px4-sitl)
+test-px4: $(STAMP)
+	PX4_SITL=$(PX4_SITL) $(VENV)/bin/pytest -q -s -m px4_sitl tests/test_px4_sitl.py
 
 demo: $(STAMP)
 	$(VENV)/bin/offboard demo --profile mission_profiles/aggressive_circle.toml --json out/demo.json

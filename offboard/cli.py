@@ -14,6 +14,7 @@ from collections.abc import Sequence
 
 from offboard.config.schema import ConfigError
 from offboard.control.cascade import CONTROLLERS
+from offboard.control.velocity_blend import DEFAULT_VELOCITY_CROSSOVER_RAD_S
 
 
 def _seeds(text: str) -> list[int]:
@@ -72,6 +73,11 @@ def build_parser() -> argparse.ArgumentParser:
                         help="TOML file with an [airframe] table (mass_kg, "
                         "drag_coefficient_n_s2_m2); default: the profile's [airframe]")
     common.add_argument("--rate-hz", type=float, default=250.0, help="setpoint rate cap")
+    common.add_argument("--velocity-crossover-rad-s", type=float,
+                        default=DEFAULT_VELOCITY_CROSSOVER_RAD_S, metavar="K",
+                        help="the velocity flown is the autopilot's above K rad/s and its "
+                        "position's rate of change below (its estimator's velocity and "
+                        "position disagree); 0 = its velocity as sent (default %(default)g)")
     common.add_argument("--log-dir", default="logs")
     common.add_argument("--configure", action="store_true",
                         help="set the autopilot parameters offboard flight needs (ArduPilot: "
@@ -293,7 +299,8 @@ def _cmd_fly(args: argparse.Namespace) -> int:
         args.connect, args.profile, args.controller, args.mass_kg, args.rate_hz, args.log_dir,
         args.configure, system_id=args.system_id, signing_key=args.signing_key,
         backend=args.backend, airframe=args.airframe, startup_timeout_s=args.startup_timeout_s,
-        dry_run=dry_run, gains=args.gains, **flying)))
+        dry_run=dry_run, gains=args.gains,
+        velocity_crossover_rad_s=args.velocity_crossover_rad_s, **flying)))
     return _finish_flight(summary, args.json, "checked" if dry_run else "done")
 
 

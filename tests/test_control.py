@@ -16,6 +16,7 @@ A positive pitch rate raises the nose; a positive roll rate lowers the right sid
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import random
 import tomllib
@@ -1325,3 +1326,45 @@ def test_wrong_kind_override_names_file_and_key():
         load_controller_config({"tracking": {"accel_lpf_hz": "fast"}}, "p.toml")
     assert info.value.key == "controller.tracking.accel_lpf_hz"
     assert "must be a number" in str(info.value)
+
+
+# -- the velocity flown: consistent with the position (offboard.control.velocity_blend) --
+
+def _blend_run(k: float, bias: float, seconds: float, dt: float = 0.004):
+    from offboard.control.velocity_blend import ConsistentVelocity
+
+    blend = ConsistentVelocity(k)
+    out = None
+    for i in range(int(seconds / dt) + 1):
+        t = i * dt
+        # GIVEN a vehicle at 7 m/s north whose reported velocity reads `bias` m/s too high
+        #       (an estimator whose velocity and position disagree)
+        state = VehicleState(t, (7.0 * t, 0.0, -10.0), (7.0 + bias, 0.0, 0.0), (0.0, 0.0, 0.0),
+                             (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+        out = blend.apply(state, dt)
+    return out
+
+
+def test_velocity_blend_removes_a_velocity_bias_below_its_crossover():
+    # WHEN filtered at k = 4 rad/s for 3 s (12 time constants)
+    out = _blend_run(4.0, 0.3, 3.0)
+    # THEN the velocity flown is the position's rate, 7 m/s (the bias decays as
+    # exp(-k t): 0.3 exp(-12) = 2e-6 m/s; forward Euler at k dt = 0.016 likewise)
+    assert out.velocity_m_s[0] == pytest.approx(7.0, abs=1e-4)
+    assert out.position_m == (21.0, 0.0, -10.0)  # the position is never changed
+
+
+def test_velocity_blend_passes_fast_velocity_changes_through():
+    # GIVEN k = 4 rad/s, one step of 4 ms after the start: the measured velocity jumps
+    #       by 1 m/s (above the crossover) while the position has not moved yet
+    from offboard.control.velocity_blend import ConsistentVelocity
+
+    blend = ConsistentVelocity(4.0)
+    rest = VehicleState(0.0, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0),
+                        (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+    blend.apply(rest, 0.004)
+    moving = dataclasses.replace(rest, t_s=0.004, velocity_m_s=(1.0, 0.0, 0.0))
+    # THEN the jump is flown at once: v = 1 + k (p - p_c) with p = p_c = 0
+    assert blend.apply(moving, 0.004).velocity_m_s == (1.0, 0.0, 0.0)
+    # AND k = 0 passes every state through unchanged
+    assert ConsistentVelocity(0.0).apply(moving, 0.004) is moving

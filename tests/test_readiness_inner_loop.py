@@ -79,6 +79,17 @@ def test_px4_uninit_means_its_preflight_checks_fail_not_booting():
     assert estimator_waits(_px4(system_status=4), 0.01) == []  # armed: ACTIVE
 
 
+def test_px4_in_offboard_after_a_landing_waits_for_our_stream_not_us_for_it():
+    # GIVEN PX4 disarmed in OFFBOARD (where it is after our LAND: UserModeIntention) and
+    #       UNINIT, because canArm(OFFBOARD) needs the setpoint stream PRIME will start
+    from offboard.mavlink.dialect import Mode
+
+    st = _px4(system_status=0, mode=Mode.OFFBOARD)
+    # THEN that is no reason to wait; in another mode, or armed, it would be
+    assert estimator_waits(st, 0.01) == []
+    assert estimator_waits(_px4(system_status=0, mode=Mode.HOLD), 0.01) != []
+
+
 def test_px4_dead_reckoning_on_a_fake_position_is_not_ready():
     # GIVEN EKF2 without horizontal aiding (no GPS yet): fake_pos sets CONST_POS_MODE and
     #       PRED_POS_HORIZ_REL (256) and the positions are cleared: 0x3ff & ~(8|16|256|512)

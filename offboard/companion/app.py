@@ -42,6 +42,8 @@ from offboard.config.profile import Profile, load_profile
 from offboard.config.schema import ConfigError
 from offboard.control.cascade import for_inner_loop, make_position_controller
 from offboard.control.thrust_model import ThrustModel
+from offboard.control.translational import NO_DRAG, Drag
+from offboard.control.velocity_blend import DEFAULT_VELOCITY_CROSSOVER_RAD_S
 from offboard.mavlink import load_signing_key, open_link
 from offboard.mavlink.codec import SigningConfig
 from offboard.mavlink.tlog import TlogWriter
@@ -73,6 +75,7 @@ class FlyArgs:
     startup_timeout_s: float = 180.0  # for the autopilot's HEARTBEAT, then its estimator
     dry_run: bool = False  # `offboard check`: every pre-arm check, no parameter written, no arming
     gains: str | None = None  # a controller TOML over the default gains (offboard tune's)
+    velocity_crossover_rad_s: float = DEFAULT_VELOCITY_CROSSOVER_RAD_S  # 0: velocity as sent
 
 
 def companion_airframe(args: FlyArgs, profile: Profile) -> Airframe:
@@ -186,14 +189,15 @@ async def fly(args: FlyArgs, log=print) -> dict[str, Any]:
             server.flying = True
         manager = FlightManager(
             session, trajectory,
-            controller_factory(args.controller, cfg, mass), mass,
+            controller_factory(args.controller, cfg, mass, airframe_drag(airframe)), mass,
             FlightOptions(rate_hz=args.rate_hz, configure=args.configure,
                           land_on_failsafe=args.land_on_failsafe, prime_s=args.prime_s,
                           geofence=profile.geofence, limits=profile.limits,
                           drag_coefficient_n_s2_m2=airframe.drag_coefficient_n_s2_m2,
                           linear_drag_n_s_m=airframe.linear_drag_n_s_m,
                           connect_timeout_s=args.startup_timeout_s,
-                          startup_timeout_s=args.startup_timeout_s, dry_run=args.dry_run),
+                          startup_timeout_s=args.startup_timeout_s, dry_run=args.dry_run,
+                          velocity_crossover_rad_s=args.velocity_crossover_rad_s),
             trace=trace, log=log)
         ground.pilot = manager
         loop = asyncio.get_running_loop()
@@ -259,13 +263,19 @@ async def fly(args: FlyArgs, log=print) -> dict[str, Any]:
     return summary
 
 
-def controller_factory(name: str, cfg, mass_kg: float):
+def airframe_drag(airframe: Airframe) -> Drag:
+    """The airframe's drag as the observers' known model (``translational.Drag``)."""
+    return Drag(airframe.linear_drag_n_s_m, airframe.drag_coefficient_n_s2_m2)
+
+
+def controller_factory(name: str, cfg, mass_kg: float, drag: Drag = NO_DRAG):
     """The FlightManager's ``make_controller``: controller ``name`` with ``cfg`` adapted
-    to the autopilot's inner loop (rate limits and rate-target shaping it reported)."""
+    to the autopilot's inner loop (rate limits and rate-target shaping it reported) and
+    the airframe's known ``drag``."""
     def make(tm: ThrustModel, inner: InnerLoop):
         return make_position_controller(
             name, for_inner_loop(cfg, inner.max_rate_rad_s, inner.max_accel_rad_s2),
-            mass_kg, tm)
+            mass_kg, tm, drag)
     return make
 
 

@@ -50,13 +50,18 @@ import numpy as np
 from offboard import metrics
 from offboard.companion.ground import Refused
 from offboard.companion.inner_loop import InnerLoop, InnerLoopError, prepare_inner_loop
-from offboard.companion.readiness import PX4_READY_STATES, estimator_waits
+from offboard.companion.readiness import (
+    PX4_READY_STATES,
+    estimator_waits,
+    px4_awaits_our_stream,
+)
 from offboard.companion.trace import TraceWriter
 from offboard.companion.vehicle import CommandError, ParamError, VehicleSession, texts_since
 from offboard.config.geofence import Geofence
 from offboard.control.cascade import PositionController
 from offboard.control.rotation import q_body_z
 from offboard.control.thrust_model import ThrustModel
+from offboard.control.velocity_blend import DEFAULT_VELOCITY_CROSSOVER_RAD_S, ConsistentVelocity
 from offboard.mavlink.dialect import Flavor, Mode
 from offboard.trajectory import Hover, Limits, Trajectory, check_feasibility
 from offboard.trajectory.retime import Retimed
@@ -145,6 +150,9 @@ class FlightOptions:
     rest is the mixer's room for attitude control (both autopilots give attitude priority
     over collective thrust when motors saturate)."""
     status_period_s: float = 1.0
+    velocity_crossover_rad_s: float = DEFAULT_VELOCITY_CROSSOVER_RAD_S
+    """The velocity the controller gets is the autopilot's above this (rad/s) and the rate
+    of change of its position below (``offboard.control.velocity_blend``); 0: as sent."""
     dry_run: bool = False
     """Stop after CHECKS (phase CHECKED): everything before arming is checked against the
     live autopilot, no parameter is written (``configure`` reports what it would set)."""
@@ -207,6 +215,7 @@ class FlightManager:
         self._guard_task: asyncio.Task | None = None
         self._land_gap_logged = False  # a telemetry gap in LAND is said once
         self._track_rows: list[tuple[float, tuple, tuple]] = []
+        self._velocity = ConsistentVelocity(self.opt.velocity_crossover_rad_s)
         session.on_state = self._on_state
 
     # -- phases ----------------------------------------------------------------------------
@@ -538,6 +547,9 @@ class FlightManager:
             if not waits:
                 if shown:
                     self.log(f"estimator ready after {now - t0:.1f} s")
+                if px4_awaits_our_stream(s.status):
+                    self.log("PX4 is disarmed in OFFBOARD: its pre-flight checks need our "
+                             "setpoint stream, so they are left to the arming command")
                 return
             if now - t0 > o.startup_timeout_s:
                 why = f" (the autopilot said: {'; '.join(said)})" if said else ""
@@ -724,9 +736,12 @@ class FlightManager:
             self.stats.skipped_rate_cap += 1
             return
         self._credit -= 1.0
-        dt = period if self._last_sample_t is None else t - self._last_sample_t
-        dt = min(max(dt, 0.5 * period), 0.05)  # PX4 mc_pos_control clamps dt likewise
+        gap = period if self._last_sample_t is None else t - self._last_sample_t
+        dt = min(max(gap, 0.5 * period), 0.05)  # PX4 mc_pos_control clamps dt likewise
         self._last_sample_t = t
+        # The controller flies a velocity consistent with the position (velocity_blend);
+        # the trace keeps what the autopilot reported.
+        flown = self._velocity.apply(state, gap)
         s = self.session
         if self.phase in (Phase.PRIME, Phase.ARM) or self._ref is None:
             rates, thrust, ref, d_f = (0.0, 0.0, 0.0), 0.0, None, None
@@ -745,7 +760,7 @@ class FlightManager:
                 self._spawn(self._failsafe(f"geofence: {breach}"))
                 return
             try:
-                sp = self.controller.update(state, ref, dt)
+                sp = self.controller.update(flown, ref, dt)
             except Exception as exc:  # any controller fault ends streaming
                 self._streaming = False
                 self._spawn(self._failsafe(

@@ -24,7 +24,7 @@ from offboard.control.attitude import SHAPED_COMMAND_LPF_HZ, AttitudeGains
 from offboard.control.pid import PidGains, PidPositionController
 from offboard.control.rate_loop import ObserverRateLoop, PidRateGains, PidRateLoop
 from offboard.control.thrust_model import ThrustModel
-from offboard.control.translational import TrackingController, TrackingGains
+from offboard.control.translational import NO_DRAG, Drag, TrackingController, TrackingGains
 from offboard.types import Reference, Setpoint, Vec3, VehicleState
 
 CONTROLLERS = ("pid", "tc_eso", "proposed")
@@ -78,12 +78,15 @@ def for_inner_loop(cfg: ControllerConfig, max_rate_rad_s: Vec3,
 
 def make_position_controller(
     name: str, cfg: ControllerConfig, mass_kg: float, thrust_model: ThrustModel,
+    drag: Drag = NO_DRAG,
 ) -> PositionController:
-    """The outer loop of controller ``name`` (one of ``CONTROLLERS``)."""
+    """The outer loop of controller ``name`` (one of ``CONTROLLERS``). ``drag``: the
+    airframe's known drag, in the observers' model (``tc_eso`` and ``proposed`` alike);
+    the PX4-like ``pid`` has no drag model, as PX4's position controller has none."""
     if name == "pid":
         return PidPositionController(mass_kg, thrust_model, cfg.pid)
     obs = _observer(name, cfg.observer_translational)
-    return TrackingController(mass_kg, thrust_model, cfg.tracking, cfg.attitude, obs)
+    return TrackingController(mass_kg, thrust_model, cfg.tracking, cfg.attitude, obs, drag)
 
 
 def make_rate_loop(

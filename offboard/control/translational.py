@@ -4,11 +4,16 @@ One ``update(state, reference, dt)`` per new position sample (250 Hz default):
 
 1. observer (24) on the measured velocity ``y3``, driven by the thrust the vehicle was
    last asked for (normalized thrust mapped to newtons by the thrust model) along the
-   measured body z axis: ``-F/m + g e3`` with ``F = f R(q) e3``. ``z4 = d_f_hat`` (N).
-   ANESO for ``proposed``, the linear ESO with the same ``k3, k4`` for ``tc_eso``;
+   measured body z axis: ``-F/m + g e3`` with ``F = f R(q) e3``, and by the airframe's
+   drag when it is known (``Drag``: ``D(v) = -(k_lin + c |v|) v``, in the observer's known
+   dynamics as (9) allows, so ``z4`` is the rest of ``d_f``; with no drag given the
+   observer lumps it, as in the paper). ANESO for ``proposed``, the linear ESO with the
+   same ``k3, k4`` for ``tc_eso``. ``d_f_hat = z4 + D(v)`` (N);
 2. tracking law (25): ``a_d = k_eta e_eta + k_v e_v + k_a e_a + a_r``, ``e_a`` on the
    measured acceleration after a first-order low-pass (``accel_lpf_hz``);
-3. thrust vector (26): ``f_d z_Bd = m (g e3 - a_d) + d_f_hat``, the tilt of ``z_Bd``
+3. thrust vector (26): ``f_d z_Bd = m (g e3 - a_d) + z4 + D(v_r)`` (the known drag at the
+   reference velocity: a feed-forward, the difference to ``D(v)`` acting as damping), the
+   tilt of ``z_Bd``
    limited to ``max_tilt_rad`` and ``f_d`` to the thrust model's range; when the
    autopilot slew-limits rate targets (ArduPilot), the vector is first low-passed
    (``attitude.CommandLowPass``: not in the paper, whose inner loop is unshaped);
@@ -33,6 +38,24 @@ from offboard.control.attitude import (
 from offboard.control.rotation import q_body_z
 from offboard.control.thrust_model import G_M_S2, ThrustModel
 from offboard.types import Reference, Setpoint, Vec3, VehicleState
+
+
+@dataclass(frozen=True, slots=True)
+class Drag:
+    """The airframe's known drag (still air): ``D(v) = -(linear_n_s_m + quadratic_n_s2_m2
+    |v|) v`` [N], from the companion's ``[airframe]``; zero when unknown."""
+
+    linear_n_s_m: float = 0.0
+    quadratic_n_s2_m2: float = 0.0
+
+    def force_n(self, v: Vec3) -> Vec3:
+        k = self.linear_n_s_m
+        if self.quadratic_n_s2_m2:
+            k += self.quadratic_n_s2_m2 * math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+        return (-k * v[0], -k * v[1], -k * v[2])
+
+
+NO_DRAG = Drag()
 
 
 @dataclass(frozen=True, slots=True)
@@ -86,7 +109,7 @@ class TrackingController:
 
     __slots__ = (
         "mass", "thrust_model", "gains", "att", "observer", "_a_f", "_f_applied", "_fresh",
-        "_cmd_lpf",
+        "_cmd_lpf", "drag",
     )
 
     def __init__(
@@ -96,8 +119,10 @@ class TrackingController:
         gains: TrackingGains,
         attitude: AttitudeGains,
         observer: ObserverGains,
+        drag: Drag = NO_DRAG,
     ) -> None:
         self.mass = mass_kg
+        self.drag = drag
         self.thrust_model = thrust_model
         self.gains = gains
         self.att = attitude
@@ -121,10 +146,20 @@ class TrackingController:
             self.observer.reset(v)
             self._a_f = a_meas
             self._fresh = False
-        # (24): the input term -F/m + g e3 with the thrust last sent.
+        # (24): the input term -F/m + g e3 with the thrust last sent, and the known drag.
         zb = q_body_z(q)
         k = -self._f_applied / m
-        d_f = self.observer.update(v, (k * zb[0], k * zb[1], k * zb[2] + G_M_S2), dt_s)
+        known = self.drag is not NO_DRAG
+        dm = self.drag.force_n(v) if known else (0.0, 0.0, 0.0)
+        inv_m = 1.0 / m
+        z4 = self.observer.update(v, (k * zb[0] + dm[0] * inv_m, k * zb[1] + dm[1] * inv_m,
+                                      k * zb[2] + G_M_S2 + dm[2] * inv_m), dt_s)
+        if known:
+            dr = self.drag.force_n(ref.velocity_m_s)
+            comp = (z4[0] + dr[0], z4[1] + dr[1], z4[2] + dr[2])  # what (26) compensates
+            d_f = (z4[0] + dm[0], z4[1] + dm[1], z4[2] + dm[2])  # the lumped estimate
+        else:
+            comp = d_f = z4
         # Low-pass the measured acceleration for e_a.
         alpha = 1.0 - math.exp(-2.0 * math.pi * g.accel_lpf_hz * dt_s)
         af = self._a_f
@@ -141,7 +176,7 @@ class TrackingController:
         tm = self.thrust_model
         f_min = g.min_thrust_fraction * m * G_M_S2
         tx, ty, tz = self._cmd_lpf.update(
-            (-m * adx + d_f[0], -m * ady + d_f[1], m * (G_M_S2 - adz) + d_f[2]), dt_s)
+            (-m * adx + comp[0], -m * ady + comp[1], m * (G_M_S2 - adz) + comp[2]), dt_s)
         f_d, zx, zy, zz = limit_thrust_vector(tx, ty, tz, g.max_tilt_rad, f_min, tm.max_thrust_n)
         z_bd = (zx, zy, zz)
         q_d, xb, yb = desired_attitude(z_bd, ref.yaw_rad)  # (27)-(29)
