@@ -8,7 +8,7 @@ companion before PX4 boots, at PX4's defaults; the SIH airframe's rate tune is t
 applied as a user's tuning would be). PX4 SITL runs in real time.
 
 Thresholds (issue 15): the 0.5 g circle within 0.03 m RMSE per horizontal axis and the
-most aggressive circle PX4 SIH's thrust and drag allow (1 g: 9.9 m/s on R 10 m, 87 % of
+most aggressive circle PX4 SIH's thrust and drag allow (1 g: 9.9 m/s on R 10 m, 88 % of
 the thrust PX4's hover estimate implies) within 0.06 m, with ``--configure``; with PX4's
 defaults (its untuned rate loop on SIH's airframe) every controller flies the circle to
 the end without hard ground contact.
@@ -232,6 +232,30 @@ def test_check_reports_without_arming_or_writing(px4, tmp_path):
     gcs = _gcs(px4)
     for name, value in CONFIGURED.items():
         assert gcs.param(name) == value
+
+
+def test_px4s_own_reason_is_shown_when_its_preflight_checks_fail(px4, tmp_path):
+    # GIVEN PX4 told a parachute is fitted that never reports (COM_PARACHUTE 1): commander's
+    #       parachuteCheck fails, so pre_flight_checks_pass is false and HEARTBEAT says
+    #       UNINIT (STANDBY only when they pass)
+    gcs = _gcs(px4)
+    gcs.set_param("COM_PARACHUTE", 1)
+    try:
+        # WHEN `offboard check` waits for the autopilot (10 s)
+        log: list[str] = []
+        s = _fly(px4, "circle_05g", tmp_path, log, dry_run=True, startup_timeout_s=10.0)
+    finally:
+        gcs.set_param("COM_PARACHUTE", 0)
+    # THEN it says what PX4 says (asked with MAV_CMD_RUN_PREARM_CHECKS: on the companion's
+    # onboard link PX4 sends its reasons as EVENTs, STATUSTEXT only where a ground
+    # station's HEARTBEAT was seen), not "booting", and ends failed before arming with
+    # PX4's reason in the error
+    assert "autopilot: Parachute system missing" in log, \
+        [line for line in log if "autopilot" in line]
+    assert s["result"] == "failed", s
+    assert "PX4 pre-flight checks failing" in s["error"], s["error"]
+    assert "Parachute system missing" in s["error"], s["error"]
+    assert not any("booting" in line for line in log)
 
 
 def test_companion_lost_px4_leaves_offboard_and_holds(px4, tmp_path):

@@ -79,15 +79,21 @@ def test_px4_uninit_means_its_preflight_checks_fail_not_booting():
     assert estimator_waits(_px4(system_status=4), 0.01) == []  # armed: ACTIVE
 
 
-def test_px4_in_offboard_after_a_landing_waits_for_our_stream_not_us_for_it():
+def test_px4_disarmed_in_offboard_needs_our_stream_for_its_checks():
     # GIVEN PX4 disarmed in OFFBOARD (where it is after our LAND: UserModeIntention) and
-    #       UNINIT, because canArm(OFFBOARD) needs the setpoint stream PRIME will start
+    #       UNINIT, because canArm(OFFBOARD) needs a setpoint stream
+    from offboard.companion.readiness import px4_needs_our_stream
     from offboard.mavlink.dialect import Mode
 
     st = _px4(system_status=0, mode=Mode.OFFBOARD)
-    # THEN that is no reason to wait; in another mode, or armed, it would be
-    assert estimator_waits(st, 0.01) == []
-    assert estimator_waits(_px4(system_status=0, mode=Mode.HOLD), 0.01) != []
+    # THEN the companion must stream for PX4's checks to mean anything, and waits for them
+    assert px4_needs_our_stream(st)
+    assert estimator_waits(st, 0.01) == [
+        "PX4 pre-flight checks failing (HEARTBEAT system_status UNINIT)"]
+    # AND not in another mode, nor armed, nor on ArduPilot
+    assert not px4_needs_our_stream(_px4(mode=Mode.HOLD))
+    assert not px4_needs_our_stream(_px4(mode=Mode.OFFBOARD, armed=True))
+    assert not px4_needs_our_stream(_status(mode=Mode.OFFBOARD))
 
 
 def test_px4_dead_reckoning_on_a_fake_position_is_not_ready():

@@ -50,11 +50,7 @@ import numpy as np
 from offboard import metrics
 from offboard.companion.ground import Refused
 from offboard.companion.inner_loop import InnerLoop, InnerLoopError, prepare_inner_loop
-from offboard.companion.readiness import (
-    PX4_READY_STATES,
-    estimator_waits,
-    px4_awaits_our_stream,
-)
+from offboard.companion.readiness import PX4_READY_STATES, estimator_waits, px4_needs_our_stream
 from offboard.companion.trace import TraceWriter
 from offboard.companion.vehicle import CommandError, ParamError, VehicleSession, texts_since
 from offboard.config.geofence import Geofence
@@ -311,8 +307,13 @@ class FlightManager:
                               f"{self.opt.connect_timeout_s:.0f} s") from None
         self._enter(Phase.CHECKS, f"{st.flavor.value} system {st.system_id}, mode "
                     f"{st.mode.value if st.mode else st.custom_mode}")
-        await self._checks()
+        try:
+            await self._checks()
+        except BaseException:
+            self._stop_streaming()  # the idle stream for PX4's checks, if any
+            raise
         if self.opt.dry_run:
+            self._stop_streaming()
             would = ", ".join(f"{c.name} {c.old:g} -> {c.new:g}" for c in self.inner_loop.changes)
             self._enter(Phase.CHECKED, "every pre-arm check passed, not armed"
                         + (f"; --configure would set {would}" if would else ""))
@@ -544,12 +545,13 @@ class FlightManager:
                 if text not in said:
                     self.log(f"autopilot: {text}")
                     said.append(text)
+            if px4_needs_our_stream(s.status) and not self._streaming:
+                self.log("PX4 is disarmed in OFFBOARD: streaming idle setpoints (zero "
+                         "thrust) so that its pre-flight checks can pass")
+                self._streaming = True  # _on_state sends zeros until PRIME
             if not waits:
                 if shown:
                     self.log(f"estimator ready after {now - t0:.1f} s")
-                if px4_awaits_our_stream(s.status):
-                    self.log("PX4 is disarmed in OFFBOARD: its pre-flight checks need our "
-                             "setpoint stream, so they are left to the arming command")
                 return
             if now - t0 > o.startup_timeout_s:
                 why = f" (the autopilot said: {'; '.join(said)})" if said else ""
@@ -778,6 +780,8 @@ class FlightManager:
         s.send_rates_thrust(int(state.t_s * 1e3), rates, thrust)
         sent = self.clock()
         self._last_send_s = sent
+        if self.phase is Phase.CHECKS:
+            return  # the idle stream for PX4's checks: not part of the flight's figures
         st = self.stats
         st.updates += 1
         st.send_times_s.append(sent)

@@ -73,16 +73,17 @@ _BAD = {
 _ESTIMATOR_MESSAGE = {Flavor.ARDUPILOT: "EKF_STATUS_REPORT", Flavor.PX4: "ESTIMATOR_STATUS"}
 
 
-def px4_awaits_our_stream(status) -> bool:
+def px4_needs_our_stream(status) -> bool:
     """PX4, disarmed, in OFFBOARD: its pre-flight checks are ``canArm(OFFBOARD)``, which
-    needs a fresh offboard setpoint stream (``modeCheck.cpp``: "No offboard signal"),
-    ours, so they cannot pass before we stream (PRIME) and UNINIT says nothing else.
-    PX4 ends a flight there: LAND prevents arming, so commander's ``UserModeIntention``
-    keeps the mode before it (OFFBOARD) as the one after disarming (measured: UNINIT,
-    mode OFFBOARD after our landing). The arming command runs its checks again and its
-    refusal carries the reason."""
+    needs a fresh offboard setpoint stream (``modeCheck.cpp``: "No offboard signal", an
+    event without STATUSTEXT), ours, so they cannot pass before we stream and UNINIT
+    says nothing else. PX4 ends a flight there: LAND prevents arming, so commander's
+    ``UserModeIntention`` keeps the mode before it (OFFBOARD) as the one after disarming
+    (measured: UNINIT, mode OFFBOARD after our landing). The companion then streams idle
+    setpoints (zero rates, zero thrust: PX4 applies none while disarmed) while it waits,
+    so that PX4's checks, and their STANDBY, mean what they mean in any other mode."""
     return (status.flavor is Flavor.PX4 and not status.armed
-            and status.mode is Mode.OFFBOARD and status.system_status == MAV_STATE_UNINIT)
+            and status.mode is Mode.OFFBOARD)
 
 
 def estimator_waits(status, position_age_s: float) -> list[str]:
@@ -93,7 +94,7 @@ def estimator_waits(status, position_age_s: float) -> list[str]:
     if status.flavor is Flavor.PX4:
         if status.system_status == MAV_STATE_CALIBRATING:
             waits.append("PX4 calibrating (HEARTBEAT system_status CALIBRATING)")
-        elif status.system_status not in PX4_READY_STATES and not px4_awaits_our_stream(status):
+        elif status.system_status not in PX4_READY_STATES:
             waits.append("PX4 pre-flight checks failing (HEARTBEAT system_status "
                          f"{MAV_STATE_NAMES.get(status.system_status, status.system_status)})")
     elif status.system_status in (0, MAV_STATE_BOOT, MAV_STATE_CALIBRATING):

@@ -34,6 +34,7 @@ from offboard.mavlink.dialect import (
     decode_mode,
     set_mode_params,
 )
+from offboard.mavlink.events import px4_event_text
 from offboard.mavlink.tlog import TlogWriter
 from offboard.types import Vec3, VehicleState
 
@@ -78,8 +79,10 @@ def vehicle_frame(status: AutopilotStatus):
 
 @dataclass(frozen=True)
 class StatusText:
-    """A STATUSTEXT from the autopilot: when it arrived (local clock, s), MAV_SEVERITY
-    (0 EMERGENCY .. 7 DEBUG) and the text (PX4's trailing event marker "\\t" removed)."""
+    """What the autopilot said, as STATUSTEXT or as an EVENT (PX4: the only way it says
+    why it will not arm on an onboard link, ``offboard.mavlink.events``): when it
+    arrived (local clock, s), MAV_SEVERITY (0 EMERGENCY .. 7 DEBUG) and the text (PX4's
+    trailing event marker "\\t" removed)."""
 
     rx_s: float
     severity: int
@@ -191,6 +194,11 @@ class VehicleSession:
             st.origin = (msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3)
         elif kind == "HOME_POSITION":
             st.home = (msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3)
+        elif kind == "EVENT":
+            said = px4_event_text(msg) if src_comp == MAV_COMP_ID_AUTOPILOT1 else None
+            if said is not None:
+                self.status_texts.append(StatusText(rx_s, *said))
+                del self.status_texts[:-STATUS_TEXTS_KEPT]
         elif kind == "STATUSTEXT":
             text = msg.text if isinstance(msg.text, str) else msg.text.decode(errors="replace")
             if msg.get_srcComponent() == MAV_COMP_ID_AUTOPILOT1:

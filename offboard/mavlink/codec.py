@@ -19,6 +19,10 @@ from pathlib import Path
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from offboard.mavlink import events
+
+events.register()  # EVENT (410), which pymavlink's dialects lack: PX4's arming reasons
+
 SIGNING_EPOCH_UNIX_S = 1420070400  # 2015-01-01 00:00:00 UTC (MAVLink 2 signing spec)
 KEY_LEN = 32
 
