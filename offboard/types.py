@@ -35,6 +35,18 @@ class VehicleState:
     acceleration_m_s2: Vec3
     attitude_q: Quat
     body_rates_rad_s: Vec3
+    stamp_s: float | None = None
+    """The sample's time on the autopilot's own clock (s since its boot), where ``t_s``
+    is that time mapped onto the companion's clock; None where ``t_s`` is the vehicle's
+    clock itself (the lab's lockstep loop). See :attr:`vehicle_time_s`."""
+
+    @property
+    def vehicle_time_s(self) -> float:
+        """The sample's time on the clock the vehicle lives by (s): the autopilot's stamp.
+        ``dt`` and the reference's time run on it: an autopilot clock that runs at another
+        rate than the companion's (PX4 SITL's SIH world runs 1-2 % slow, and 20-35 % slow
+        on a loaded host, measured) is the vehicle's physics' clock."""
+        return self.t_s if self.stamp_s is None else self.stamp_s
 
 
 @dataclass(frozen=True, slots=True)

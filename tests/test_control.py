@@ -19,6 +19,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import random
+import statistics
 import tomllib
 
 import pytest
@@ -1368,3 +1369,25 @@ def test_velocity_blend_passes_fast_velocity_changes_through():
     assert blend.apply(moving, 0.004).velocity_m_s == (1.0, 0.0, 0.0)
     # AND k = 0 passes every state through unchanged
     assert ConsistentVelocity(0.0).apply(moving, 0.004) is moving
+
+
+def test_velocity_blend_keeps_position_noise_out_of_the_velocity():
+    # GIVEN a vehicle at rest, its reported velocity exact (0) and its position with white
+    #       noise of 2 cm per sample at 250 Hz
+    from offboard.control.velocity_blend import ConsistentVelocity
+
+    k, dt, sigma = 4.0, 0.004, 0.02
+    blend = ConsistentVelocity(k)
+    rng = random.Random(3)
+    out = []
+    for i in range(25000):
+        p = (rng.gauss(0.0, sigma), 0.0, -10.0)
+        st = VehicleState(i * dt, p, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0),
+                          (0.0, 0.0, 0.0))
+        out.append(blend.apply(st, dt).velocity_m_s[0])
+    std = statistics.pstdev(out[2500:])
+    # THEN the noise reaches the velocity only through the bias estimate: its transfer
+    # k^2 s / (s + k)^2 has a noise gain of sqrt(k^3 / 4) on white noise of density
+    # sigma^2 dt, so std = sigma sqrt(dt k^3 / 4) = 5.1 mm/s (a first-order blend,
+    # v + k e, would pass k sigma = 80 mm/s)
+    assert std < 2 * sigma * math.sqrt(dt * k**3 / 4), std

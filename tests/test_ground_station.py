@@ -139,13 +139,16 @@ def test_ground_station_pauses_continues_and_returns_to_launch(tmp_path):
     rows = _rows(s["trace"])
     last = rows[-1]
     assert math.hypot(last["x_m"], last["y_m"]) < 0.5, last
-    # in the track the reference never jumps through the pause and continue (at most one
-    # missed tick of travel between rows) and stays on the circle
+    # in the track the reference never jumps through the pause and continue: between two
+    # rows it moves at most the path speed times the time between them on the vehicle's
+    # clock (a loaded machine may miss ticks; the reference must never skip ahead of its
+    # own speed) and stays on the circle
     track = [r for r in rows if r["phase"] == "track"]
     for a, b in zip(track, track[1:], strict=False):
         step = math.dist((a["ref_x_m"], a["ref_y_m"], a["ref_z_m"]),
                          (b["ref_x_m"], b["ref_y_m"], b["ref_z_m"]))
-        assert step < SPEED_M_S * 0.012 + 1e-3, (a["t_s"], step)
+        dt = b["autopilot_t_s"] - a["autopilot_t_s"]  # the clock the reference runs on
+        assert step < SPEED_M_S * dt + 1e-4, (a["t_s"], step)
     for r in track:
         assert math.hypot(r["ref_x_m"] - CENTRE_XY_M[0],
                           r["ref_y_m"] - CENTRE_XY_M[1]) == _approx(RADIUS_M)

@@ -321,8 +321,8 @@ def test_bad_controller_output_is_never_sent_and_holds(px4_plant, monkeypatch, f
 
     real = app.controller_factory
 
-    def factory(name, cfg, mass):
-        make = real(name, cfg, mass)
+    def factory(name, cfg, mass, drag):
+        make = real(name, cfg, mass, drag)
         return lambda tm, inner: _FailingController(make(tm, inner), fault)
 
     monkeypatch.setattr(app, "controller_factory", factory)

@@ -259,3 +259,24 @@ def test_trace_rows_are_written_by_the_drain_task_and_none_lost_at_close(tmp_pat
     assert before <= 1 and drained == 101
     lines = path.read_text().splitlines()
     assert len(lines) == 102 and lines[-1] == "0.4,100.0"
+
+
+def test_states_carry_the_autopilots_clock_for_dt_and_the_reference():
+    # GIVEN an autopilot whose clock (its simulated world's) runs at 0.8 x ours, as PX4 SITL's
+    #       SIH on a loaded host: a sample every 4 ms of its time, 5 ms of ours, 1 ms late
+    intake = TelemetryIntake()
+    for k in range(400):
+        stamp_ms = 1000 + 4 * k
+        local = 50.0 + 0.005 * k + 0.001
+        intake.handle(_pos(stamp_ms), local)
+        st = intake.handle(_att(stamp_ms), local)
+    # THEN each state carries its own stamp: consecutive states are 4 ms apart on the
+    # vehicle's clock (dt), though 5 ms apart on ours
+    assert st.vehicle_time_s == pytest.approx(1.000 + 4 * 399 / 1000, abs=1e-9)
+    assert st.t_s == pytest.approx(50.0 + 0.005 * 399 + 0.001, abs=2e-4)
+    # AND the vehicle's clock now is found from ours by the clock map's inverse: half a
+    # second of ours later, 0.4 s of the vehicle's have passed
+    now = 50.0 + 0.005 * 399 + 0.001
+    assert intake.vehicle_now_s(now + 0.5) - intake.vehicle_now_s(now) == pytest.approx(
+        0.4, abs=1e-3)
+    assert intake.clock.to_local(intake.clock.to_remote(now)) == pytest.approx(now, abs=1e-9)

@@ -97,7 +97,7 @@ ENDED = (Phase.DONE, Phase.FAILSAFE, Phase.YIELDED, Phase.FAILED, Phase.ABORTED,
          Phase.CHECKED)
 FLYING = (Phase.OFFBOARD, Phase.TAKEOFF, Phase.TRACK, Phase.HOVER)
 TRACE_COLUMNS = (
-    "t_s", "phase",
+    "t_s", "autopilot_t_s", "phase",
     "ref_x_m", "ref_y_m", "ref_z_m", "ref_vx_m_s", "ref_vy_m_s", "ref_vz_m_s",
     "ref_ax_m_s2", "ref_ay_m_s2", "ref_az_m_s2",
     "x_m", "y_m", "z_m", "vx_m_s", "vy_m_s", "vz_m_s", "ax_m_s2", "ay_m_s2", "az_m_s2",
@@ -244,7 +244,7 @@ class FlightManager:
             raise Refused(f"pause: not flying a trajectory (phase {self.phase.value})")
         if self._ref.paused:
             return "already paused"
-        t = self.clock() - self._ref_t0
+        t = self._leg_time()
         stop_s = self._ref.pause(t)
         where = self._ref.base.sample(self._ref.tau(t + stop_s)).position_m
         self.log(f"[{self.clock():10.3f}] pause: stopping along the path in {stop_s:.1f} s")
@@ -256,7 +256,7 @@ class FlightManager:
             raise Refused(f"continue: not flying a trajectory (phase {self.phase.value})")
         if not self._ref.paused:
             return "not paused: going on"
-        ramp_s = self._ref.resume(self.clock() - self._ref_t0)
+        ramp_s = self._ref.resume(self._leg_time())
         self.log(f"[{self.clock():10.3f}] continue: back to speed in {ramp_s:.1f} s")
         return f"continuing: back to speed in {ramp_s:.1f} s"
 
@@ -399,7 +399,7 @@ class FlightManager:
             home = self._launch_m if self._return_requested else None
             self._land_requested = self._return_requested = False  # a 2nd Ctrl-C holds
             state = self.session.intake.state()
-            yaw = self._ref.sample(self.clock() - self._ref_t0).yaw_rad
+            yaw = self._ref.sample(self._leg_time()).yaw_rad
             brake = Brake(state.position_m, state.velocity_m_s, self.opt.brake_accel_m_s2, yaw)
             stop = brake.stop_m
             legs: list[Trajectory] = [brake]
@@ -609,13 +609,17 @@ class FlightManager:
         ramp = min(1.0, (self.clock() - self._liftoff_t0) / o.liftoff_ramp_s)
         return ramp * o.liftoff_thrust_factor * self.thrust_model.hover_thrust
 
+    def _leg_time(self) -> float:
+        """Where the current leg is now (s since it began, on the vehicle's clock)."""
+        return self.session.intake.vehicle_now_s(self.clock()) - self._ref_t0
+
     def _fly(self, phase: Phase, ref: Trajectory, why: str = "") -> None:
         if phase is Phase.TAKEOFF:
             self.controller.reset()
         self._ref = Retimed(ref, self.opt.brake_accel_m_s2)  # a ground station may pause it
-        self._ref_t0 = self.clock()
+        self._ref_t0 = self.session.intake.vehicle_now_s(self.clock())
         if phase is self.phase and not why:  # TAKEOFF after its lift-off: it goes on
-            self.log(f"[{self._ref_t0:10.3f}] {phase.value} reference {ref.duration_s:.1f} s")
+            self.log(f"[{self.clock():10.3f}] {phase.value} reference {ref.duration_s:.1f} s")
         else:
             self._enter(phase, why or f"{ref.duration_s:.1f} s")
 
@@ -624,7 +628,7 @@ class FlightManager:
         (True); False if a failsafe/yield ended the flight."""
         next_status = self.clock() + self.opt.status_period_s
         updates_at_status = self.stats.updates
-        while not self._ref.done(self.clock() - self._ref_t0):
+        while not self._ref.done(self._leg_time()):
             if self.phase not in FLYING:
                 return False
             if self._land_requested:
@@ -643,9 +647,9 @@ class FlightManager:
         state = self.session.intake.state()
         err = math.nan
         if state is not None and self._ref is not None:
-            ref = self._ref.sample(self.clock() - self._ref_t0)
+            ref = self._ref.sample(self._leg_time())
             err = math.dist(ref.position_m, state.position_m)
-        return (f"{self.phase.value:8s} t={self.clock() - self._ref_t0:6.1f} s  "
+        return (f"{self.phase.value:8s} t={self._leg_time():6.1f} s  "
                 f"error {err:5.2f} m  loop {loop_rate_hz:5.1f} Hz")
 
     async def _watchdog_tick(self) -> None:
@@ -727,7 +731,7 @@ class FlightManager:
         # is thinned to rate_hz on average, and telemetry at rate_hz with an uneven
         # spacing (ArduPilot's 400 Hz scheduler sends 250 Hz as 2, 3, 5 ms gaps) is kept.
         period = 1.0 / self.opt.rate_hz
-        t = state.t_s
+        t = state.vehicle_time_s  # the loop's dt and the reference run on the vehicle's clock
         last = self._last_tick_t
         if last is not None and t <= last:
             return  # not a new sample
@@ -750,11 +754,12 @@ class FlightManager:
             if self._liftoff_t0 is not None:  # lift-off: level, ramped thrust
                 thrust = self._liftoff_thrust()
         else:
-            # The reference at the sample's own time (the intake maps the autopilot's
-            # time stamps onto our clock), not at its arrival: telemetry that arrives
-            # unevenly late (ArduCopter SITL: 0-9 ms, median 3 ms above the least) would
-            # otherwise read as a tracking error of speed x lateness.
-            ref = self._ref.sample(state.t_s - self._ref_t0)
+            # The reference at the sample's own time (the autopilot's stamp), not at its
+            # arrival: telemetry that arrives unevenly late (ArduCopter SITL: 0-9 ms,
+            # median 3 ms above the least) would otherwise read as a tracking error of
+            # speed x lateness; and on the vehicle's clock, which is its physics' clock
+            # (a SITL world slowed by a loaded host gets the trajectory at its own pace).
+            ref = self._ref.sample(t - self._ref_t0)
             fence = self.opt.geofence
             breach = None if fence is None else fence.violation(state.position_m)
             if breach is not None:
@@ -791,8 +796,9 @@ class FlightManager:
                 self._track_rows.append((ref.t_s, ref.position_m, state.position_m))
             if self.trace is not None:
                 d = d_f or (math.nan, math.nan, math.nan)
-                self.trace.write((state.t_s, self.phase.value, *ref.position_m, *ref.velocity_m_s,
-                                  *ref.acceleration_m_s2, *state.position_m, *state.velocity_m_s,
+                self.trace.write((state.t_s, t, self.phase.value, *ref.position_m,
+                                  *ref.velocity_m_s, *ref.acceleration_m_s2, *state.position_m,
+                                  *state.velocity_m_s,
                                   *state.acceleration_m_s2, *state.attitude_q, *d, *rates, thrust))
 
     def _spawn(self, coro) -> None:

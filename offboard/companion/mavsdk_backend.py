@@ -127,12 +127,13 @@ class MavsdkIntake(TelemetryIntake):
     def _seen(self, name: str, local_s: float, sample_s: float) -> None:
         self.streams.setdefault(name, StreamStats()).seen(local_s, sample_s)
 
-    def _mapped(self, timestamp_us: int, local_s: float) -> float:
+    def _mapped(self, timestamp_us: int, local_s: float) -> tuple[float, float]:
+        """(local, autopilot) time of a sample stamped ``timestamp_us``."""
         if not timestamp_us:  # a stream without the autopilot's stamp: receive time
-            return local_s
+            return local_s, self.vehicle_now_s(local_s)
         remote = timestamp_us * 1e-6
         self.clock.update(remote, local_s)
-        return self.clock.to_local(remote)
+        return self.clock.to_local(remote), remote
 
     def position_velocity(self, pv, local_s: float) -> VehicleState | None:
         """``PositionVelocityNed`` (no timestamp: stamped with the receive time)."""
@@ -144,6 +145,7 @@ class MavsdkIntake(TelemetryIntake):
         self._seen(POSE, local_s, local_s)
         self._p, self._v = vals[:3], vals[3:]
         self._t_pose = self._rx_pose = local_s
+        self._s_pose = self.vehicle_now_s(local_s)
         return None  # the attitude stream ticks the loop (offboard.companion.telemetry)
 
     def attitude(self, q, local_s: float) -> VehicleState | None:
@@ -152,10 +154,10 @@ class MavsdkIntake(TelemetryIntake):
         if not all(map(math.isfinite, vals)) or abs(sum(x * x for x in vals) - 1) > 0.1:
             self.rejected += 1
             return None
-        t = self._mapped(q.timestamp_us, local_s)
+        t, stamp = self._mapped(q.timestamp_us, local_s)
         self._seen(ATTITUDE, local_s, t)
         self._q = q_normalize(vals)
-        self._t_att, self._rx_att = t, local_s
+        self._t_att, self._rx_att, self._s_att = t, local_s, stamp
         return self.state()
 
     def angular_velocity(self, w) -> None:
@@ -173,7 +175,7 @@ class MavsdkIntake(TelemetryIntake):
         if not all(map(math.isfinite, vals)):
             self.rejected += 1
             return
-        t = self._mapped(imu.timestamp_us, local_s)
+        t, _ = self._mapped(imu.timestamp_us, local_s)
         self._seen(IMU, local_s, t)
         self._t_imu, self._rx_imu = t, local_s
         self._f_body = vals

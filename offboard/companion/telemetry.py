@@ -20,10 +20,12 @@ arrival. A remote clock that jumps back (autopilot reboot) starts it afresh.
 ``TelemetryIntake.handle(msg, local_s)`` consumes LOCAL_POSITION_NED, ATTITUDE_QUATERNION
 and HIGHRES_IMU and returns a new ``VehicleState`` on each new attitude sample; it tracks
 each stream's rate and arrival. ODOMETRY, which PX4 also sends (30 Hz by default on its
-onboard link), is not used: it is the same EKF2 output as those two, stamped with
-``timestamp_sample`` where they carry the publication ``timestamp``
-(``streams/ODOMETRY.hpp``, ``LOCAL_POSITION_NED.hpp``), so taking both would interleave
-samples of two time bases in one loop; the companion asks for the two at its loop rate.
+onboard link), is not used: it is EKF2's output again, position, velocity and attitude
+of the same ticks (PX4 SITL: its stamps equal LOCAL_POSITION_NED's, measured; in PX4's
+code it carries ``timestamp_sample`` where those carry the publication ``timestamp``,
+``streams/ODOMETRY.hpp``), so it adds nothing to the two streams the companion asks
+for at its loop rate, and taking it as a tick of its own would run the loop on a
+duplicate at another rate.
 """
 
 from __future__ import annotations
@@ -116,6 +118,12 @@ class ClockMap:
             raise ValueError("ClockMap.to_local before any sample")
         return remote_s + self._line(remote_s)
 
+    def to_remote(self, local_s: float) -> float:
+        """The inverse of :meth:`to_local`: the autopilot's clock at local time ``local_s``."""
+        if self._a is None:
+            raise ValueError("ClockMap.to_remote before any sample")
+        return (local_s - self._a + self._b * self._r0) / (1.0 + self._b)
+
 
 @dataclass
 class StreamStats:
@@ -152,6 +160,8 @@ class TelemetryIntake:
         self._rx_pose = -math.inf  # arrival times (local clock) of the same samples
         self._rx_att = -math.inf
         self._rx_imu = -math.inf
+        self._s_pose = -math.inf  # the autopilot's own stamps of the pose and attitude (s)
+        self._s_att = -math.inf
         self.rejected = 0
 
     def _stamp(self, name: str, remote_s: float, local_s: float) -> float:
@@ -174,19 +184,21 @@ class TelemetryIntake:
             if not all(map(math.isfinite, vals)):
                 self.rejected += 1
                 return None
-            t = self._stamp(kind, msg.time_boot_ms * 1e-3, local_s)
+            stamp = msg.time_boot_ms * 1e-3
+            t = self._stamp(kind, stamp, local_s)
             self._p, self._v = vals[:3], vals[3:]
-            self._t_pose, self._rx_pose = t, local_s
+            self._t_pose, self._rx_pose, self._s_pose = t, local_s, stamp
             return None  # the attitude sample of the same tick runs the loop
         elif kind == "ATTITUDE_QUATERNION":
             vals = (msg.q1, msg.q2, msg.q3, msg.q4, msg.rollspeed, msg.pitchspeed, msg.yawspeed)
             if not all(map(math.isfinite, vals)) or abs(sum(x * x for x in vals[:4]) - 1) > 0.1:
                 self.rejected += 1
                 return None
-            t = self._stamp(kind, msg.time_boot_ms * 1e-3, local_s)
+            stamp = msg.time_boot_ms * 1e-3
+            t = self._stamp(kind, stamp, local_s)
             self._q = q_normalize(vals[:4])
             self._w = vals[4:]
-            self._t_att, self._rx_att = t, local_s
+            self._t_att, self._rx_att, self._s_att = t, local_s, stamp
         elif kind == "HIGHRES_IMU":
             vals = (msg.xacc, msg.yacc, msg.zacc, msg.xgyro, msg.ygyro, msg.zgyro)
             if not all(map(math.isfinite, vals)):
@@ -217,15 +229,17 @@ class TelemetryIntake:
         else:
             r = q_rotate(self._q, self._f_body)
             a = (r[0], r[1], r[2] + G_M_S2)
-        t = max(self._t_pose, self._t_att)
+        newest_att = self._t_att >= self._t_pose
+        t = self._t_att if newest_att else self._t_pose
+        stamp = self._s_att if newest_att else self._s_pose
         p, v = self._p, self._v
-        dt = t - self._t_pose
+        dt = stamp - self._s_pose  # on the autopilot's clock: the vehicle's time
         if 0.0 < dt <= POSE_PROPAGATION_MAX_S:
             h = 0.5 * dt * dt
             p = (p[0] + v[0] * dt + a[0] * h, p[1] + v[1] * dt + a[1] * h,
                  p[2] + v[2] * dt + a[2] * h)
             v = (v[0] + a[0] * dt, v[1] + a[1] * dt, v[2] + a[2] * dt)
-        return VehicleState(t, p, v, a, self._q, self._w)
+        return VehicleState(t, p, v, a, self._q, self._w, stamp)
 
     def age_s(self, now_s: float) -> float:
         """Time since the older of the newest pose and attitude samples arrived (s, local
@@ -236,6 +250,14 @@ class TelemetryIntake:
         """Time since the newest IMU sample arrived (s, local clock; inf before any): the
         acceleration of every state comes from it (the tracking law's ``e_a``)."""
         return now_s - self._rx_imu
+
+    def vehicle_now_s(self, now_s: float) -> float:
+        """The autopilot's clock at local time ``now_s`` (s): the time base of
+        ``VehicleState.vehicle_time_s``; ``now_s`` itself before any sample."""
+        try:
+            return self.clock.to_remote(now_s)
+        except ValueError:
+            return now_s
 
     def position_age_s(self, now_s: float) -> float:
         """Time since the newest pose sample arrived (s, local clock; inf before any)."""

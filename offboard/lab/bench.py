@@ -129,7 +129,7 @@ def run_bench(repeat: int = 2000, sim_seconds: float = 5.0,
     from offboard.companion.flight import TRACE_COLUMNS
     from offboard.companion.trace import TraceWriter
 
-    row = (12.345678, "track", *([1.23456789] * (len(TRACE_COLUMNS) - 2)))
+    row = (12.345678, 2345.678, "track", *([1.23456789] * (len(TRACE_COLUMNS) - 3)))
     with tempfile.TemporaryDirectory() as tmp:
         trace = TraceWriter(Path(tmp) / "bench.csv", TRACE_COLUMNS)
         trace_write = _time_calls(trace.write, [(row,)], repeat)
