@@ -12,7 +12,12 @@ State (17 floats): position and velocity (world NED) [m, m/s], attitude quaterni
   is the aerodynamic rotational drag (``angular_damping_n_m_s_rad``), part of ``d_tau``.
 - (5) drag in body axes from the air-relative velocity ``R^T (v - wind)``.
 - (6)-(8) ``[f; tau] = G1 c_t r^2 + G2 r_dot`` with first-order motors
-  ``r_dot = (sat(r_cmd) - r) / tau_m``; the motors are part of the RK4 state.
+  ``r_dot = (sat(r_cmd) - r) / tau_m``; the motors are part of the RK4 state. With the
+  preset's ``motor_model = "thrust"`` (PX4 SIH) the lag acts on the thrust instead:
+  the state holds ``r^2`` and ``d(r^2)/dt = (sat(r_cmd)^2 - r^2) / tau_m``, so each
+  rotor's thrust ``c_t r^2`` is a first-order lag of the commanded thrust.
+- The ground plane z = 0 (``ground=True``), as the preset's ``ground_contact`` says:
+  ``"friction"`` (no penetration, friction, held upright) or ``"sih"`` (PX4 SIH's).
 
 The per-step path is plain float arithmetic on tuples: a numpy call on a 3-vector costs
 more than this whole model's arithmetic.
@@ -59,6 +64,7 @@ def _make_rhs(params: VehicleParams) -> _Rhs:
     k_x, k_y, k_z = params.drag_coeff_n_s_m
     k_h = params.drag_lift_coeff_n_s2_m2
     k_w = params.angular_damping_n_m_s_rad
+    squared = params.motor_model == "thrust"  # the motor state is r^2, its lag on thrust
 
     def rhs(
         x: _State, k: _State, h: float, cmd: Sequence[float], wind: Vec3, eff: Sequence[float]
@@ -73,18 +79,27 @@ def _make_rhs(params: VehicleParams) -> _Rhs:
         e1, e2, e3, e4 = eff
 
         # Motors and (6)-(8): per-rotor thrust c_t r^2, scaled by the motor's efficiency.
+        # The motor state (r, or r^2 with the lag on thrust) follows its command.
         rd1 = (c1 - r1) * inv_tau
         rd2 = (c2 - r2) * inv_tau
         rd3 = (c3 - r3) * inv_tau
         rd4 = (c4 - r4) * inv_tau
-        t1 = e1 * c_t * r1 * r1
-        t2 = e2 * c_t * r2 * r2
-        t3 = e3 * c_t * r3 * r3
-        t4 = e4 * c_t * r4 * r4
+        if squared:
+            t1, t2, t3, t4 = e1 * c_t * r1, e2 * c_t * r2, e3 * c_t * r3, e4 * c_t * r4
+            # G2's rotor acceleration r_dot = d(r^2)/dt / (2 r)
+            spin = 0.0 if j_r == 0.0 else (
+                e1 * _half_over_root(rd1, r1) + e2 * _half_over_root(rd2, r2)
+                - e3 * _half_over_root(rd3, r3) - e4 * _half_over_root(rd4, r4))
+        else:
+            t1 = e1 * c_t * r1 * r1
+            t2 = e2 * c_t * r2 * r2
+            t3 = e3 * c_t * r3 * r3
+            t4 = e4 * c_t * r4 * r4
+            spin = e1 * rd1 + e2 * rd2 - e3 * rd3 - e4 * rd4
         f = t1 + t2 + t3 + t4
         tau_x = arm * (t2 + t3 - t1 - t4)
         tau_y = arm * (t1 + t3 - t2 - t4)
-        tau_z = c_r * (t1 + t2 - t3 - t4) + j_r * (e1 * rd1 + e2 * rd2 - e3 * rd3 - e4 * rd4)
+        tau_z = c_r * (t1 + t2 - t3 - t4) + j_r * spin
 
         # R(q), body -> NED.
         xx, yy, zz = qx * qx, qy * qy, qz * qz
@@ -134,6 +149,11 @@ def _make_rhs(params: VehicleParams) -> _Rhs:
         return state_dot, (f, tau_x, tau_y, tau_z, dx, dy, dz)
 
     return rhs
+
+
+def _half_over_root(rate: float, square: float) -> float:
+    """``rate / (2 sqrt(square))``: d(r^2)/dt to dr/dt; 0 at a stopped rotor."""
+    return 0.5 * rate / math.sqrt(square) if square > 0.0 else 0.0
 
 
 def _rotate_to_body(q: Quat, v: Vec3) -> Vec3:
@@ -193,6 +213,11 @@ class QuadrotorPlant:
         self._rhs = _make_rhs(params)
         self._r_min = params.rotor_speed_min_rad_s
         self._r_max = params.rotor_speed_max_rad_s
+        self._squared = params.motor_model == "thrust"  # motor state r^2 (lag on thrust)
+        self._sih_ground = ground and params.ground_contact == "sih"
+        # the motor state's bounds: rotor speeds, or their squares
+        self._m_min = self._r_min**2 if self._squared else self._r_min
+        self._m_max = self._r_max**2 if self._squared else self._r_max
         self._efficiency: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)
         self._ground_decay = math.exp(-dt_s / GROUND_DAMPING_TIME_S)
         self._steps = 0
@@ -226,6 +251,9 @@ class QuadrotorPlant:
             r_max if c3 > r_max else (c3 if c3 >= r_min else r_min),
             r_max if c4 > r_max else (c4 if c4 >= r_min else r_min),
         )
+        if self._squared:  # the command in the motor state's units
+            cmd = (cmd[0] * cmd[0], cmd[1] * cmd[1], cmd[2] * cmd[2], cmd[3] * cmd[3])
+        r_min, r_max = self._m_min, self._m_max
         wind = ZERO3 if self._wind is None else self._wind.velocity_m_s(self._steps * self.dt_s)
         rhs, eff, h = self._rhs, self._efficiency, self.dt_s
         half_h, sixth_h = 0.5 * h, h / 6.0
@@ -251,7 +279,23 @@ class QuadrotorPlant:
             r_max if r4 > r_max else (r4 if r4 >= r_min else r_min),
         )
 
-        if self._ground and pz >= 0.0:
+        if self._sih_ground and x0[2] >= 0.0 and k1[5] > 0.0:
+            # PX4 SIH's fake ground (sih.cpp equations_of_motion): at or below the plane
+            # with the net force pointing down, the ground force cancels every force, and
+            # on first contact also the velocity ("the force that will stop the vehicle
+            # in one time step"); SIH then integrates the position trapezoidally, so the
+            # first contact step still moves half of the old velocity's step. Rotation
+            # is not touched.
+            if self._on_ground:
+                px, py, pz = x0[0], x0[1], x0[2]
+            else:
+                px, py, pz = (x0[0] + 0.5 * h * x0[3], x0[1] + 0.5 * h * x0[4],
+                              x0[2] + 0.5 * h * x0[5])
+            vx = vy = vz = 0.0
+            self._accel = ((vx - x0[3]) / h, (vy - x0[4]) / h, (vz - x0[5]) / h)
+            self._alpha = k1[10:13]
+            self._on_ground = True
+        elif self._ground and not self._sih_ground and pz >= 0.0:
             # Contact: no penetration, friction stops sliding and yawing, and the landing
             # gear holds the vehicle upright; the accelerations then include the reaction.
             decay = self._ground_decay
@@ -297,7 +341,10 @@ class QuadrotorPlant:
         if not norm > 1e-9:
             raise ValueError(f"attitude_q = {q} cannot be normalised")
         q = tuple(c / norm for c in q)
-        rotors = tuple(min(max(r, self._r_min), self._r_max) for r in rotors)
+        if rotor_speeds_rad_s is not None:  # given in rad/s; the state may hold r^2
+            rotors = tuple(min(max(r, self._r_min), self._r_max) for r in rotors)
+            if self._squared:
+                rotors = tuple(r * r for r in rotors)
         self._on_ground = self._ground and position[2] >= 0.0
         if self._on_ground:
             position = (position[0], position[1], 0.0)
@@ -343,6 +390,8 @@ class QuadrotorPlant:
     @property
     def rotor_speeds_rad_s(self) -> tuple[float, float, float, float]:
         """Rotor speeds r_1..r_4 [rad/s], always within the preset's range."""
+        if self._squared:
+            return tuple(math.sqrt(m) for m in self._x[13:17])
         return self._x[13:17]
 
     @property

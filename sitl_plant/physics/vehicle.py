@@ -11,6 +11,7 @@ import math
 import tomllib
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
+from typing import Any
 
 GRAVITY_M_S2 = 9.80665
 """Standard gravity g of eq (1) [m/s^2]; gravity acts along +e3 (NED down)."""
@@ -43,6 +44,24 @@ _RANGES: dict[str, tuple[float, float, str]] = {
 }
 _VECTOR_KEYS = frozenset({"inertia_kg_m2", "drag_coeff_n_s_m"})
 
+MOTOR_MODELS = ("rotor_speed", "thrust")
+"""``motor_model``: what the first-order motor lag ``motor_time_constant_s`` acts on.
+``"rotor_speed"``: the rotor speed, ``r_dot = (r_cmd - r) / tau_m`` with thrust ``c_t r^2``
+(a real ESC and motor, the paper's model); ``"thrust"``: the thrust itself, ``T_dot =
+(T_cmd - T) / tau_m`` with ``T = c_t r^2`` (PX4 SIH: ``sih.cpp`` ``read_motors`` filters
+the actuator output u and makes ``T_MAX u``)."""
+GROUND_CONTACTS = ("friction", "sih")
+"""``ground_contact``: how the ground plane z = 0 holds the vehicle. ``"friction"``: no
+penetration, sliding and yawing stopped with ``GROUND_DAMPING_TIME_S``, held upright;
+``"sih"``: PX4 SIH's fake ground (``sih.cpp`` ``equations_of_motion``): at or below the
+plane with the net force pointing down, the ground cancels every force, and on first
+contact the velocity too (in one step); rotation stays free."""
+AUTOPILOT_FLAVOURS = ("px4", "ardupilot")
+"""The tables allowed under ``[autopilot_params]``."""
+_CHOICES: dict[str, tuple[str, ...]] = {"motor_model": MOTOR_MODELS,
+                                        "ground_contact": GROUND_CONTACTS}
+"""Optional keys (a preset without one gets the first choice, the paper's model)."""
+
 
 @dataclass(frozen=True, slots=True)
 class VehicleParams:
@@ -65,12 +84,27 @@ class VehicleParams:
     drag_lift_coeff_n_s2_m2: float  # k_h in (5)
     angular_damping_n_m_s_rad: float  # rotational drag torque -k_w * omega
     thrust_curve_factor: float  # true THR_MDL_FAC-style f: T = T_max (f u^2 + (1-f) u)
+    motor_model: str = MOTOR_MODELS[0]  # what the motor lag acts on (MOTOR_MODELS)
+    ground_contact: str = GROUND_CONTACTS[0]  # the ground plane's model (GROUND_CONTACTS)
+    # (flavour, name, value): autopilot parameters this airframe sets, as a PX4 airframe
+    # file's `param set-default` (the TOML's [autopilot_params.px4] / .ardupilot tables);
+    # the autopilot emulation checks the names and ranges
+    autopilot_params: tuple[tuple[str, str, float], ...] = ()
     source: str = field(default="VehicleParams", compare=False)  # named in error messages
 
     def __post_init__(self) -> None:
         for spec in fields(self):
             if spec.name in _RANGES:
                 _check_range(self.source, spec.name, getattr(self, spec.name))
+            elif spec.name in _CHOICES and getattr(self, spec.name) not in _CHOICES[spec.name]:
+                raise VehicleConfigError(
+                    f"{self.source}: {spec.name} = {getattr(self, spec.name)!r} is not one of "
+                    + ", ".join(repr(c) for c in _CHOICES[spec.name]))
+        for flavour, name, value in self.autopilot_params:
+            if flavour not in AUTOPILOT_FLAVOURS or not _is_number(value):
+                raise VehicleConfigError(
+                    f"{self.source}: autopilot_params.{flavour}.{name} = {value!r}: needs a "
+                    f"number under one of {', '.join(AUTOPILOT_FLAVOURS)}")
         jxx, jyy, jzz = self.inertia_kg_m2
         if jxx + jyy < jzz or jyy + jzz < jxx or jzz + jxx < jyy:
             raise VehicleConfigError(
@@ -221,13 +255,20 @@ def load_vehicle(name_or_path: str | Path) -> VehicleParams:
         raise VehicleConfigError(f"{source}: cannot read {path}: {error.strerror}") from error
     except tomllib.TOMLDecodeError as error:
         raise VehicleConfigError(f"{source}: not valid TOML: {error}") from error
-    unknown = sorted(set(table) - set(_RANGES))
+    extra = table.pop("autopilot_params", {})
+    if not isinstance(extra, dict) or not all(isinstance(v, dict) for v in extra.values()):
+        raise VehicleConfigError(f"{source}: autopilot_params must hold tables "
+                                 f"({', '.join(AUTOPILOT_FLAVOURS)}) of NAME = number")
+    unknown = sorted(set(table) - set(_RANGES) - set(_CHOICES))
     if unknown:
         raise VehicleConfigError(
-            f"{source}: unknown key {unknown[0]!r} (allowed: {', '.join(_RANGES)})"
+            f"{source}: unknown key {unknown[0]!r} (allowed: {', '.join([*_RANGES, *_CHOICES])})"
         )
     missing = [key for key in _RANGES if key not in table]
     if missing:
         raise VehicleConfigError(f"{source}: missing key {missing[0]!r}")
-    values = {key: _parse_value(source, key, table[key]) for key in _RANGES}
+    values: dict[str, Any] = {key: _parse_value(source, key, table[key]) for key in _RANGES}
+    values.update({key: table[key] for key in _CHOICES if key in table})  # checked there
+    values["autopilot_params"] = tuple(
+        (flavour, name, value) for flavour, names in extra.items() for name, value in names.items())
     return VehicleParams(**values, source=source)
