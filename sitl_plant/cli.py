@@ -2,7 +2,7 @@
 
     sitl-plant --flavor px4 --vehicle x390 --speed 1 --seed 0 \
         [--mavlink udpin://127.0.0.1:14580] [--mavlink udpout://127.0.0.1:14540 ...] \
-        [--mavlink tcpin://127.0.0.1:5760]
+        [--mavlink tcpin://127.0.0.1:5760] [--ekf-delay-s S] [--clock-skew 0.015]
     sitl-plant --bench [--bench-seconds 10] [--json OUT]
 
 Prints where it listens and sends, then one status line every ``--status-period``
@@ -21,7 +21,7 @@ import sys
 from offboard.config.controller import load_controller_config
 from offboard.config.faults import FAULT_SPEC_FORMS, parse_fault
 from offboard.mavlink import SigningConfig, TcpServerLink, UdpLink, load_signing_key
-from sitl_plant.autopilot import Flavor, Mode, make_autopilot
+from sitl_plant.autopilot import Flavor, Mode, Px4Startup, make_autopilot
 from sitl_plant.autopilot.ardupilot import Startup
 from sitl_plant.mavlink_link import MavlinkServer, parse_endpoints
 from sitl_plant.physics import VehicleConfigError, load_vehicle
@@ -41,9 +41,18 @@ def build_parser() -> argparse.ArgumentParser:
                         "5760), tcp://HOST:PORT, serial:///dev/ttyX:BAUD; repeatable "
                         "(default: bind 127.0.0.1:14580, send to :14540 and :14550)")
     p.add_argument("--ekf-delay-s", type=float, default=None, metavar="S",
-                   help="ArduPilot flavour: simulated seconds from start until the EKF has a "
-                        "position (LOCAL_POSITION_NED, arming); boot, GPS fix and origin "
-                        "scale with it (default 41.7, as measured on ArduCopter SITL)")
+                   help="simulated seconds from start until the EKF has a position; the rest "
+                        "of the measured boot scales with it. ArduPilot: LOCAL_POSITION_NED "
+                        "and arming (default 41.7, as measured on ArduCopter SITL); PX4: "
+                        "ESTIMATOR_STATUS 0x3ff, HEARTBEAT STANDBY at 1.5 x S (2.8 and 4.2 "
+                        "s measured on PX4 SITL; default 0.33, STANDBY at 0.5 s)")
+    p.add_argument("--clock-skew", type=float, default=0.0, metavar="S",
+                   help="the autopilot's clock, which stamps every message (time_boot_ms, "
+                        "time_usec, TIMESYNC), runs (1 - S) times as fast as the simulation "
+                        "(-0.5 .. 0.5; PX4 SITL's ran 1.0-1.5 %% slow against the host's "
+                        "monotonic clock: 0.015); physics, rates and time-outs stay in "
+                        "simulated time (--speed 0.985 slows the whole simulation instead, "
+                        "as PX4 SITL's lockstep does)")
     p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                    help="set an autopilot parameter at start (as a ground station would), "
                         "e.g. MOT_THST_HOVER=0.39; repeatable")
@@ -94,13 +103,14 @@ def _status_line(server: MavlinkServer) -> str:
             f"overruns={st.overruns}")
 
 
-def _startup(ekf_delay_s: float | None) -> Startup:
-    """ArduPilot's start-up: as measured on ArduCopter SITL, or scaled to ``ekf_delay_s``."""
-    if ekf_delay_s is None:
-        return Startup()
-    if not 0.1 <= ekf_delay_s <= 600.0:
+def _startup(ekf_delay_s: float | None, flavor: str) -> Startup | Px4Startup | None:
+    """The flavour's start-up scaled to ``ekf_delay_s``; without it ArduPilot's as measured
+    on ArduCopter SITL, PX4's default (None: a 0.5 s boot of the measured shape)."""
+    if ekf_delay_s is not None and not 0.1 <= ekf_delay_s <= 600.0:
         raise ValueError(f"--ekf-delay-s {ekf_delay_s} is out of range (0.1 .. 600)")
-    return Startup.scaled(ekf_delay_s)
+    if Flavor(flavor) is Flavor.PX4:
+        return None if ekf_delay_s is None else Px4Startup.scaled(ekf_delay_s)
+    return Startup() if ekf_delay_s is None else Startup.scaled(ekf_delay_s)
 
 
 async def _run(args: argparse.Namespace) -> int:
@@ -112,7 +122,9 @@ async def _run(args: argparse.Namespace) -> int:
             allow = (lambda _msg_id: True) if args.allow_unsigned else None
             signing = SigningConfig(load_signing_key(args.signing_key), allow_unsigned=allow)
         faults = [parse_fault(spec) for spec in args.fault]
-        startup = _startup(args.ekf_delay_s)
+        startup = _startup(args.ekf_delay_s, args.flavor)
+        if not -0.5 <= args.clock_skew <= 0.5:
+            raise ValueError(f"--clock-skew {args.clock_skew} is out of range (-0.5 .. 0.5)")
         profile = None
         if args.profile:
             from offboard.config.profile import load_profile
@@ -141,13 +153,15 @@ async def _run(args: argparse.Namespace) -> int:
     for fault in faults:
         ap.schedule_fault(fault)
         print(f"sitl-plant: fault scheduled: {fault.describe()}", flush=True)
-    server = MavlinkServer(ap, config, args.speed)
+    server = MavlinkServer(ap, config, args.speed, clock_skew=args.clock_skew)
     try:
         await server.start()
     except (OSError, ValueError) as error:  # ConnectionError is an OSError
         print(f"sitl-plant: {error}", file=sys.stderr)
         return 2
-    print(f"sitl-plant {args.flavor} {vehicle.source} seed {args.seed} speed x{args.speed:g}: "
+    skew = f" clock skew {args.clock_skew:g}" if args.clock_skew else ""
+    print(f"sitl-plant {args.flavor} {vehicle.source} seed {args.seed} speed x{args.speed:g}"
+          f"{skew}: "
           f"{_endpoints_text(server)}, system id {args.system_id}"
           f"{', signed' if signing else ''}", flush=True)
     stop = asyncio.Event()

@@ -16,6 +16,21 @@ Time: :meth:`MavlinkServer.run` steps the :class:`~sitl_plant.autopilot.Autopilo
 1 ms simulated steps against ``time.monotonic()`` deadlines (``speed`` simulated seconds
 per wall second); every MAVLink timestamp, telemetry interval and time-out is simulated
 time (SYSTEM_TIME's ``time_unix_usec`` is the wall clock at start plus simulated time).
+With ``clock_skew`` s the time stamps (``time_boot_ms``, ``time_usec``, TIMESYNC) come
+from an autopilot clock that runs ``(1 - s)`` times as fast as the simulation: PX4 SITL's
+clock was measured 1.0-1.5 % slow against the host's monotonic clock (its lockstep loop
+sleeps a little longer than its 4 ms step), so ``clock_skew=0.015`` lets a companion meet
+that drift while the physics, the intervals and the time-outs stay in simulated time.
+
+Scheduling: the autopilot's ``telemetry_stream_rule`` decides. ``"deadline"`` (ArduPilot):
+each stream is due one interval after the last, checked on the autopilot's scheduler
+tick. ``"px4"``: PX4's ``MavlinkStream::update`` (``src/modules/mavlink/mavlink_stream.cpp``)
+on PX4 SITL's 4 ms lockstep tick: a stream is sent when its uORB topic has a new sample
+(``Autopilot.telemetry_topics``: local position, odometry and global position come every
+8 ms, so LOCAL_POSITION_NED asked at 250 Hz arrives at 125 Hz, as measured) and more than
+its interval less 0.45 ms (30 % of the 1.5 ms main-loop delay) has passed since it was last
+"sent"; that mark moves on by one interval while the gap is under 1.5 intervals, else to
+now.
 """
 
 from __future__ import annotations
@@ -67,15 +82,17 @@ POSITION_TARGET_LOCAL_NED = mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED
 GPS_GLOBAL_ORIGIN = mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN
 EKF_STATUS_REPORT = mavlink.MAVLINK_MSG_ID_EKF_STATUS_REPORT
 ESTIMATOR_STATUS = mavlink.MAVLINK_MSG_ID_ESTIMATOR_STATUS
+TIMESYNC = mavlink.MAVLINK_MSG_ID_TIMESYNC
 STREAMABLE = (HEARTBEAT, SYS_STATUS, EXTENDED_SYS_STATE, ATTITUDE_QUATERNION,
               LOCAL_POSITION_NED, HIGHRES_IMU, ODOMETRY, ATTITUDE, GLOBAL_POSITION_INT,
               GPS_RAW_INT, HOME_POSITION, BATTERY_STATUS, VFR_HUD, SYSTEM_TIME,
               ATTITUDE_TARGET, POSITION_TARGET_LOCAL_NED, GPS_GLOBAL_ORIGIN, EKF_STATUS_REPORT,
-              ESTIMATOR_STATUS)
-ESTIMATE_GATED = (LOCAL_POSITION_NED, ODOMETRY, GLOBAL_POSITION_INT)
-"""Sent only while the autopilot's estimator has a position (``Autopilot.position_valid``):
-ArduPilot sends no LOCAL_POSITION_NED before its EKF has an origin and a position, PX4 none
-without a valid xy estimate."""
+              ESTIMATOR_STATUS, TIMESYNC)
+_NAMES = {msg_id: mavlink.mavlink_map[msg_id].msgname for msg_id in STREAMABLE}
+PX4_MARGIN_S = 0.00045
+"""MavlinkStream::update sends when more than the interval less 30 % of the main loop's
+delay has passed: ``_main_loop_delay`` is 1500 us at PX4 SITL's 4 MB/s onboard link
+(``mavlink_main.cpp``: MAIN_LOOP_DELAY * 1000 / datarate, at least MAVLINK_MIN_INTERVAL)."""
 
 ORIGIN_LAT_DEG = 47.397742
 ORIGIN_LON_DEG = 8.545594
@@ -84,15 +101,24 @@ ORIGIN_LON_DEG = 8.545594
 EARTH_RADIUS_M = 6378137.0
 MAX_RATE_HZ = 250.0  # fastest telemetry stream (the plant steps at 1 kHz)
 
-# PX4 streams its "onboard" set by default (rates in Hz); ArduPilot SITL streams nothing
-# but HEARTBEAT until a client asks (PROTOCOL_NOTES: "telemetry is not streamed until
-# rates are requested").
+# PX4 streams its "onboard" set by default (rates in Hz): the ones this plant has, from
+# mavlink_main.cpp configure_streams_to_default, MAVLINK_MODE_ONBOARD (HEARTBEAT and
+# STATUSTEXT on every link), as measured on PX4 SITL's offboard link (Dec 2026, 19 s at
+# rest: ATTITUDE 99.0, HIGHRES_IMU / ATTITUDE_QUATERNION / GLOBAL_POSITION_INT 49.5,
+# LOCAL_POSITION_NED / ODOMETRY 29.7, TIMESYNC / ATTITUDE_TARGET / POSITION_TARGET_LOCAL_NED
+# / VFR_HUD 9.9, GPS_RAW_INT 7.9 (unlimited: every GPS sample), SYS_STATUS /
+# EXTENDED_SYS_STATE 4.9, HEARTBEAT / ESTIMATOR_STATUS / GPS_GLOBAL_ORIGIN / SYSTEM_TIME 1.0,
+# HOME_POSITION / BATTERY_STATUS 0.5 Hz; also ALTITUDE, DISTANCE_SENSOR, SERVO_OUTPUT_RAW,
+# PING, SCALED_PRESSURE, VIBRATION, OPEN_DRONE_ID_*, EVENT and CURRENT_MODE, which the plant
+# does not send). ArduPilot SITL streams nothing but HEARTBEAT until a client asks
+# (PROTOCOL_NOTES: "telemetry is not streamed until rates are requested").
 DEFAULT_RATES_HZ: dict[Flavor, dict[int, float]] = {
-    Flavor.PX4: {HEARTBEAT: 1.0, SYS_STATUS: 1.0, EXTENDED_SYS_STATE: 5.0,
-                 ATTITUDE_QUATERNION: 50.0, LOCAL_POSITION_NED: 30.0, HIGHRES_IMU: 50.0,
-                 ODOMETRY: 30.0, ATTITUDE: 20.0, GLOBAL_POSITION_INT: 5.0,
-                 GPS_RAW_INT: 5.0, HOME_POSITION: 0.5, BATTERY_STATUS: 0.5, VFR_HUD: 4.0,
-                 SYSTEM_TIME: 1.0},
+    Flavor.PX4: {HEARTBEAT: 1.0, TIMESYNC: 10.0, HIGHRES_IMU: 50.0, LOCAL_POSITION_NED: 30.0,
+                 ATTITUDE: 100.0, ODOMETRY: 30.0, ATTITUDE_QUATERNION: 50.0,
+                 ATTITUDE_TARGET: 10.0, BATTERY_STATUS: 0.5, ESTIMATOR_STATUS: 1.0,
+                 EXTENDED_SYS_STATE: 5.0, GLOBAL_POSITION_INT: 50.0, GPS_GLOBAL_ORIGIN: 1.0,
+                 GPS_RAW_INT: 250.0, HOME_POSITION: 0.5, POSITION_TARGET_LOCAL_NED: 10.0,
+                 SYS_STATUS: 5.0, SYSTEM_TIME: 1.0, VFR_HUD: 10.0},
     Flavor.ARDUPILOT: {HEARTBEAT: 1.0},
 }
 
@@ -176,6 +202,7 @@ class PeerLink:
     peer: Peer
     interval_s: dict[int, float]
     next_due_s: dict[int, float] = field(default_factory=dict)
+    last_sent_s: dict[int, float] = field(default_factory=dict)  # PX4's rule: _last_sent
 
     @property
     def address(self):
@@ -188,6 +215,7 @@ class PeerLink:
         if interval_s is None:
             self.interval_s.pop(msg_id, None)
             self.next_due_s.pop(msg_id, None)
+            self.last_sent_s.pop(msg_id, None)
             return
         self.interval_s.pop(msg_id, None)
         self.next_due_s.pop(msg_id, None)
@@ -212,12 +240,16 @@ class MavlinkServer:
     """The autopilot's MAVLink endpoints (see the module docstring)."""
 
     def __init__(self, autopilot: Autopilot, config: LinkConfig | None = None,
-                 speed: float = 1.0) -> None:
+                 speed: float = 1.0, clock_skew: float = 0.0) -> None:
         if not 0.0 < speed <= 1000.0:
             raise ValueError(f"speed = {speed} is out of range (0 .. 1000)")
+        if not -0.5 <= clock_skew <= 0.5:
+            raise ValueError(f"clock_skew = {clock_skew} is out of range (-0.5 .. 0.5)")
         self.ap = autopilot
         self.config = config or LinkConfig()
         self.speed = speed
+        self.clock_skew = clock_skew
+        self._clock_rate = 1.0 - clock_skew  # autopilot clock seconds per simulated second
         self.transports: list[Link] = []
         self.links: dict[Peer, PeerLink] = {}
         # mission, fence and rally as uploaded (stored, not flown: MISSION mode holds)
@@ -232,6 +264,12 @@ class MavlinkServer:
         self._next_tick_s = 0.0
         self._send_rank = {getattr(mavlink, f"MAVLINK_MSG_ID_{name}"): i
                            for i, name in enumerate(autopilot.telemetry_send_order)}
+        self._px4_rule = autopilot.telemetry_stream_rule == "px4"
+        tick = autopilot.telemetry_tick_s
+        # msg_id -> (topic period, phase) in scheduler ticks (the others update every tick)
+        self._topics = {getattr(mavlink, f"MAVLINK_MSG_ID_{name}"):
+                        (round(period / tick), round(phase / tick))
+                        for name, (period, phase) in autopilot.telemetry_topics.items()}
         self._origin_sent = False
         self._after_ack: list = []
         self._unix_at_zero_s = time.time() - autopilot.t_s  # SYSTEM_TIME's wall clock
@@ -247,7 +285,7 @@ class MavlinkServer:
             ATTITUDE_TARGET: self._attitude_target,
             POSITION_TARGET_LOCAL_NED: self._position_target_local_ned,
             GPS_GLOBAL_ORIGIN: self._gps_global_origin, EKF_STATUS_REPORT: self._ekf_status_report,
-            ESTIMATOR_STATUS: self._estimator_status,
+            ESTIMATOR_STATUS: self._estimator_status, TIMESYNC: self._timesync_request,
         }
         assert set(self._encoders) == set(STREAMABLE)
 
@@ -306,12 +344,8 @@ class MavlinkServer:
                 t0 += (due - done - max_batch) * wall_step
                 due = done + max_batch
             while done < due:
-                self.ap.step()
+                self.step()
                 done += 1
-                if self.ap.t_s >= self._next_tick_s:  # the autopilot's scheduler tick
-                    self._next_tick_s = self._tick_after(self.ap.t_s)
-                    if self.ap.t_s >= self._next_due_min:
-                        self._send_telemetry()
             self._drain_status_texts()
             self._announce_origin()
             self.mission_protocol.poll()
@@ -322,12 +356,21 @@ class MavlinkServer:
             deadline = t0 + (done + max(1, int(0.002 / wall_step))) * wall_step
             await asyncio.sleep(max(0.0, deadline - time.monotonic()))
 
+    def step(self) -> None:
+        """One autopilot step (1 ms simulated) and, on the autopilot's scheduler tick, the
+        telemetry that is due: what :meth:`run` does per step (lockstep use: tests)."""
+        self.ap.step()
+        if self.ap.t_s >= self._next_tick_s:
+            self._next_tick_s = self._tick_after(self.ap.t_s)
+            if self.ap.t_s >= self._next_due_min:
+                self._send_telemetry()
+
     # -- peers -------------------------------------------------------------------------------
 
     def _on_peer(self, peer: Peer) -> None:
         now = self.ap.t_s
         link = PeerLink(peer, {k: 1.0 / v for k, v in DEFAULT_RATES_HZ[self.ap.flavor].items()})
-        link.next_due_s = {k: now for k in link.interval_s}
+        link.next_due_s = {k: now for k in link.interval_s}  # deadline rule; PX4's: never sent
         self.links[peer] = link
         self._next_due_min = now
 
@@ -430,7 +473,7 @@ class MavlinkServer:
         is an answer to a request of ours, which we never send."""
         if msg.tc1 != 0:
             return
-        now_ns = int(round(self.ap.t_s * 1e9))
+        now_ns = int(round(self.ap.t_s * self._clock_rate * 1e9))
         self._send(link, mavlink.MAVLink_timesync_message(now_ns, msg.ts1))
 
     def _command(self, link: PeerLink, command: int, p: tuple[float, ...]) -> int:
@@ -448,7 +491,7 @@ class MavlinkServer:
                 link.set_rate(msg_id, None, self.ap.t_s)
             else:
                 hz = DEFAULT_RATES_HZ[Flavor.PX4].get(msg_id, 1.0) if interval_us == 0 \
-                    else min(MAX_RATE_HZ, 1e6 / interval_us)
+                    else min(MAX_RATE_HZ, 1e6 / interval_us)  # PX4's onboard defaults
                 link.set_rate(msg_id, 1.0 / hz, self.ap.t_s, self.ap.telemetry_shared_phase)
                 self._next_due_min = self.ap.t_s
             return RESULT_ACCEPTED
@@ -507,6 +550,9 @@ class MavlinkServer:
     def _send_telemetry(self) -> None:
         """Send every stream that is due, on the autopilot's scheduler tick
         (``Autopilot.telemetry_tick_s``), in its send order."""
+        if self._px4_rule:
+            self._send_px4_streams()
+            return
         now = self.ap.t_s
         next_min = math.inf
         cache: dict[int, object] = {}
@@ -530,10 +576,48 @@ class MavlinkServer:
                 next_min = min(next_min, *link.next_due_s.values())
         self._next_due_min = next_min
 
+    def _send_px4_streams(self) -> None:
+        """PX4's rule (module docstring), per link, on this tick."""
+        now = self.ap.t_s
+        tick = round(now / self.ap.telemetry_tick_s)
+        next_min = math.inf
+        cache: dict[int, object] = {}
+        quiet = self.ap.telemetry_suppressed
+        rank = self._send_rank
+        topics = self._topics
+        for link in self.links.values():
+            for msg_id in sorted(link.interval_s, key=lambda k: (rank.get(k, len(rank)), k)):
+                interval = link.interval_s[msg_id]
+                last = link.last_sent_s.get(msg_id)
+                if last is not None:
+                    if now - last <= interval - PX4_MARGIN_S:
+                        next_min = min(next_min, last + interval - PX4_MARGIN_S)
+                        continue
+                topic = topics.get(msg_id)
+                if topic is not None and tick % topic[0] != topic[1]:
+                    next_min = min(next_min, now)  # due: wait for the topic's next sample
+                    continue
+                if msg_id in cache:
+                    msg = cache[msg_id]
+                else:
+                    msg = cache[msg_id] = self._telemetry_message(msg_id)
+                if msg is None:  # send() false: nothing to send yet, try again next tick
+                    next_min = min(next_min, now)
+                    continue
+                if not quiet:
+                    self._send(link, msg)
+                if last is None:
+                    last = now
+                else:
+                    last = last + interval if now - last < 1.5 * interval else now
+                link.last_sent_s[msg_id] = last
+                next_min = min(next_min, last + interval - PX4_MARGIN_S)
+        self._next_due_min = next_min
+
     def _announce_origin(self) -> None:
         """GPS_GLOBAL_ORIGIN and HOME_POSITION once, unasked, when the estimator sets its
         origin (ArduPilot does so; measured on ArduCopter SITL)."""
-        if self._origin_sent or not self.ap.origin_valid:
+        if self._origin_sent or not self.ap.announces_origin or not self.ap.origin_valid:
             return
         self._origin_sent = True
         for msg in (self._gps_global_origin(), self._home_position()):
@@ -554,33 +638,33 @@ class MavlinkServer:
         encode = self._encoders.get(msg_id)
         if encode is None:
             raise ValueError(f"message {msg_id} is not streamable")
-        if msg_id in ESTIMATE_GATED and not self.ap.position_valid:
+        if not self.ap.telemetry_available(_NAMES[msg_id]):
             return None
         return encode()
 
     # -- encoders, one per streamable message (``_encoders``) -----------------------------
 
+    def _stamp_us(self, t_s: float) -> int:
+        """Simulated time ``t_s`` on the autopilot's clock (``clock_skew``) [us]."""
+        return int(round(t_s * self._clock_rate * 1e6))
+
     @property
     def _t_ms(self) -> int:
-        return int(self.ap.t_s * 1000.0) & 0xFFFFFFFF
+        return (self._stamp_us(self.ap.t_s) // 1000) & 0xFFFFFFFF
 
     @property
     def _t_us(self) -> int:
-        return int(self.ap.t_s * 1e6)
+        return self._stamp_us(self.ap.t_s)
 
     def _heartbeat(self):
         ap = self.ap
-        base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
-        if ap.armed:
-            base |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
-        status = (mavlink.MAV_STATE_BOOT if ap.booting else mavlink.MAV_STATE_ACTIVE
-                  if ap.armed else mavlink.MAV_STATE_STANDBY)
         return mavlink.MAVLink_heartbeat_message(
-            mavlink.MAV_TYPE_QUADROTOR, self._autopilot_type, base, ap.custom_mode, status, 3)
+            mavlink.MAV_TYPE_QUADROTOR, self._autopilot_type, ap.base_mode, ap.custom_mode,
+            ap.system_status, 3)
 
     def _attitude_quaternion(self):
         m = self.ap.reported
-        q, w = m.attitude_q, m.gyro_rad_s
+        q, w = m.attitude_q, self.ap.reported_rates_rad_s
         return mavlink.MAVLink_attitude_quaternion_message(
             self._t_ms, q[0], q[1], q[2], q[3], w[0], w[1], w[2], [0.0, 0.0, 0.0, 0.0])
 
@@ -596,23 +680,42 @@ class MavlinkServer:
             -m.position_m[2], 25.0, 0b111111, 0)
 
     def _odometry(self):
-        # PX4: pose in LOCAL_NED, velocity and rates in BODY_FRD (child frame).
         m = self.ap.reported
-        p, q, w = m.position_m, m.attitude_q, m.gyro_rad_s
-        vb = q_rotate_inv(q, m.velocity_m_s)
+        p, q, w = m.position_m, m.attitude_q, self.ap.reported_rates_rad_s
         nan21 = [math.nan] * 21
+        if self.ap.flavor is Flavor.PX4:
+            # streams/ODOMETRY.hpp on EKF2's vehicle_odometry: pose and velocity in
+            # LOCAL_NED (measured: child_frame_id 1), variances on the diagonals (EKF2's;
+            # the plant's stand-ins), estimator AUTOPILOT, quality 0 (EKF2 leaves it)
+            pose, vel = list(nan21), list(nan21)
+            for i in (0, 6, 11):
+                pose[i], vel[i] = 0.04, 0.009
+            for i in (15, 18, 20):
+                pose[i] = 0.0004
+            return mavlink.MAVLink_odometry_message(
+                self._t_us, mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_LOCAL_NED, *p,
+                list(q), *m.velocity_m_s, *w, pose, vel, 0,
+                mavlink.MAV_ESTIMATOR_TYPE_AUTOPILOT, 0)
+        # pose in LOCAL_NED, velocity and rates in BODY_FRD (child frame)
+        vb = q_rotate_inv(q, m.velocity_m_s)
         return mavlink.MAVLink_odometry_message(
             self._t_us, mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_BODY_FRD, *p, list(q),
             *vb, *w, nan21, nan21, 0, mavlink.MAV_ESTIMATOR_TYPE_NAIVE, 100)
 
+    def _timesync_request(self):
+        # PX4 streams TIMESYNC requests on its links (mavlink_timesync.cpp via
+        # lib/timesync: tc1 0, ts1 its own time in ns; measured 10 Hz on the onboard link)
+        return mavlink.MAVLink_timesync_message(0, self._t_us * 1000)
+
     def _sys_status(self):
-        healthy = _SENSORS
-        if self.ap.position_valid:
-            healthy |= mavlink.MAV_SYS_STATUS_PREARM_CHECK
-        return mavlink.MAVLink_sys_status_message(
-            _SENSORS | mavlink.MAV_SYS_STATUS_PREARM_CHECK,
-            _SENSORS | mavlink.MAV_SYS_STATUS_PREARM_CHECK, healthy,
-            100, 16000, -1, 100, 0, 0, 0, 0, 0, 0)
+        bits = self.ap.sys_status_sensors
+        if bits is None:
+            healthy = _SENSORS
+            if self.ap.position_valid:
+                healthy |= mavlink.MAV_SYS_STATUS_PREARM_CHECK
+            bits = (_SENSORS | mavlink.MAV_SYS_STATUS_PREARM_CHECK,
+                    _SENSORS | mavlink.MAV_SYS_STATUS_PREARM_CHECK, healthy)
+        return mavlink.MAVLink_sys_status_message(*bits, 100, 16000, -1, 100, 0, 0, 0, 0, 0, 0)
 
     def _extended_sys_state(self):
         return mavlink.MAVLink_extended_sys_state_message(0, self.ap.landed_state)
@@ -623,7 +726,8 @@ class MavlinkServer:
         roll = math.atan2(2.0 * (qw * qx + qy * qz), 1.0 - 2.0 * (qx * qx + qy * qy))
         pitch = math.asin(max(-1.0, min(1.0, 2.0 * (qw * qy - qz * qx))))
         yaw = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
-        return mavlink.MAVLink_attitude_message(self._t_ms, roll, pitch, yaw, *m.gyro_rad_s)
+        return mavlink.MAVLink_attitude_message(self._t_ms, roll, pitch, yaw,
+                                               *self.ap.reported_rates_rad_s)
 
     def _geodetic(self) -> tuple[int, int, int, float, float]:
         """(lat degE7, lon degE7, alt AMSL mm, ground speed m/s, course deg) now."""
@@ -692,7 +796,7 @@ class MavlinkServer:
             [4000, 4000, 4000, 4000] + [65535] * 6, -1, -1, -1, 100)
 
     def _system_time(self):
-        unix_us = int((self._unix_at_zero_s + self.ap.t_s) * 1e6)
+        unix_us = int((self._unix_at_zero_s + self.ap.t_s) * 1e6)  # the host's wall clock
         return mavlink.MAVLink_system_time_message(unix_us, self._t_ms)
 
     def _attitude_target(self):
@@ -702,7 +806,7 @@ class MavlinkServer:
         if target is None:
             return None
         return mavlink.MAVLink_attitude_target_message(
-            int(target.time_s * 1000.0) & 0xFFFFFFFF, target.type_mask,
+            (self._stamp_us(target.time_s) // 1000) & 0xFFFFFFFF, target.type_mask,
             [float(v) for v in target.q], *(float(v) for v in target.body_rates_rad_s),
             float(target.thrust))
 
@@ -711,7 +815,7 @@ class MavlinkServer:
         if target is None:
             return None
         return mavlink.MAVLink_position_target_local_ned_message(
-            int(target.time_s * 1000.0) & 0xFFFFFFFF, mavlink.MAV_FRAME_LOCAL_NED,
+            (self._stamp_us(target.time_s) // 1000) & 0xFFFFFFFF, mavlink.MAV_FRAME_LOCAL_NED,
             target.type_mask, *target.position_m, *target.velocity_m_s,
             *target.acceleration_m_s2, target.yaw_rad, target.yaw_rate_rad_s)
 

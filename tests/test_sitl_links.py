@@ -243,7 +243,8 @@ def test_timesync_round_trip(px4):
     assert t_before * 1e9 - 1e6 <= reply.tc1 <= plant.ap.t_s * 1e9 + 1e6
     assert 0 < rtt_ns < 1e9
     client.send(mavlink.MAVLink_timesync_message(5, 7))
-    assert client.none_of("TIMESYNC", 0.3)
+    with pytest.raises(AssertionError):  # PX4's own requests (tc1 0) go on; no reply to it
+        client.wait_for("TIMESYNC", lambda m: m.ts1 == 7, 0.3)
 
 
 def test_system_time_streams_in_simulated_time(px4):
@@ -261,6 +262,12 @@ def test_set_mode_is_acked_as_do_set_mode(px4):
     ack = client.wait_for("COMMAND_ACK", lambda m: m.command == 176)
     assert ack.result == RESULT_ACCEPTED and plant.ap.mode is Mode.HOLD
     client.send(mavlink.MAVLink_set_mode_message(1, 1, 6 << 16))  # OFFBOARD, no setpoints
+    # disarmed every mode is taken (UserModeIntention::change); armed OFFBOARD needs a signal
+    assert client.wait_for("COMMAND_ACK", lambda m: m.command == 176).result == RESULT_ACCEPTED
+    plant.ap.set_mode(Mode.HOLD)
+    client.wait_for("HEARTBEAT", lambda m: m.system_status == 3)  # STANDBY: it can arm
+    assert plant.ap.arm().result == RESULT_ACCEPTED
+    client.send(mavlink.MAVLink_set_mode_message(1, 1, 6 << 16))
     assert client.wait_for("COMMAND_ACK", lambda m: m.command == 176).result \
         == RESULT_TEMPORARILY_REJECTED
 

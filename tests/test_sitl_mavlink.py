@@ -82,6 +82,7 @@ def test_heartbeat_custom_mode_decodes_to_mode_name(flavor, mode, name):
     # THEN mavutil.mode_string_v10 names the mode as it would for the real autopilot
     #      (PX4 OFFBOARD = 6 << 16 = 0x60000; AUTO.LOITER = 4 << 16 | 3 << 24).
     ap = _autopilot(flavor)
+    ap.run_for(0.5)  # booted: PX4's first HEARTBEAT comes with its boot (px4.Px4Startup)
     ap.mode = mode
     server = MavlinkServer(ap, LinkConfig(("127.0.0.1", 0), ()))
     packed = server._telemetry_message(HEARTBEAT).pack(mavlink.MAVLink(None, 1, 1))
@@ -128,11 +129,12 @@ def test_lockstep_arm_takeoff_hold_land_autodisarm(flavor):
 
 
 def test_lockstep_offboard_entry_rule_and_loss_failsafe():
-    # GIVEN a PX4 vehicle without a setpoint stream
+    # GIVEN a PX4 vehicle without a setpoint stream, booted, armed in its AUTO.LOITER
     ap = _autopilot("px4")
     ap.run_for(1.0)
-    # THEN OFFBOARD is refused (offboardCheck.cpp: no offboard_control_mode newer than
-    # COM_OF_LOSS_T)
+    assert ap.arm().result == RESULT_ACCEPTED
+    # THEN OFFBOARD is refused while armed (UserModeIntention::change: armed, only a mode
+    # that can run; offboardCheck.cpp: no offboard_control_mode newer than COM_OF_LOSS_T)
     assert ap.set_mode(Mode.OFFBOARD).result == RESULT_TEMPORARILY_REJECTED
     # a setpoint without thrust (bit 64) is no offboard signal (PX4 PR 27627)
     assert not ap.set_attitude_target(128 | 64, (0.0, 0.0, 0.0), 0.5)
@@ -141,19 +143,44 @@ def test_lockstep_offboard_entry_rule_and_loss_failsafe():
     assert ap.set_attitude_target(128, (0.0, 0.0, 0.0), 0.0)
     ap.run_for(1.1)
     assert ap.set_mode(Mode.OFFBOARD).result == RESULT_TEMPORARILY_REJECTED
+    assert ap.disarm().result == RESULT_ACCEPTED
     # WHEN one fresh setpoint exists (no minimum history: MAVSDK's examples call
     # offboard.start() right after the first set_attitude_rate): accepted; armed, hover
     # thrust climbs it off
     _offboard_climb(ap)
+    assert ap.system_status == 4  # MAV_STATE_ACTIVE
     # WHEN the stream stops: after COM_OF_LOSS_T (1 s) it leaves offboard to POSCTL
-    # (COM_OBL_RC_ACT 0) and holds, airborne
+    # (COM_OBL_RC_ACT 0) and holds, airborne, in failsafe: HEARTBEAT CRITICAL (5) armed
+    # (HEARTBEAT.hpp; measured on PX4 SITL after an offboard loss)
     ap.run_for(0.9)
     assert ap.mode is Mode.OFFBOARD
     ap.run_for(0.2)
-    assert ap.mode is Mode.POSCTL and ap.armed
+    assert ap.mode is Mode.POSCTL and ap.armed and ap.system_status == 5
     z_loss = ap.plant.position_m[2]
     ap.run_for(4.0)
     assert abs(ap.plant.position_m[2] - z_loss) < 1.5 and abs(ap.plant.velocity_m_s[2]) < 0.3
+    # WHEN a mode is asked for THEN the failsafe ends: ACTIVE again
+    assert ap.set_mode(Mode.HOLD).result == RESULT_ACCEPTED
+    assert ap.system_status == 4
+
+
+def test_lockstep_offboard_is_taken_disarmed_and_arming_then_needs_the_signal():
+    # GIVEN a booted PX4 vehicle, disarmed, no setpoints
+    ap = _autopilot("px4")
+    ap.run_for(1.0)
+    assert ap.system_status == 3  # STANDBY: it could arm in AUTO.LOITER
+    # WHEN OFFBOARD is asked for THEN it is taken (UserModeIntention::change: "Always allow
+    # mode change while disarmed"; measured: ACK 0 with no setpoint), but PX4 cannot arm
+    # there: HEARTBEAT UNINIT (0) and the arm refused as Commander::arm refuses it
+    assert ap.set_mode(Mode.OFFBOARD).result == RESULT_ACCEPTED
+    assert ap.mode is Mode.OFFBOARD and ap.system_status == 0
+    refused = ap.arm()
+    assert refused.result == RESULT_TEMPORARILY_REJECTED
+    assert refused.reason == "Arming denied: Resolve system health failures first"
+    # WHEN a setpoint arrives THEN the checks pass (STANDBY) and it arms
+    assert ap.set_attitude_target(128, (0.0, 0.0, 0.0), 0.0)
+    assert ap.system_status == 3
+    assert ap.arm().result == RESULT_ACCEPTED
 
 
 def test_lockstep_loss_action_land_from_param():
@@ -263,7 +290,8 @@ def px4():
 
 
 def test_udp_heartbeat_flavour_and_mode_names():
-    for flavor, autopilot, name in (("px4", mavlink.MAV_AUTOPILOT_PX4, "POSCTL"),
+    # PX4 SITL boots in AUTO.LOITER (measured: the first HEARTBEAT's custom_mode 0x3040000)
+    for flavor, autopilot, name in (("px4", mavlink.MAV_AUTOPILOT_PX4, "LOITER"),
                                     ("ardupilot", mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA,
                                      "STABILIZE")):
         h = Harness(flavor)
@@ -346,8 +374,10 @@ def test_udp_ardupilot_params_are_c_cast():
 
 
 def test_udp_offboard_refused_without_setpoint_then_accepted(px4):
-    px4.wait_for("HEARTBEAT")
-    # WHEN OFFBOARD is requested with no setpoints: refused
+    px4.wait_for("HEARTBEAT", lambda m: m.system_status == mavlink.MAV_STATE_STANDBY)
+    # GIVEN an armed vehicle (in its AUTO.LOITER, on the ground)
+    assert px4.command(400, 1) == RESULT_ACCEPTED
+    # WHEN OFFBOARD is requested with no setpoints: refused (armed: only a mode that can run)
     assert px4.command(176, 1, 6, 0) == RESULT_TEMPORARILY_REJECTED
     px4.wait_for("STATUSTEXT", lambda m: "Offboard" in m.text)
     # WHEN one SET_ATTITUDE_TARGET (rates + thrust, type_mask 128) has arrived
@@ -506,9 +536,9 @@ def test_lockstep_px4_offboard_position_targets_flown_by_builtin_controller():
 
 
 def test_udp_request_home_position_and_global_position(px4):
-    # HOME_POSITION on request, once the estimator has its origin (the first local
-    # position says so): the stated origin (PX4 SITL's default, 0 m AMSL)
-    px4.wait_for("LOCAL_POSITION_NED")
+    # HOME_POSITION on request, once PX4 has its home (booted: the HEARTBEAT says STANDBY):
+    # the stated origin (PX4 SITL's default place, 0 m AMSL)
+    px4.wait_for("HEARTBEAT", lambda m: m.system_status == mavlink.MAV_STATE_STANDBY)
     assert px4.command(512, mavlink.MAVLINK_MSG_ID_HOME_POSITION) == RESULT_ACCEPTED
     home = px4.wait_for("HOME_POSITION")
     assert home.latitude == 473977420 and home.longitude == 85455940 and home.altitude == 0
@@ -531,7 +561,7 @@ def test_cli_prints_endpoints_and_exits_cleanly_on_sigint():
         first = proc.stdout.readline()
         assert "listening on udp 127.0.0.1:" in first and "sending to 127.0.0.1:9" in first
         status = proc.stdout.readline()
-        assert "mode=posctl" in status and "disarmed" in status
+        assert "mode=hold" in status and "disarmed" in status  # PX4 boots in AUTO.LOITER
         proc.send_signal(signal.SIGINT)
         out, err = proc.communicate(timeout=WAIT_S)
     finally:

@@ -54,6 +54,7 @@ from sitl_plant.physics import (
     QuadrotorPlant,
     SensorConfig,
     Sensors,
+    VehicleConfigError,
     VehicleParams,
     WindConfig,
     WindField,
@@ -77,7 +78,25 @@ CMD_NAV_LAND = 21
 CMD_NAV_TAKEOFF = 22
 CMD_DO_SET_MODE = 176
 CMD_COMPONENT_ARM_DISARM = 400
+CMD_RUN_PREARM_CHECKS = 401
 ARM_FORCE_MAGIC = 21196  # param2 that forces arm/disarm (PX4 and ArduPilot)
+
+# MAV_STATE and MAV_MODE_FLAG (common.xml)
+MAV_STATE_UNINIT = 0
+MAV_STATE_BOOT = 1
+MAV_STATE_STANDBY = 3
+MAV_STATE_ACTIVE = 4
+MAV_STATE_CRITICAL = 5
+MODE_FLAG_CUSTOM = 1
+MODE_FLAG_AUTO = 4
+MODE_FLAG_GUIDED = 8
+MODE_FLAG_STABILIZE = 16
+MODE_FLAG_MANUAL_INPUT = 64
+MODE_FLAG_SAFETY_ARMED = 128
+
+ESTIMATE_GATED = frozenset({"LOCAL_POSITION_NED", "ODOMETRY", "GLOBAL_POSITION_INT"})
+"""Messages the default :meth:`Autopilot.telemetry_available` holds back until the
+estimator has a position."""
 
 # MAV_LANDED_STATE
 LANDED_ON_GROUND = 1
@@ -192,6 +211,16 @@ class Autopilot:
     telemetry_shared_phase: ClassVar[bool] = False
     """Streams of equal interval are sent together (one schedule per interval), as
     ArduPilot's stream buckets do; False: each stream keeps its own schedule."""
+    telemetry_stream_rule: ClassVar[str] = "deadline"
+    """How the link schedules streams (``sitl_plant.mavlink_link``): ``"deadline"``, each
+    due one interval after the last; ``"px4"``, PX4's ``MavlinkStream::update``."""
+    telemetry_topics: ClassVar[dict[str, tuple[float, float]]] = {}
+    """With the ``"px4"`` rule: MAVLink name -> (period, phase) [s] of the data it carries
+    (a uORB topic), a multiple of the tick; the message is sent only on such ticks. The
+    others have new data on every tick."""
+    announces_origin: ClassVar[bool] = True
+    """GPS_GLOBAL_ORIGIN and HOME_POSITION are sent once, unasked, when the origin is set
+    (ArduPilot); PX4 streams them instead."""
 
     def __init__(
         self,
@@ -212,6 +241,7 @@ class Autopilot:
         # telemetry_delay_s`` older than what the autopilot's own loops use)
         self._specs = self.param_specs(vehicle)
         self.params: dict[str, float] = {k: s.default for k, s in self._specs.items()}
+        self._apply_airframe_params(vehicle)
         self._pos_ctrl = self._make_pos_ctrl()
         self.armed = False
         self.armed_at_s = -math.inf
@@ -504,6 +534,21 @@ class Autopilot:
         self._pos_ctrl = self._make_pos_ctrl()
         return True
 
+    def _apply_airframe_params(self, vehicle: VehicleParams) -> None:
+        """The preset's ``[autopilot_params.<flavour>]``: parameter defaults the airframe
+        sets, as a PX4 airframe file's ``param set-default``; a name this flavour does not
+        serve or a value outside its range is an error naming the preset."""
+        for flavour, name, value in vehicle.autopilot_params:
+            if flavour != self.flavor.value:
+                continue
+            spec = self._specs.get(name)
+            if spec is None or not spec.minimum <= value <= spec.maximum:
+                allowed = "unknown name" if spec is None else \
+                    f"allowed {spec.minimum:g} .. {spec.maximum:g}"
+                raise VehicleConfigError(f"{vehicle.source}: autopilot_params.{flavour}."
+                                         f"{name} = {value!r} ({allowed})")
+            self.params[name] = float(value)
+
     # -- the flavour's rules (overridden in px4.py / ardupilot.py) ------------------------
 
     no_position_result: ClassVar[int] = RESULT_TEMPORARILY_REJECTED
@@ -538,6 +583,38 @@ class Autopilot:
         attitude, velocities and vertical position in constant-position mode (167) until
         the position estimate, then with horizontal position and its prediction (831)."""
         return 831 if self.position_valid else 167
+
+    @property
+    def system_status(self) -> int:
+        """HEARTBEAT ``system_status`` (MAV_STATE): BOOT while booting, ACTIVE armed,
+        STANDBY otherwise (ArduPilot's rule; PX4's is its own, ``px4.py``)."""
+        if self.booting:
+            return MAV_STATE_BOOT
+        return MAV_STATE_ACTIVE if self.armed else MAV_STATE_STANDBY
+
+    @property
+    def base_mode(self) -> int:
+        """HEARTBEAT ``base_mode``: MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, SAFETY_ARMED when
+        armed (the flavours may add the mode's flags)."""
+        return MODE_FLAG_CUSTOM | (MODE_FLAG_SAFETY_ARMED if self.armed else 0)
+
+    @property
+    def sys_status_sensors(self) -> tuple[int, int, int] | None:
+        """SYS_STATUS ``onboard_control_sensors_present / enabled / health`` as this
+        autopilot reports them; None: the link's generic set (every sensor present and
+        healthy, the pre-arm bit healthy once the position is valid)."""
+        return None
+
+    def telemetry_available(self, name: str) -> bool:
+        """Whether the autopilot has message ``name`` (MAVLink name) to send now: no local
+        or global position before the estimator has one (ArduPilot sends no
+        LOCAL_POSITION_NED before its EKF has an origin and a position)."""
+        return name not in ESTIMATE_GATED or self.position_valid
+
+    @property
+    def reported_rates_rad_s(self) -> Vec3:
+        """The body rates telemetry reports (ATTITUDE, ATTITUDE_QUATERNION): the gyro."""
+        return self.reported.gyro_rad_s
 
     @classmethod
     def param_specs(cls, vehicle: VehicleParams) -> dict[str, ParamSpec]:

@@ -13,21 +13,43 @@ low-pass), its gains ``mc_rate_control_params.yaml``; the mixer
 ``src/modules/control_allocator/ControlAllocation/ControlAllocationSequentialDesaturation.cpp``
 (MC_AIRMODE 0) on ``ControlAllocationPseudoInverse.cpp``'s normalized matrix, its
 saturation fed back as ``ControlAllocator.cpp`` publishes ``control_allocator_status``.
+
+What PX4 tells a companion, from its code and measured on PX4 SITL (``../shared/px4-sitl/``,
+two boots, Dec 2026; :class:`Px4Startup`): HEARTBEAT ``system_status``
+(``streams/HEARTBEAT.hpp``) UNINIT unless commander's ``pre_flight_checks_pass`` (it can
+arm in the current mode: STANDBY), ACTIVE armed, CRITICAL armed with a failsafe; its
+``base_mode`` flags from the mode's control flags; ESTIMATOR_STATUS flags as EKF2's
+``get_ekf_soln_status``; SYS_STATUS bits as ``streams/SYS_STATUS.hpp`` fills them from
+the health report (PREARM_CHECK only ever in health: can arm in the current mode); mode
+changes as commander's ``UserModeIntention::change`` (always allowed disarmed; the mode
+after a disarm is the last one asked for that allows arming); the telemetry schedule of
+PX4's mavlink module on SITL's 4 ms lockstep tick (``mavlink_link``).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
+from typing import ClassVar
 
 from offboard.control.rotation import q_normalize
 from offboard.mavlink.dialect import PX4_MODES, Flavor, Mode, px4_custom_mode
 from offboard.types import Quat, Vec3
 from sitl_plant.autopilot.base import (
+    CMD_RUN_PREARM_CHECKS,
+    MAV_STATE_ACTIVE,
+    MAV_STATE_CRITICAL,
+    MAV_STATE_STANDBY,
+    MAV_STATE_UNINIT,
+    MODE_FLAG_AUTO,
+    MODE_FLAG_GUIDED,
+    MODE_FLAG_MANUAL_INPUT,
+    MODE_FLAG_STABILIZE,
     NAN4,
     OUTER_EVERY,
     PLANT_DT_S,
-    RESULT_DENIED,
+    RESULT_ACCEPTED,
     RESULT_TEMPORARILY_REJECTED,
     RESULT_UNSUPPORTED,
     AttitudeTargetEcho,
@@ -297,16 +319,260 @@ def rate_pid_specs(vehicle: VehicleParams) -> dict[str, ParamSpec]:
     return specs
 
 
+@dataclass(frozen=True, slots=True)
+class Px4Startup:
+    """PX4 SITL's boot, in seconds of PX4's clock from power-on (its stamps). Measured on
+    ``../shared/px4-sitl/`` (two boots, Dec 2026; ESTIMATOR_STATUS asked at 10 Hz on the
+    second): GPS_RAW_INT 3-D fix (10 satellites) from its first message at 0.14 s;
+    HIGHRES_IMU, LOCAL_POSITION_NED and ODOMETRY from 0.25-0.28 s (EKF2 publishes its
+    local position, zeros at first, long before it is valid); ESTIMATOR_STATUS and
+    SYS_STATUS from 0.34 s, flags 0x480 (CONST_POS_MODE, GPS_GLITCH); GPS_GLOBAL_ORIGIN
+    stamped 0.64 s; flags 0xa4 (vertical velocity and position) at 0.84 s; the first
+    HEARTBEAT at 1.16 / 1.24 s, UNINIT; ATTITUDE and ATTITUDE_QUATERNION from 1.60 s
+    (EKF2's attitude aligned), flags 0xe5 (attitude, AGL) at 1.64 s; HOME_POSITION stamped
+    2.16 / 2.24 s; GLOBAL_POSITION_INT from 2.70 s and flags 0x3ff (horizontal position,
+    GPS aiding) at 2.84 s; HEARTBEAT STANDBY (pre-flight checks pass) at 4.17 / 4.27 s.
+    PX4's clock starts about 0.3 s after the process. :meth:`scaled` keeps the shape for a
+    shorter boot (tests)."""
+
+    telemetry_s: float = 0.25
+    estimator_s: float = 0.34
+    origin_s: float = 0.64
+    vertical_s: float = 0.84
+    heartbeat_s: float = 1.2
+    attitude_s: float = 1.6
+    home_s: float = 2.2
+    position_s: float = 2.8
+    checks_s: float = 4.2
+
+    @classmethod
+    def scaled(cls, position_s: float) -> Px4Startup:
+        """The measured boot compressed (or stretched) so that EKF2 has its position at
+        ``position_s``, every other event in proportion."""
+        k = position_s / cls().position_s
+        return cls(**{f.name: k * getattr(cls(), f.name) for f in dataclasses.fields(cls)})
+
+
+FAST_PX4_STARTUP = Px4Startup.scaled(Px4Startup().position_s * 0.5 / Px4Startup().checks_s)
+"""The default: the measured shape with the pre-flight checks passing at 0.5 s (position
+at 0.33 s), as fast as the plant's PX4 flavour always armed; ``sitl-plant --ekf-delay-s
+2.8`` runs the measured boot."""
+
+# ESTIMATOR_STATUS_FLAGS (common.xml), as EKF2's get_ekf_soln_status (ekf_helper.cpp) sets
+# them on PX4 SITL (measured): 0x480 (CONST_POS_MODE 128 | GPS_GLITCH 1024) first, 0xa4
+# (+ VELOCITY_VERT 4, POS_VERT_ABS 32, glitch gone), 0xe5 (+ ATTITUDE 1, POS_VERT_AGL 64),
+# 0x3ff at rest with GPS (+ VELOCITY_HORIZ 2, POS_HORIZ_REL 8, POS_HORIZ_ABS 16,
+# PRED_POS_HORIZ_REL 256, PRED_POS_HORIZ_ABS 512), 0x37f away from rest (CONST_POS_MODE is
+# EKF2's vehicle_at_rest too: ``fake_pos || valid_fake_pos || vehicle_at_rest``).
+EST_FLAGS_BOOT = 0x480
+EST_FLAGS_VERTICAL = 0xA4
+EST_FLAGS_ATTITUDE = 0xE5
+EST_FLAGS_POSITION = 0x3FF
+EST_CONST_POS_MODE = 0x80
+AT_REST_AFTER_DISARM_S = 2.2
+"""EKF2's vehicle_at_rest comes back this long after a disarm on the ground: the land
+detector's at_rest is "landed and no IMU vibration for 1 s" (LandDetector.cpp
+UpdateVehicleAtRest), and SIH's IMU noise drops only once its motors' thrust has decayed
+(T_TAU). Measured 2.2 s after the disarm (ESTIMATOR_STATUS at 10 Hz); cleared at arming."""
+
+# SYS_STATUS (streams/SYS_STATUS.hpp from commander's health_report), as measured on PX4
+# SITL: (present, enabled, health). Before the sensors are up nothing is present yet the
+# health bits read healthy; then gyro, accel, mag, baro, XY position, logging, battery
+# present (RC_RECEIVER enabled, never healthy: SITL has no RC); GPS present with the
+# position. MAV_SYS_STATUS_PREARM_CHECK is never present or enabled, only healthy while
+# PX4 can arm in its current mode.
+SYS_SENSORS_BOOT = (0x0, 0x0, 0x321C83F)
+SYS_SENSORS_ATTITUDE = (0x300400F, 0x301400F, 0x320883F)
+SYS_SENSORS_POSITION = (0x300402F, 0x301402F, 0x320C83F)
+SYS_PREARM_CHECK = 0x10000000
+SYS_LOGGING = 0x1000000
+"""The logger stops at the first disarm after an arm (``logger`` "closed logfile"): the
+LOGGING bit leaves present and enabled then (measured)."""
+
+_NO_ARMING = frozenset({Mode.LAND, Mode.RTL})
+"""Modes that prevent arming (``ModeUtil/mode_requirements.cpp``
+mode_req_prevent_arming: AUTO_RTL, AUTO_LAND among the ones modelled)."""
+_AUTO_MODES = frozenset({Mode.TAKEOFF, Mode.HOLD, Mode.MISSION, Mode.RTL, Mode.LAND})
+_MANUAL_MODES = frozenset({Mode.MANUAL, Mode.ALTCTL, Mode.POSCTL})
+
+
 class Px4Autopilot(Autopilot):
-    """PX4 multicopter (v1.15-ish commander and mavlink receiver, mc_rate_control)."""
+    """PX4 multicopter (PX4 main of July 2025, as PX4 SITL runs it: commander, mavlink
+    receiver and streams, mc_rate_control, control_allocator)."""
 
     flavor = Flavor.PX4
-    initial_mode = Mode.POSCTL
+    initial_mode = Mode.HOLD  # measured: PX4 SITL boots in AUTO.LOITER (no RC)
     land_disarm_s = 2.0  # COM_DISARM_LAND
+    no_position_text = "Arming denied: Resolve system health failures first"
+    # PX4 SITL runs in lockstep at 250 Hz (SIH's loop, IMU_INTEG_RATE 250): every topic
+    # and stamp is on a 4 ms grid; EKF2 publishes its local position (so ODOMETRY and the
+    # global position) and estimator status every other IMU sample (stamps 8 ms apart).
+    telemetry_tick_s = 0.004
+    telemetry_stream_rule = "px4"
+    telemetry_topics: ClassVar[dict[str, tuple[float, float]]] = {
+        "LOCAL_POSITION_NED": (0.008, 0.004), "ODOMETRY": (0.008, 0.004),
+        "GLOBAL_POSITION_INT": (0.008, 0.004), "ESTIMATOR_STATUS": (0.008, 0.004),
+        "GPS_RAW_INT": (0.124, 0.02)}  # the GPS: 124 / 128 ms apart, 8 Hz (one period)
+    # mavlink_main.cpp: HEARTBEAT and STATUSTEXT, then the onboard mode's streams in the
+    # order configured (a tick's messages go out in this order: measured HIGHRES_IMU,
+    # LOCAL_POSITION_NED, ATTITUDE, ODOMETRY, ATTITUDE_QUATERNION, GLOBAL_POSITION_INT)
+    telemetry_send_order = (
+        "HEARTBEAT", "TIMESYNC", "HIGHRES_IMU", "LOCAL_POSITION_NED", "ATTITUDE", "ODOMETRY",
+        "ATTITUDE_QUATERNION", "ATTITUDE_TARGET", "BATTERY_STATUS", "ESTIMATOR_STATUS",
+        "EXTENDED_SYS_STATE", "GLOBAL_POSITION_INT", "GPS_GLOBAL_ORIGIN", "GPS_RAW_INT",
+        "HOME_POSITION", "POSITION_TARGET_LOCAL_NED", "SYS_STATUS", "SYSTEM_TIME", "VFR_HUD")
+    announces_origin = False  # PX4 streams GPS_GLOBAL_ORIGIN (1 Hz) and HOME_POSITION
 
-    def __init__(self, vehicle: VehicleParams, *args, **kwargs) -> None:
+    def __init__(self, vehicle: VehicleParams, *args,
+                 startup: Px4Startup = FAST_PX4_STARTUP, **kwargs) -> None:
+        self.startup = startup
         self.rate_controller = RateController(vehicle)
+        hz = 1.0 / PLANT_DT_S  # vehicle_angular_velocity for telemetry, as the rate loop's
+        self._rates_f = [LowPass2p(hz, IMU_GYRO_CUTOFF_HZ) for _ in range(3)]
+        self._rates: Vec3 = (0.0, 0.0, 0.0)
+        self.failsafe = False  # vehicle_status.failsafe: a failsafe action is running
+        self._disarmed_at_s = -math.inf
+        self._was_armed = False
+        self._mode_after_disarming = self.initial_mode
         super().__init__(vehicle, *args, **kwargs)
+
+    def step(self) -> None:
+        super().step()
+        g = self.reported.gyro_rad_s
+        f = self._rates_f
+        self._rates = (f[0].update(g[0]), f[1].update(g[1]), f[2].update(g[2]))
+
+    # -- what PX4 reports -------------------------------------------------------------------
+
+    @property
+    def position_valid(self) -> bool:
+        return self.t_s >= self.startup.position_s
+
+    @property
+    def origin_valid(self) -> bool:
+        return self.t_s >= self.startup.origin_s
+
+    @property
+    def pre_flight_checks_pass(self) -> bool:
+        """commander's ``pre_flight_checks_pass``: PX4 could arm in the current mode
+        (``HealthAndArmingChecks::canArm``): booted and its estimate valid, a mode that
+        allows arming, and in OFFBOARD an offboard signal (``offboardCheck.cpp``)."""
+        return (self.t_s >= self.startup.checks_s and self.mode not in _NO_ARMING
+                and (self.mode is not Mode.OFFBOARD or self.offboard_stream_ok))
+
+    @property
+    def system_status(self) -> int:
+        """``streams/HEARTBEAT.hpp``: ACTIVE armed (CRITICAL with a failsafe), STANDBY only
+        while the pre-flight checks pass, otherwise UNINIT: no BOOT state."""
+        if self.armed:
+            return MAV_STATE_CRITICAL if self.failsafe else MAV_STATE_ACTIVE
+        return MAV_STATE_STANDBY if self.pre_flight_checks_pass else MAV_STATE_UNINIT
+
+    @property
+    def base_mode(self) -> int:
+        """``HEARTBEAT.hpp``: the mode's vehicle_control_mode flags as MAV_MODE_FLAGs
+        (measured: AUTO modes 29, POSCTL 81, OFFBOARD 17 with a position or attitude
+        setpoint, 1 without or with rates; + 128 armed)."""
+        flags = super().base_mode
+        if self.mode in _AUTO_MODES:
+            flags |= MODE_FLAG_AUTO | MODE_FLAG_GUIDED | MODE_FLAG_STABILIZE
+        elif self.mode in _MANUAL_MODES:
+            flags |= MODE_FLAG_MANUAL_INPUT | MODE_FLAG_STABILIZE
+        elif self._position_sp is not None or (
+                self._attitude_sp is not None and self._attitude_sp.attitude_q is not None):
+            flags |= MODE_FLAG_STABILIZE  # OFFBOARD flying position or attitude
+        return flags
+
+    @property
+    def vehicle_at_rest(self) -> bool:
+        """EKF2's ``vehicle_at_rest`` as measured: disarmed on the ground, from boot or
+        ``AT_REST_AFTER_DISARM_S`` after a disarm."""
+        return (not self.armed and not self.airborne
+                and self.t_s - self._disarmed_at_s >= AT_REST_AFTER_DISARM_S)
+
+    @property
+    def estimator_flags(self) -> int:
+        st, t = self.startup, self.t_s
+        if t < st.vertical_s:
+            return EST_FLAGS_BOOT
+        if t < st.attitude_s:
+            return EST_FLAGS_VERTICAL
+        if t < st.position_s:
+            return EST_FLAGS_ATTITUDE
+        return EST_FLAGS_POSITION if self.vehicle_at_rest else \
+            EST_FLAGS_POSITION & ~EST_CONST_POS_MODE
+
+    @property
+    def sys_status_sensors(self) -> tuple[int, int, int]:
+        st, t = self.startup, self.t_s
+        if t < st.attitude_s:
+            return SYS_SENSORS_BOOT
+        if t < st.position_s:
+            present, enabled, health = SYS_SENSORS_ATTITUDE
+        else:
+            present, enabled, health = SYS_SENSORS_POSITION
+        if self._was_armed and not self.armed:
+            present, enabled = present & ~SYS_LOGGING, enabled & ~SYS_LOGGING
+        if self.pre_flight_checks_pass:
+            health |= SYS_PREARM_CHECK  # health_report.can_arm_mode_flags of the mode
+        return present, enabled, health
+
+    def telemetry_available(self, name: str) -> bool:
+        """What PX4 has published at this point of its boot (:class:`Px4Startup`); EKF2's
+        local position and odometry are sent from its start, valid or not."""
+        st, t = self.startup, self.t_s
+        first = {"HEARTBEAT": st.heartbeat_s, "ATTITUDE": st.attitude_s,
+                 "ATTITUDE_QUATERNION": st.attitude_s, "ESTIMATOR_STATUS": st.estimator_s,
+                 "SYS_STATUS": st.estimator_s, "GLOBAL_POSITION_INT": st.position_s,
+                 "HOME_POSITION": st.home_s, "GPS_GLOBAL_ORIGIN": st.origin_s}
+        return t >= first.get(name, st.telemetry_s)
+
+    @property
+    def reported_rates_rad_s(self) -> Vec3:
+        """ATTITUDE(_QUATERNION) rates are PX4's ``vehicle_angular_velocity``: the gyro
+        low-passed at IMU_GYRO_CUTOFF (40 Hz), as the rate loop sees it; HIGHRES_IMU
+        carries the raw gyro."""
+        return self._rates
+
+    # -- commander --------------------------------------------------------------------------
+
+    def command(self, command_id: int, params: tuple[float, ...]) -> CommandResult:
+        if command_id == CMD_RUN_PREARM_CHECKS:
+            # Commander.cpp: _health_and_arming_checks.update(true), ACCEPTED; PX4 reports
+            # the failing checks as events (EVENT, 410), none as STATUSTEXT (measured:
+            # three requests during boot, in OFFBOARD without a signal, after a landing)
+            return CommandResult(RESULT_ACCEPTED)
+        return super().command(command_id, params)
+
+    def set_mode(self, mode: Mode) -> CommandResult:
+        """``UserModeIntention::change``: always allowed while disarmed (the mode need not
+        be runnable then); armed, PX4's rules (``_mode_denial``). The mode taken after a
+        disarm is the last one asked for that allows arming (``_nav_state_after_disarming``,
+        AUTO.LOITER at boot). A mode asked for ends a failsafe."""
+        result = super().set_mode(mode)
+        if result.result == RESULT_ACCEPTED:
+            self.failsafe = False
+            if mode not in _NO_ARMING:
+                self._mode_after_disarming = mode
+        return result
+
+    def _mode_after_disarm(self) -> Mode:
+        return self._mode_after_disarming
+
+    def _mode_after_takeoff(self) -> Mode:
+        self._mode_after_disarming = Mode.HOLD  # navigator: takeoff done -> AUTO.LOITER
+        return Mode.HOLD
+
+    def arm(self, force: bool = False) -> CommandResult:
+        result = super().arm(force)
+        if self.armed:
+            self._was_armed = True
+        return result
+
+    def _disarm(self, why: str) -> None:
+        super()._disarm(why)
+        self.failsafe = False
+        self._disarmed_at_s = self.t_s
 
     # -- inner loop: mc_rate_control (RateController) -------------------------------------
 
@@ -460,12 +726,15 @@ class Px4Autopilot(Autopilot):
         return self.params["THR_MDL_FAC"]  # inverted in PX4's output stage (mixer_module)
 
     def _arm_denial(self) -> CommandResult | None:
-        if self.mode is Mode.OFFBOARD and not self.offboard_stream_ok:
-            return self._refuse(RESULT_DENIED, "Arming denied: no offboard signal")
+        # Commander::arm: canArm(nav_state) false -> "Arming denied: Resolve system health
+        # failures first", answered TEMPORARILY_REJECTED (Commander.cpp handle_command)
+        if not self.pre_flight_checks_pass:
+            return self._refuse(RESULT_TEMPORARILY_REJECTED, self.no_position_text)
         return None
 
     def _mode_denial(self, mode: Mode) -> CommandResult | None:
-        if mode is Mode.OFFBOARD and not self.offboard_stream_ok:
+        # UserModeIntention::change: disarmed every mode is taken; armed only a runnable one
+        if self.armed and mode is Mode.OFFBOARD and not self.offboard_stream_ok:
             return self._refuse(RESULT_TEMPORARILY_REJECTED,
                                 "Switching to Offboard denied: no offboard signal")
         return None
@@ -474,25 +743,26 @@ class Px4Autopilot(Autopilot):
         self._last_sp_s = self.t_s  # a position target is an offboard signal too
         return True
 
-    def _mode_after_disarm(self) -> Mode:
-        if self.mode in (Mode.LAND, Mode.RTL, Mode.TAKEOFF):
-            return Mode.HOLD  # PX4 leaves the auto modes after landing
-        return self.mode
-
     def _supervise_setpoints(self, t: float) -> None:
-        # Offboard setpoint loss (COM_OF_LOSS_T -> COM_OBL_RC_ACT).
-        if self.mode is Mode.OFFBOARD and (
+        # Offboard setpoint loss (COM_OF_LOSS_T -> COM_OBL_RC_ACT); a failsafe acts only
+        # armed (disarmed, OFFBOARD without a signal just fails the pre-flight checks)
+        if self.armed and self.mode is Mode.OFFBOARD and (
                 self._last_sp_s is None or t - self._last_sp_s > self.params["COM_OF_LOSS_T"]):
             action = _LOSS_ACTION[int(self.params["COM_OBL_RC_ACT"])]
             self._note(4, "Offboard signal lost: failsafe")
+            # the user's intention stays OFFBOARD (UserModeIntention): the mode after a
+            # disarm, as measured (PX4 SITL came back to OFFBOARD, UNINIT, after the
+            # failsafe's landing)
             self._attitude_sp = None
             self._position_sp = None
             if action is None:
                 self._disarm("Disarmed: offboard loss")
                 self.mode = Mode.POSCTL
             else:
-                # Leave offboard to a position hold here, then run the action.
+                # Leave offboard to a position hold here, then run the action; PX4 is in
+                # failsafe while it runs (HEARTBEAT CRITICAL, measured).
                 self._pos_ctrl.reset()
                 self.mode = Mode.POSCTL
                 self._hold_here()
-                self.set_mode(action)
+                Autopilot.set_mode(self, action)
+                self.failsafe = True
