@@ -14,6 +14,7 @@ from __future__ import annotations
 import math
 import statistics
 from collections import Counter
+from pathlib import Path
 
 import pytest
 
@@ -618,3 +619,37 @@ def test_cli_clock_skew_and_px4_boot_options(capsys):
     # a skew outside -0.5 .. 0.5 is refused with the range named
     assert main(["--clock-skew", "0.7", "--mavlink", "udpin://127.0.0.1:0"]) == 2
     assert "--clock-skew 0.7 is out of range (-0.5 .. 0.5)" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("name", ["circle_05g", "circle_1g"])
+def test_the_px4_sitl_profiles_give_the_plant_px4_sitls_noise_levels(name):
+    # GIVEN a PX4 SITL profile's [sensors] and [vehicle] on the plant, at rest, asked for
+    # the three streams at 250 Hz as a companion asks
+    from offboard.config.profile import load_profile
+
+    profile = load_profile(Path(__file__).resolve().parents[1] / "mission_profiles"
+                           / "px4_sitl" / f"{name}.toml")
+    assert profile.vehicle == "px4_sih_quadx"
+    ap, server, peer = _served(vehicle=load_vehicle(profile.vehicle), sensors=profile.sensors)
+    _run(server, 1.0)
+    for msg_id in (32, 31, 105):
+        _ask(server, peer, msg_id, 250.0)
+    peer.got.clear()
+    _run(server, 8.0)
+
+    def d2(values):  # white-noise sigma from second differences: std / sqrt(6)
+        return statistics.pstdev([a - 2 * b + c for a, b, c in
+                                  zip(values, values[1:], values[2:], strict=False)]) / math.sqrt(6)
+
+    lpn = peer.of("LOCAL_POSITION_NED")
+    imu = peer.of("HIGHRES_IMU")
+    aq = peer.of("ATTITUDE_QUATERNION")
+    # THEN measured as on PX4 SITL (second differences of consecutive samples, the hover's
+    # levels: position <= 1.1e-4 m, velocity 3.4e-3 m/s RMS over axes, attitude <= 1.7e-4
+    # rad; HIGHRES_IMU per-sample std 0.93 m/s^2 and 0.077 rad/s, RMS over axes), the plant
+    # delivers the measured levels
+    assert d2([m.x for m in lpn]) == pytest.approx(1e-4, rel=0.1)
+    assert d2([m.vy for m in lpn]) == pytest.approx(0.0035, rel=0.1)
+    assert d2([2.0 * m.q2 for m in aq]) == pytest.approx(1e-4, rel=0.1)  # roll, small angle
+    assert statistics.pstdev([m.yacc for m in imu]) == pytest.approx(0.93, rel=0.1)
+    assert statistics.pstdev([m.xgyro for m in imu]) == pytest.approx(0.077, rel=0.1)
