@@ -653,3 +653,46 @@ def test_the_px4_sitl_profiles_give_the_plant_px4_sitls_noise_levels(name):
     assert d2([2.0 * m.q2 for m in aq]) == pytest.approx(1e-4, rel=0.1)  # roll, small angle
     assert statistics.pstdev([m.yacc for m in imu]) == pytest.approx(0.93, rel=0.1)
     assert statistics.pstdev([m.xgyro for m in imu]) == pytest.approx(0.077, rel=0.1)
+
+
+def _roll_of(q):
+    qw, qx, qy, qz = q
+    return math.atan2(2 * (qw * qx + qy * qz), 1 - 2 * (qx * qx + qy * qy))
+
+
+def test_a_10_deg_attitude_step_is_flown_as_on_px4_sitl():
+    # GIVEN the SIH quad hovering at 2.5 m, then in OFFBOARD on a level attitude stream
+    #       (type_mask 7) at 100 Hz
+    ap = make_autopilot("px4", SIH, CFG)
+    ap.run_for(1.0)
+    assert ap.arm().result == RESULT_ACCEPTED
+    ap.command(22, (0, 0, 0, math.nan, math.nan, math.nan, 2.5))
+    ap.run_for(8.0)
+    level = (1.0, 0.0, 0.0, 0.0)
+
+    def stream(seconds, q, thrust):
+        out = []
+        for k in range(round(seconds / 0.001)):
+            if k % 10 == 0:
+                assert ap.set_attitude_target(7, (0.0, 0.0, 0.0), thrust, q)
+            ap.step()
+            out.append((ap.t_s, _roll_of(ap.plant.attitude_q)))
+        return out
+
+    stream(0.5, level, 0.49)
+    assert ap.set_mode(Mode.OFFBOARD).result == RESULT_ACCEPTED
+    stream(2.0, level, 0.49)
+    # WHEN the target steps to 10 deg of roll (thrust 0.49 / cos 10 deg)
+    t0 = ap.t_s
+    r = math.radians(10.0)
+    trace = stream(1.0, (math.cos(r / 2), math.sin(r / 2), 0.0, 0.0), 0.49 / math.cos(r))
+    # THEN it is flown as PX4 SITL flew the same step (measured, roll and pitch, onset from
+    # ATTITUDE_TARGET's stamp): 10 % at 0.100 / 0.104 s, 63 % at 0.268 / 0.264 s, 90 % at
+    # 0.412 / 0.428 s, peak 0.99 (no overshoot): MC_ROLL_P 4.0 on the rate loop, SIH's
+    # inertia and 50 ms thrust lag
+    def reach(fraction):
+        return next(t for t, x in trace if x >= fraction * r) - t0
+
+    assert reach(0.632) == pytest.approx(0.266, abs=0.03)
+    assert reach(0.9) == pytest.approx(0.42, abs=0.05)
+    assert max(x for _, x in trace) < 1.03 * r

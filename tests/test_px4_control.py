@@ -89,17 +89,18 @@ def test_limit_tilt_turns_in_the_vertical_plane():
 
 
 def test_px4_attitude_law_is_mc_att_controls_with_its_defaults():
-    # GIVEN PX4's defaults: MC_ROLL_P 6.5, MC_YAW_P 2.8, MC_YAW_WEIGHT 0.4, MC_ROLLRATE_MAX
-    #       220 deg/s (mc_att_control_params.c)
+    # GIVEN PX4's defaults: MC_ROLL_P 4.0 (PX4 main of July 2025, as PX4 SITL reads it),
+    #       MC_YAW_P 2.8, MC_YAW_WEIGHT 0.4, MC_ROLLRATE_MAX 220 deg/s (mc_att_control_params.c)
     params = ATTITUDE_DEFAULTS
     level = (1.0, 0.0, 0.0, 0.0)
-    # THEN a 0.1 rad roll error asks 6.5 x 2 sin(0.05) rad/s of roll rate, nothing else
+    # THEN a 0.1 rad roll error asks 4.0 x 2 sin(0.05) rad/s of roll rate, nothing else
     roll = attitude_control(level, q_from_euler(0.1, 0.0, 0.0), 0.0, params)
-    assert roll == pytest.approx((6.5 * 2 * math.sin(0.05), 0.0, 0.0), abs=1e-12)
+    assert roll == pytest.approx((4.0 * 2 * math.sin(0.05), 0.0, 0.0), abs=1e-12)
     # AND a 0.2 rad yaw error: the weight takes 0.4 of the angle and P is divided by it,
     #     7 x 2 sin(0.04) = 0.560 rad/s (small-angle: MC_YAW_P x error)
     yaw = attitude_control(level, q_from_euler(0.0, 0.0, 0.2), 0.0, params)
     assert yaw == pytest.approx((0.0, 0.0, 2.8 / 0.4 * 2 * math.sin(0.04)), abs=1e-12)
-    # AND a 1 rad roll error is limited to 220 deg/s; the yaw-rate feed-forward adds
-    big = attitude_control(level, q_from_euler(1.0, 0.0, 0.0), 0.5, params)
+    # AND a 1.5 rad roll error (4 x 2 sin(0.75) = 5.45 rad/s asked) is limited to 220 deg/s
+    #     (3.84 rad/s); the yaw-rate feed-forward adds
+    big = attitude_control(level, q_from_euler(1.5, 0.0, 0.0), 0.5, params)
     assert big == pytest.approx((math.radians(220.0), 0.0, 0.5), abs=1e-12)

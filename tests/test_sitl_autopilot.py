@@ -67,8 +67,8 @@ def test_px4_offboard_attitude_target_roll_10deg_reached_within_half_second_and_
     q = tuple(sign * c for c in q_from_euler(math.radians(10.0), 0.0, 0.0))
     t0 = ap.t_s
     trace = _stream_attitude(ap, 1.5, q, hover_u / math.cos(math.radians(10.0)))
-    # THEN within 0.5 s the roll is 10 +- 1 deg (attitude P 6.5 /s: time constant 0.15 s,
-    #      plus the 20 rad/s rate loop: ~0.35 s to 10 % error), and it stays there
+    # THEN within 0.5 s the roll is 10 +- 1 deg (attitude P 4.0 /s: time constant 0.25 s,
+    #      ~0.45 s to 10 % error with the rate loop's lag), and it stays there
     reached = [t for t, r in trace if abs(r - 10.0) < 1.0]
     assert reached and reached[0] - t0 < 0.5
     assert all(abs(r - 10.0) < 1.0 for t, r in trace if t - t0 >= 0.5)
@@ -304,9 +304,10 @@ def test_weakened_motor_70_percent_flown_out_by_px4s_rate_loop():
         ap.run_for(0.01)
         max_tilt = max(max_tilt, math.degrees(tilt_angle_rad(ap.plant.attitude_q)))
         max_dz = max(max_dz, abs(ap.plant.position_m[2] + 3.0))
-    # THEN PX4's rate PID integrates the lost torque away: tilt stays < 8 deg (seen:
-    #      6.3 deg) and altitude within 0.3 m (seen: 0.15 m); the rates settle
-    assert max_tilt < 8.0 and max_dz < 0.3
+    # THEN PX4's rate PID integrates the lost torque away: tilt stays < 10 deg (seen:
+    #      8.2 deg with PX4 SITL's MC_ROLL_P 4.0, 6.3 with the 6.5 of older releases) and
+    #      altitude within 0.3 m (seen: 0.15 m); the rates settle
+    assert max_tilt < 10.0 and max_dz < 0.3
     assert max(abs(w) for w in ap.plant.body_rates_rad_s) < 0.2
     # and after the end (9.5 s) the motor is nominal again; the integrator that held the
     # weak motor unwinds (a kick of ~0.4 m) and the hold is back within 0.2 m in 4 s

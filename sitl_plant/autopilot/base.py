@@ -23,7 +23,7 @@ flavour's thrust curve parameter (THR_MDL_FAC / MOT_THST_EXPO) and their true cu
 Attitude targets (SET_ATTITUDE_TARGET with the attitude used, and the built-in
 controller's) are flown by the flavour's attitude law into its rate loop
 (``_fly_attitude``): PX4's ``AttitudeControl`` (MC_ROLL_P / MC_PITCH_P / MC_YAW_P
-6.5 / 6.5 / 2.8, MC_YAW_WEIGHT 0.4, 250 Hz), ArduPilot's ``input_quaternion``.
+4.0 / 4.0 / 2.8, MC_YAW_WEIGHT 0.4, 250 Hz), ArduPilot's ``input_quaternion``.
 Nothing here uses the companion's controllers or thrust model.
 Faults (``offboard.config.faults``) are scheduled with :meth:`Autopilot.schedule_fault`.
 Disarmed, the rotors are commanded 0 and spin down through the plant's motor model, then

@@ -93,7 +93,7 @@ _GAIN_KEYS = tuple((f"MC_{a}RATE_K", f"MC_{a}RATE_P", f"MC_{a}RATE_I", f"MC_{a}R
                     f"MC_{a}RATE_FF", _INT_LIM[a]) for a in ("ROLL", "PITCH", "YAW"))
 _I_FACTOR_RATE_RAD_S = math.radians(400.0)  # rate error at which the I gain reaches 0
 IMU_GYRO_CUTOFF_HZ = 40.0  # PX4 defaults: gyro low-pass, and of its derivative (D term)
-IMU_DGYRO_CUTOFF_HZ = 30.0
+IMU_DGYRO_CUTOFF_HZ = 20.0  # imu_gyro_parameters.c:172 (PX4 SITL reads 20; it was 30)
 MC_YAW_TQ_CUTOFF_HZ = 2.0
 
 
@@ -663,7 +663,7 @@ class Px4Autopilot(Autopilot):
         the roll- nor the pitch-rate ignore bit (1, 2) is set. It reads the thrust unless
         bit 64 is set, and only a setpoint with thrust counts as an offboard signal
         (PR 27627). The attitude loop is PX4's P law (:func:`attitude_control`, MC_*_P
-        6.5/6.5/2.8, MC_YAW_WEIGHT 0.4) into the rate loop.
+        4.0/4.0/2.8, MC_YAW_WEIGHT 0.4) into the rate loop.
         """
         use_att = not type_mask & 128
         if type_mask & 64 or (use_att and q is None) or (not use_att and type_mask & 0b11):

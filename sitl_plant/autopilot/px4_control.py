@@ -214,8 +214,9 @@ def quaternion_between(src: Vec3, dst: Vec3) -> Quat:
     return q_normalize((w, cr[0], cr[1], cr[2]))
 
 
-ATTITUDE_DEFAULTS = {  # mc_att_control_params.c
-    "MC_ROLL_P": 6.5, "MC_PITCH_P": 6.5, "MC_YAW_P": 2.8, "MC_YAW_WEIGHT": 0.4,
+ATTITUDE_DEFAULTS = {  # mc_att_control_params.c:53-66 of PX4 main 752ecd3d1b (PX4 SITL's:
+    # MC_ROLL_P / MC_PITCH_P 4.0, read from the binary; older releases had 6.5)
+    "MC_ROLL_P": 4.0, "MC_PITCH_P": 4.0, "MC_YAW_P": 2.8, "MC_YAW_WEIGHT": 0.4,
     "MC_ROLLRATE_MAX": 220.0, "MC_PITCHRATE_MAX": 220.0, "MC_YAWRATE_MAX": 200.0,
 }
 
