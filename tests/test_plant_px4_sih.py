@@ -696,3 +696,36 @@ def test_a_10_deg_attitude_step_is_flown_as_on_px4_sitl():
     assert reach(0.632) == pytest.approx(0.266, abs=0.03)
     assert reach(0.9) == pytest.approx(0.42, abs=0.05)
     assert max(x for _, x in trace) < 1.03 * r
+
+
+def test_a_roll_rate_step_is_flown_as_on_px4_sitl():
+    # GIVEN the SIH quad hovering, then in OFFBOARD on a zero body-rate stream (type_mask
+    #       128, thrust 0.49) at 100 Hz
+    ap = make_autopilot("px4", SIH, CFG)
+    ap.run_for(1.0)
+    assert ap.arm().result == RESULT_ACCEPTED
+    ap.command(22, (0, 0, 0, math.nan, math.nan, math.nan, 2.5))
+    ap.run_for(8.0)
+
+    def stream(seconds, rates):
+        out = []
+        for k in range(round(seconds / 0.001)):
+            if k % 10 == 0:
+                assert ap.set_attitude_target(128, rates, 0.49)
+            ap.step()
+            out.append((ap.t_s, ap.reported_rates_rad_s[0]))
+        return out
+
+    stream(0.5, (0.0, 0.0, 0.0))
+    assert ap.set_mode(Mode.OFFBOARD).result == RESULT_ACCEPTED
+    stream(1.5, (0.0, 0.0, 0.0))
+    # WHEN the roll rate asked steps to 1 rad/s
+    t0 = ap.t_s
+    trace = stream(0.15, (1.0, 0.0, 0.0))
+    # THEN the rate PX4 reports (ATTITUDE_QUATERNION, 40 Hz filtered) passes 0.5 rad/s
+    # 0.072 s after the step and is near 1 rad/s at 0.15 s, as PX4 SITL (measured in roll
+    # and pitch doublets, onset from the setpoint's arrival: 0.072 / 0.072 s, 1.04 rad/s
+    # at 0.156 s): PX4's default rate gains on SIH's inertia and thrust lag
+    half = next(t for t, w in trace if w >= 0.5) - t0
+    assert half == pytest.approx(0.072, abs=0.012)
+    assert trace[-1][1] == pytest.approx(1.0, abs=0.12)
