@@ -22,6 +22,8 @@ import json
 import math
 import os
 import signal
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -409,6 +411,43 @@ def test_uploaded_plan_is_flown_where_it_is_on_the_map(px4, tmp_path):
         w = ((lat - lat0) * M_PER_DEG_N, (lon - lon0) * M_PER_DEG_E, -10.0)
         miss = min(math.dist(w, p) for p in pos)
         assert miss < 0.5, (w, miss)
+
+
+PLANT_ARGS = ("--flavor", "px4", "--vehicle", "px4_sih_quadx",
+              *(a for k, v in SIH_RATE_TUNE.items() for a in ("--param", f"{k}={v}")))
+"""The plant's model of SIH's quad (``sitl_plant/vehicles/px4_sih_quadx.toml``) with PX4's
+rate loop at the same tune as the real one."""
+
+
+@pytest.mark.parametrize("profile", ["circle_05g", "circle_1g"])
+def test_bundled_plant_agrees_with_real_px4(px4, tmp_path, profile):
+    # GIVEN the same flight on real PX4 SITL (flown above, or now) and on sitl-plant's model
+    #       of SIH's quad with PX4's rate loop and mixer (tests run in file order)
+    real = REAL_RMSE.get(profile)
+    if real is None:
+        real = _fly(px4, profile, tmp_path / "real", configure=True,
+                    restore_params=True)["rmse_m"]
+    port = free_udp_port()
+    plant = subprocess.Popen(
+        [sys.executable, "-m", "sitl_plant.cli", *PLANT_ARGS, "--status-period", "0",
+         "--profile", str(PROFILES / f"{profile}.toml"),
+         "--mavlink", f"udpin://127.0.0.1:{free_udp_port()}",
+         "--mavlink", f"udpout://127.0.0.1:{port}"],
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        args = FlyArgs(f"udpin://127.0.0.1:{port}", str(PROFILES / f"{profile}.toml"),
+                       log_dir=str(tmp_path / "plant"), configure=True, startup_timeout_s=30.0)
+        s = asyncio.run(asyncio.wait_for(fly(args, log=lambda _line: None), FLIGHT_TIMEOUT_S))
+    finally:
+        plant.terminate()
+        plant.wait(10)
+    assert s["result"] == "done", s.get("error")
+    ratios = {a: s["rmse_m"][a] / real[a] for a in "xy"}
+    print(f"\n{profile}: real PX4 SITL rmse x/y {real['x']:.3f}/{real['y']:.3f}, plant "
+          f"{s['rmse_m']['x']:.3f}/{s['rmse_m']['y']:.3f}, ratio "
+          f"{ratios['x']:.2f}/{ratios['y']:.2f}")
+    # THEN the plant's tracking error is within 1.5 x of the real autopilot's, either way
+    assert all(1 / 1.5 <= r <= 1.5 for r in ratios.values()), ratios
 
 
 def test_mavsdk_backend_flies_real_px4(px4, tmp_path):

@@ -7,7 +7,10 @@ with ``outlier_probability`` and adds ``outlier_scale`` times that sensor's sigm
 a random sign per axis, on top of the noise. An estimator whose velocity disagrees with
 its position (``velocity_scale_error``, ``velocity_rotation_rad``, ``velocity_bias_m_s``)
 reports ``(1 + s) R(psi) v + b`` for the horizontal velocity ``v`` (vertical: ``v_z +
-b_z``) before the noise.
+b_z``) before the noise, and ``b`` may wander (``velocity_bias_walk_m_s``: a first-order
+Gauss-Markov process per axis with that stationary std and ``velocity_bias_tau_s``,
+advanced at each new sample time, from its own random stream ``[seed, 2]``, so the other
+draws are the same with or without it).
 """
 
 from __future__ import annotations
@@ -108,6 +111,10 @@ class Sensors:
         psi = config.velocity_rotation_rad
         self._v_gain = (k * math.cos(psi), k * math.sin(psi))  # (1 + s) R(psi), 2 x 2
         self._v_bias = config.velocity_bias_m_s
+        self._walk = [0.0, 0.0, 0.0]  # the wandering part of the bias (m/s, NED)
+        self._walk_t: float | None = None
+        self._walk_rng = (np.random.default_rng([seed, 2])
+                          if config.velocity_bias_walk_m_s > 0.0 else None)
 
     def record(self, plant: _Truth) -> None:
         """Store the plant's current truth (call once per plant step)."""
@@ -142,6 +149,9 @@ class Sensors:
             max(0, len(buf) - 1 - age_steps)]
         c, s = self._v_gain
         bx, by, bz = self._v_bias
+        if self._walk_rng is not None:
+            w = self._wander(t_s)
+            bx, by, bz = bx + w[0], by + w[1], bz + w[2]
         return Measurement(
             t_s=t_s,
             position_m=(px + e[0], py + e[1], pz + e[2]),
@@ -152,6 +162,25 @@ class Sensors:
             accel_body_m_s2=(ax + e[12], ay + e[13], az + e[14]),
             outlier=self._outliers.pop(),
         )
+
+    def _wander(self, t_s: float) -> list[float]:
+        """The wandering bias at sample time ``t_s``: ``b <- phi b + sigma sqrt(1 - phi^2) n``
+        with ``phi = exp(-dt / tau)`` over the time since the last new sample time."""
+        w = self._walk
+        if self._walk_t is None or t_s > self._walk_t:
+            cfg = self.config
+            sigma = cfg.velocity_bias_walk_m_s
+            if self._walk_t is None:
+                n = self._walk_rng.standard_normal(3)
+                w[:] = (sigma * n).tolist()  # start from the stationary distribution
+            else:
+                phi = math.exp(-(t_s - self._walk_t) / cfg.velocity_bias_tau_s)
+                n = self._walk_rng.standard_normal(3)
+                k = sigma * math.sqrt(1.0 - phi * phi)
+                w[0], w[1], w[2] = (phi * w[0] + k * n[0], phi * w[1] + k * n[1],
+                                    phi * w[2] + k * n[2])
+            self._walk_t = t_s
+        return w
 
     def _draw_block(self) -> None:
         """Draw the errors of the next ``_BLOCK`` samples at once (numpy, vectorised).
