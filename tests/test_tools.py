@@ -35,3 +35,262 @@ def test_estimator_consistency_recovers_a_known_velocity_error(tmp_path):
     assert r["psi_rad"] == pytest.approx(psi, abs=1e-4)
     assert (r["b_north_m_s"], r["b_east_m_s"]) == pytest.approx(b, abs=1e-3)
     assert r["speed_m_s"] == pytest.approx(7.0, rel=1e-3)
+
+
+# -- the anchors: tools/anchor_common.py, tools/px4_anchor.py, tools/ardupilot_anchor.py ----
+
+def _ignored(mask: int) -> set[str]:
+    """The SET_POSITION_TARGET_LOCAL_NED fields ``mask`` tells the autopilot to ignore,
+    from pymavlink's own POSITION_TARGET_TYPEMASK constants (common.xml)."""
+    from pymavlink.dialects.v20 import common as mav
+
+    names = {"x": "X", "y": "Y", "z": "Z", "vx": "VX", "vy": "VY", "vz": "VZ", "afx": "AX",
+             "afy": "AY", "afz": "AZ", "yaw": "YAW", "yaw_rate": "YAW_RATE"}
+    bits = {k: getattr(mav, f"POSITION_TARGET_TYPEMASK_{v}_IGNORE") for k, v in names.items()}
+    bits["force"] = mav.POSITION_TARGET_TYPEMASK_FORCE_SET
+    return {name for name, bit in bits.items() if mask & bit}
+
+
+def test_position_target_masks_for_each_autopilot():
+    from tools.anchor_common import position_target_mask
+    from tools.ardupilot_anchor import ARDUPILOT
+    from tools.px4_anchor import PX4
+
+    # GIVEN PX4's reading of the mask (mavlink_receiver.cpp: a field whose bit is set
+    #       becomes NaN; with yaw NaN PositionControl takes the current heading as its
+    #       setpoint, i.e. no heading hold) and ArduPilot's (heading held when ignored)
+    # WHEN each anchor's mask is built
+    px4 = position_target_mask(True, PX4.yaw)
+    apm = position_target_mask(True, ARDUPILOT.yaw)
+    # THEN PX4 gets everything, heading included: 0; ArduPilot everything but the heading
+    #      and yaw rate: 1024 + 2048 = 0xC00 (what tools/ardupilot_anchor.py always sent)
+    assert px4 == 0 and _ignored(px4) == set()
+    assert apm == 0xC00 and _ignored(apm) == {"yaw", "yaw_rate"}
+    # AND without acceleration targets the three acceleration fields go too:
+    #     64 + 128 + 256 = 448 = 0x1C0; the FORCE bit is never set (PX4 refuses it)
+    assert position_target_mask(False, True) == 0x1C0
+    assert _ignored(position_target_mask(False, False)) == {"afx", "afy", "afz", "yaw",
+                                                            "yaw_rate"}
+    assert position_target_mask(False, False) == 0xDC0
+
+
+def test_param_writes_skip_what_is_already_set_and_keep_the_order():
+    from tools.anchor_common import ParamTarget, param_writes
+
+    # GIVEN PX4's defaults and targets with the bound first (PX4 clamps MPC_XY_CRUISE to
+    #       MPC_XY_VEL_MAX when it reads them), MPC_THR_MAX already at its maximum 1
+    targets = (ParamTarget("MPC_XY_VEL_MAX", 20.0), ParamTarget("MPC_XY_CRUISE", 20.0),
+               ParamTarget("MPC_THR_MAX", 1.0), ParamTarget("MPC_POS_MODE", 4.0))
+    current = {"MPC_XY_VEL_MAX": 12.0, "MPC_XY_CRUISE": 5.0, "MPC_THR_MAX": 1.0,
+               "MPC_POS_MODE": 0.0}
+    # WHEN planned
+    plan = param_writes(targets, current, {"MPC_POS_MODE": True})
+    # THEN the three that differ are written in the targets' order, with their old
+    #      values and types; MPC_THR_MAX is not written (nothing to restore)
+    assert [(c.name, c.old, c.new, c.integer) for c in plan] == [
+        ("MPC_XY_VEL_MAX", 12.0, 20.0, False), ("MPC_XY_CRUISE", 5.0, 20.0, False),
+        ("MPC_POS_MODE", 0.0, 4.0, True)]
+
+
+class _FakeParams:
+    """A parameter server: answers reads, records writes, refuses one name."""
+
+    def __init__(self, values: dict[str, float], refuse: str = "") -> None:
+        self.values = dict(values)
+        self.writes: list[tuple[str, float, bool]] = []
+        self.refuse = refuse
+
+    async def read_param(self, name: str) -> float:
+        return self.values[name]
+
+    async def write_param(self, name: str, value: float, integer: bool) -> float:
+        from offboard.companion.vehicle import ParamError
+
+        self.writes.append((name, value, integer))
+        if name == self.refuse:
+            raise ParamError(f"parameter {name}: kept {self.values[name]:g}")
+        self.values[name] = value
+        return value
+
+
+def test_parameters_written_before_a_failure_are_restored_last_first():
+    import asyncio
+
+    from offboard.companion.inner_loop import restore_params
+    from offboard.companion.vehicle import ParamError
+    from tools.anchor_common import Flight
+    from tools.px4_anchor import LIMITS
+
+    # GIVEN PX4 at its defaults, which refuses the 3rd limit (MPC_Z_VEL_MAX_DN), and an
+    #       integer parameter reported as INT32 (6) in its PARAM_VALUE
+    defaults = {"MPC_XY_VEL_MAX": 12.0, "MPC_Z_VEL_MAX_UP": 3.0, "MPC_Z_VEL_MAX_DN": 1.5,
+                "MPC_TILTMAX_AIR": 45.0, "MPC_THR_MAX": 1.0}
+    server = _FakeParams(defaults, refuse="MPC_Z_VEL_MAX_DN")
+    f = Flight(server, asyncio.Event(), log=lambda _: None)
+    changes = []
+
+    # WHEN the anchor raises its limits and the flight's clean-up restores what it wrote
+    async def scenario():
+        try:
+            await f.set_params(LIMITS, changes)
+        except ParamError:
+            pass
+        return await restore_params(server, tuple(changes), lambda _: None)
+
+    failed = asyncio.run(scenario())
+    # THEN the two written before the refusal were recorded as they were written and
+    #      restored in reverse order, and every value is back at its default
+    assert [c.name for c in changes] == ["MPC_XY_VEL_MAX", "MPC_Z_VEL_MAX_UP"]
+    assert server.writes[-2:] == [("MPC_Z_VEL_MAX_UP", 3.0, False),
+                                  ("MPC_XY_VEL_MAX", 12.0, False)]
+    assert failed == [] and server.values == defaults
+
+
+def test_px4_limits_are_the_documented_maxima():
+    from tools.px4_anchor import LIMITS
+
+    # GIVEN the @max of each in mc_pos_control/multicopter_position_control_limits_params.c
+    #       (PX4 752ecd3d1b): MPC_XY_VEL_MAX 20, MPC_Z_VEL_MAX_UP 8, MPC_Z_VEL_MAX_DN 4,
+    #       MPC_TILTMAX_AIR 89 (also MAX_SAFE_TILT_DEG, above which PX4 clamps it), MPC_THR_MAX 1
+    # THEN the anchor raises exactly those, the velocity bound first
+    assert [(t.name, t.value) for t in LIMITS] == [
+        ("MPC_XY_VEL_MAX", 20.0), ("MPC_Z_VEL_MAX_UP", 8.0), ("MPC_Z_VEL_MAX_DN", 4.0),
+        ("MPC_TILTMAX_AIR", 89.0), ("MPC_THR_MAX", 1.0)]
+
+
+def test_param_overrides_parse():
+    from tools.anchor_common import ParamTarget, parse_param_overrides
+
+    assert parse_param_overrides(["mpc_xy_vel_i_acc=2", "MPC_JERK_MAX = 500"]) == (
+        ParamTarget("MPC_XY_VEL_I_ACC", 2.0), ParamTarget("MPC_JERK_MAX", 500.0))
+    for bad in ("MPC_XY_P", "=3", "MPC_XY_P=fast"):
+        with pytest.raises(ValueError, match="NAME=VALUE"):
+            parse_param_overrides([bad])
+
+
+def test_longer_ramp_changes_only_the_ramps(tmp_path):
+    from offboard.config.schema import ConfigError
+    from tools.anchor_common import load_anchor_profile
+
+    # GIVEN the 0.5 g profile: settle 1 s, ramp 3 s, cruise 9 s, ramp 3 s, settle 1 s = 17 s
+    shipped = load_anchor_profile("mission_profiles/px4_sitl/circle_05g.toml")
+    # WHEN flown with 8 s ramps
+    slow = load_anchor_profile("mission_profiles/px4_sitl/circle_05g.toml", ramp_s=8.0)
+    # THEN 1 + 8 + 9 + 8 + 1 = 27 s at the same cruise speed and radius
+    assert shipped.duration_s == pytest.approx(17.0)
+    assert slow.duration_s == pytest.approx(27.0)
+    assert slow.trajectory.ramp_s == 8.0 and slow.trajectory.speed_m_s == 7.0
+    assert slow.trajectory.sample(13.5).position_m[2] == pytest.approx(-10.0)
+    # AND a trajectory without ramps refuses the option, naming the key
+    with pytest.raises(ConfigError, match="ramp_s"):
+        load_anchor_profile("mission_profiles/hover.toml", ramp_s=8.0)
+
+
+def _state(t_s, position_m):
+    from offboard.types import VehicleState
+
+    return VehicleState(t_s, position_m, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0),
+                        (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+
+
+def test_track_rows_take_the_reference_at_the_samples_own_time():
+    from offboard.trajectory import Circle
+    from tools.anchor_common import track_row
+
+    # GIVEN a circle started at local time 100 s and a sample taken at 102.5 s (mapped
+    #       from the autopilot's stamp; it may arrive later)
+    traj = Circle((0.0, 0.0, -10.0), 10.0, 7.0, 3.0, 9.0)
+    row = track_row(traj, 100.0, _state(102.5, (1.0, 2.0, -10.0)))
+    # THEN it is scored against the reference 2.5 s into the circle
+    assert row.t_s == pytest.approx(2.5)
+    assert row.ref_position_m == pytest.approx(traj.sample(2.5).position_m)
+    assert row.ref_velocity_m_s == pytest.approx(traj.sample(2.5).velocity_m_s)
+
+
+def test_tracking_summary_splits_lag_and_cross_track():
+    from offboard.trajectory import Circle
+    from tools.anchor_common import TrackRow, track_row, tracking_summary
+
+    # GIVEN a reference flying north at 5 m/s and a vehicle 1 m behind it and 0.5 m east
+    #       (to the right of the direction of travel in NED), 101 samples over 2 s
+    rows = [TrackRow(k * 0.02, (5 * k * 0.02, 0.0, -10.0), (5.0, 0.0, 0.0),
+                     (5 * k * 0.02 - 1.0, 0.5, -10.0)) for k in range(101)]
+    s = tracking_summary(rows, 0.1, 1.0)
+    # THEN MD = RMSE = (1, 0.5, 0), the largest distance sqrt(1 + 0.25), lag +1, cross +0.5
+    assert (s["md_m"]["x"], s["md_m"]["y"], s["md_m"]["z"]) == pytest.approx((1.0, 0.5, 0.0))
+    assert (s["rmse_m"]["x"], s["rmse_m"]["y"]) == pytest.approx((1.0, 0.5))
+    assert s["max_error_m"] == pytest.approx(math.sqrt(1.25))
+    assert (s["lag_m"], s["cross_track_m"]) == pytest.approx((1.0, 0.5))
+    assert s["cruise_rmse_m"]["x"] == pytest.approx(1.0) and s["samples"] == 101
+
+    # GIVEN a counter-clockwise circle (seen from above) and a vehicle 0.3 m outside it,
+    #       on the reference's azimuth, over the cruise
+    traj = Circle((0.0, 0.0, -10.0), 10.0, 7.0, 3.0, 9.0, clockwise=False)
+    out = []
+    for k in range(200):
+        t = 4.0 + 8.0 * k / 200
+        p = traj.sample(t).position_m
+        out.append(track_row(traj, 0.0, _state(t, (p[0] * 1.03, p[1] * 1.03, p[2]))))
+    s = tracking_summary(out, 0.1, 1.0)
+    # THEN to the right of the direction of travel is outwards: cross-track +0.3, no lag
+    assert s["cross_track_m"] == pytest.approx(0.3, abs=1e-9)
+    assert s["lag_m"] == pytest.approx(0.0, abs=1e-9)
+
+
+def test_px4_limit_summary_counts_saturation_and_the_pids_share():
+    from offboard.types import Reference
+    from tools.px4_anchor import _tilt_rad, limit_summary
+
+    # GIVEN attitude setpoints rolled 10, 44.6 and 45 deg (q = [cos(a/2), sin(a/2), 0, 0])
+    #       at thrust 0.5, 0.996 and 1.0 under MPC_TILTMAX_AIR 45 and MPC_THR_MAX 1
+    att = []
+    for k, (deg, thr) in enumerate(((10.0, 0.5), (44.6, 0.996), (45.0, 1.0))):
+        a = math.radians(deg)
+        q = (math.cos(a / 2), math.sin(a / 2), 0.0, 0.0)
+        assert _tilt_rad(q) == pytest.approx(a)
+        att.append((float(k), _tilt_rad(q), thr))
+    # AND a reference flying north at 5 m/s with no acceleration, and PX4's velocity
+    #     setpoints (6, 0), (20, 0) (at MPC_XY_VEL_MAX 20), one with NaN (not set), and
+    #     acceleration demands (2, 1) beyond the zero feed-forward: the drag of 1/s x 5 m/s
+    #     met by 2 along the track, 1 to its right (east)
+    def ref_at(t):
+        return Reference(t, (5 * t, 0.0, -10.0), (5.0, 0.0, 0.0))
+
+    pos = [(0.0, (6.0, 0.0, 0.0), (2.0, 1.0, 0.0)), (1.0, (20.0, 0.0, 0.0), (2.0, 1.0, 0.0)),
+           (2.0, (math.nan, 0.0, 0.0), (9.0, 9.0, 0.0))]
+    s = limit_summary(att, pos, ref_at, 45.0, 1.0, 20.0, drag_1_s=1.0)
+    # THEN two of three attitude setpoints are at the tilt limit (within 0.5 deg) and at
+    #      full thrust (within 0.005), one of the two valid velocity setpoints at its limit
+    assert s["tilt_sp_max_deg"] == pytest.approx(45.0)
+    assert s["tilt_at_limit_fraction"] == pytest.approx(2 / 3)
+    assert s["thrust_at_limit_fraction"] == pytest.approx(2 / 3)
+    assert s["vel_sp_xy_max_m_s"] == pytest.approx(20.0)
+    assert s["vel_at_limit_fraction"] == pytest.approx(0.5)
+    assert s["acc_sp_xy_max_m_s2"] == pytest.approx(math.sqrt(5.0))
+    assert s["cruise_pid_acc_along_m_s2"] == pytest.approx(2.0)
+    assert s["cruise_pid_acc_across_m_s2"] == pytest.approx(1.0)
+    assert s["cruise_drag_m_s2"] == pytest.approx(5.0)
+
+
+def test_flight_yields_to_a_mode_change_and_stops_on_request():
+    import asyncio
+
+    from offboard.companion.vehicle import AutopilotStatus
+    from offboard.mavlink.dialect import Mode
+    from tools.anchor_common import AnchorError, Flight, Stopped, Yielded
+
+    class Session:
+        status = AutopilotStatus(mode=Mode.OFFBOARD, armed=True)
+
+    f = Flight(Session(), asyncio.Event(), log=lambda _: None)
+    f.expect_mode, f.airborne = Mode.OFFBOARD, True
+    f.check()  # in OFFBOARD, armed: goes on
+    Session.status.mode = Mode.POSCTL  # a pilot took over
+    with pytest.raises(Yielded, match="posctl"):
+        f.check()
+    Session.status.mode, Session.status.armed = Mode.OFFBOARD, False
+    with pytest.raises(AnchorError, match="disarmed"):
+        f.check()
+    f.stop.set()
+    with pytest.raises(Stopped):
+        f.check()
