@@ -90,6 +90,10 @@ def test_param_writes_skip_what_is_already_set_and_keep_the_order():
     assert [(c.name, c.old, c.new, c.integer) for c in plan] == [
         ("MPC_XY_VEL_MAX", 12.0, 20.0, False), ("MPC_XY_CRUISE", 5.0, 20.0, False),
         ("MPC_POS_MODE", 0.0, 4.0, True)]
+    # AND a name given again later (--param MPC_XY_VEL_MAX=12 over the anchor's 20, to fly
+    #     PX4's default) is written once, with the later value: here not at all
+    again = param_writes((*targets, ParamTarget("MPC_XY_VEL_MAX", 12.0)), current)
+    assert [c.name for c in again] == ["MPC_XY_CRUISE", "MPC_POS_MODE"]
 
 
 class _FakeParams:

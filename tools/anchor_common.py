@@ -125,13 +125,15 @@ def param_writes(targets: Sequence[ParamTarget], current: Mapping[str, float],
     """The writes that bring every target to its value, in the targets' order (an
     autopilot may clamp one parameter to another when it reads them, PX4 MPC_XY_CRUISE to
     MPC_XY_VEL_MAX: the bound comes first; restoring goes last first). A parameter
-    already at its value is not written, so there is nothing to restore for it."""
+    already at its value is not written, so there is nothing to restore for it; one
+    named twice (``--param`` over an anchor's limit) is written once, the later value."""
     integer = integer or {}
+    value = {t.name: t.value for t in targets}  # a name given twice: the later value wins
     out = []
-    for t in targets:
-        old = current[t.name]
-        if not math.isclose(old, t.value, rel_tol=1e-6, abs_tol=1e-6):
-            out.append(ParamChange(t.name, old, t.value, integer.get(t.name, False)))
+    for name in dict.fromkeys(t.name for t in targets):  # at its first place
+        old = current[name]
+        if not math.isclose(old, value[name], rel_tol=1e-6, abs_tol=1e-6):
+            out.append(ParamChange(name, old, value[name], integer.get(name, False)))
     return out
 
 
@@ -243,6 +245,8 @@ class AutopilotAnchor:
         trajectory's first heading) in ``Mode.OFFBOARD`` (PX4 OFFBOARD / ArduPilot
         GUIDED), ``flight.expect_mode`` set.
     diagnostics: a factory of :class:`Diagnostics`, or None.
+    rest_mode: the mode a disarmed vehicle is left in after the flight, and switched to
+        before it when found disarmed in ``Mode.OFFBOARD`` (PX4: see px4_anchor), or None.
     """
 
     controller: str
@@ -250,6 +254,7 @@ class AutopilotAnchor:
     yaw: bool
     take_off: Callable[[Flight, Vec3, float], Awaitable[None]]
     diagnostics: Callable[[], Diagnostics] | None = None
+    rest_mode: Mode | None = None
 
 
 class Flight:
@@ -506,6 +511,7 @@ async def fly(url: str, profile: Profile, anchors: Mapping[Flavor, AutopilotAnch
     s.on_state = f.on_state
     changes: list[ParamChange] = []
     taken_over = False
+    anchor: AutopilotAnchor | None = None
     try:
         await link.start()
         s.start_heartbeat()
@@ -521,6 +527,9 @@ async def fly(url: str, profile: Profile, anchors: Mapping[Flavor, AutopilotAnch
                        controller=anchor.controller, type_mask=f.type_mask)
         log(f"{st.flavor.value} (system {st.system_id}): {anchor.controller}, "
             f"type_mask {f.type_mask:#05x}")
+        if anchor.rest_mode is not None and not st.armed and st.mode is Mode.OFFBOARD:
+            log(f"disarmed in {st.mode.value}: switching to {anchor.rest_mode.value} first")
+            await s.set_mode(anchor.rest_mode)
         await wait_ready(f)
         await f.set_params((*anchor.limits, *extra_params), changes)
         if anchor.diagnostics is not None:
@@ -565,6 +574,13 @@ async def fly(url: str, profile: Profile, anchors: Mapping[Flavor, AutopilotAnch
                     log(f"LAND after the stop: {exc}")
         finally:  # also when cancelled (a second Ctrl-C) during that landing
             f.stop_streaming()
+            if anchor is not None and anchor.rest_mode is not None and f.targets_sent \
+                    and not s.status.armed and s.status.mode is not anchor.rest_mode:
+                try:
+                    await s.set_mode(anchor.rest_mode)
+                    log(f"left disarmed in {anchor.rest_mode.value}")
+                except (CommandError, TimeoutError, OSError) as exc:
+                    log(f"could not switch to {anchor.rest_mode.value}: {exc}")
             if changes:
                 failed = await restore_params(s, tuple(changes), log)
                 summary["params_restored"] = not failed

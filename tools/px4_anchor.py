@@ -55,6 +55,14 @@ caught up. One mode and one stream from the ground to the landing; PX4's AUTO.TA
 would take an AMSL altitude, climb at MPC_TKO_SPEED, loiter, and need a second mode
 switch with the stream already running. Landing: AUTO.LAND (MAV_CMD_DO_SET_MODE 1, 4, 6).
 
+After the landing PX4 disarms and goes back to OFFBOARD by itself
+(``UserModeIntention::onDisarm``: the last user mode that does not prevent arming; LAND
+does), where without a setpoint stream its arming checks fail: HEARTBEAT says UNINIT,
+with no STATUSTEXT saying why, and a next flight (this tool's or ``offboard fly``'s)
+waits for readiness forever (measured on PX4 SITL). So the vehicle is left disarmed in
+HOLD (AUTO.LOITER, the mode PX4 boots in), and a vehicle found disarmed in OFFBOARD is
+switched to HOLD before the readiness wait.
+
 During TRACK it records PX4's own setpoints (ATTITUDE_TARGET: attitude and thrust;
 POSITION_TARGET_LOCAL_NED: the limited velocity setpoint and the acceleration demand,
 feed-forward + PID) and reports in ``diagnostics`` how often each limit was reached and
@@ -223,7 +231,7 @@ class PX4Limits:
 
 
 PX4 = AutopilotAnchor("px4_offboard_position", LIMITS, yaw=True, take_off=take_off,
-                      diagnostics=PX4Limits)
+                      diagnostics=PX4Limits, rest_mode=Mode.HOLD)
 
 
 async def fly_anchor(url: str, profile_path: str, ramp_s: float | None = None,
