@@ -298,3 +298,21 @@ def test_flight_yields_to_a_mode_change_and_stops_on_request():
     f.stop.set()
     with pytest.raises(Stopped):
         f.check()
+
+
+def test_clock_check_flags_a_sitl_that_falls_behind_real_time():
+    from tools.anchor_common import clock_check
+
+    # GIVEN the first and last autopilot samples of TRACK as (its stamp, our arrival) [s]
+    # WHEN its clock advanced 9.85 s in 10 s (PX4 SITL's usual 1.5 % slow)
+    ok = clock_check((100.0, 5000.0), (109.85, 5010.0))
+    # THEN the rate is 0.985 and nothing is said
+    assert ok == {"autopilot_clock_rate": pytest.approx(0.985)}
+    # WHEN it advanced 7.2 s in 10 s (a loaded host: measured 0.65-0.81)
+    slow = clock_check((100.0, 5000.0), (107.2, 5010.0))
+    # THEN the reference was 1 / 0.72 = 1.39 x as fast for the vehicle: a warning says so
+    assert slow["autopilot_clock_rate"] == pytest.approx(0.72)
+    assert "0.720 x real time" in slow["warning"] and "1.39 x" in slow["warning"]
+    # AND under a second of samples, or none, gives no figure
+    assert clock_check((100.0, 5000.0), (100.5, 5000.5)) == {}
+    assert clock_check(None, None) == {}

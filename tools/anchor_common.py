@@ -89,13 +89,22 @@ MAV_PARAM_TYPE_REAL64 = 10
 POLL_S = 0.02
 TAKEOFF_SPEED_M_S = FlightOptions().takeoff_speed_m_s  # offboard fly's take-off legs
 TAKEOFF_ACCEL_M_S2 = FlightOptions().takeoff_accel_m_s2
-START_TOLERANCE_M = 0.2  # at the start before TRACK: within this ...
-START_REST_M_S = 0.2  # ... and slower than this
+START_TOLERANCE_M = 0.5  # at the start before TRACK: within this ...
+START_REST_M_S = 0.5  # ... and slower than this. PX4 SITL hovering on a fixed OFFBOARD
+# target wanders 0.3-0.6 m (mean) at 0.3-0.4 m/s: measured, 0-7 % of its samples were
+# within 0.2 m and 0.2 m/s (two flights in eight never got there in 30 s), 23-89 %
+# within 0.5 m and 0.5 m/s. Both are small against the anchors' metres of error.
 START_HOLD_S = 1.0  # the start held at least this long (offboard fly: 1 s hover)
 START_TIMEOUT_S = 30.0
 LAND_TIMEOUT_S = 120.0
 READY_TIMEOUT_S = 180.0
 HOLD_FOREVER_S = 1e6
+CLOCK_RATE_TOLERANCE = 0.03
+"""How far the autopilot's clock may run from real time during TRACK without a warning.
+PX4 SITL's runs about 1.5 % slow when the host has room; on a loaded host (load 7 on
+2 cores, measured) its SIH world ran at 0.65-0.81 x real time, so the reference, streamed
+on the host's clock, was 1.2-1.5 x faster for the vehicle and the errors up to twice as
+large: such a flight does not compare with one at real time."""
 MOVING_M_S = 0.5  # the lag/cross-track split uses reference speeds above this
 CRUISE_FRACTION = 0.95  # reference speed at least this x its peak: "at cruise"
 
@@ -175,6 +184,23 @@ def track_row(trajectory: Trajectory, t0_s: float, state: VehicleState) -> Track
     sampled at the sample's own (mapped) time, not at its arrival (``FlightManager``)."""
     ref = trajectory.sample(state.t_s - t0_s)
     return TrackRow(ref.t_s, ref.position_m, ref.velocity_m_s, state.position_m)
+
+
+def clock_check(first: tuple[float, float] | None, last: tuple[float, float] | None
+                ) -> dict[str, Any]:
+    """The autopilot's clock rate over TRACK from its stamps against their arrival
+    (``(remote_s, local_s)`` of the first and last sample; 1 = real time), with a
+    warning beyond CLOCK_RATE_TOLERANCE."""
+    if first is None or last is None or last[1] - first[1] < 1.0:
+        return {}
+    rate = (last[0] - first[0]) / (last[1] - first[1])
+    out: dict[str, Any] = {"autopilot_clock_rate": rate}
+    if abs(rate - 1.0) > CLOCK_RATE_TOLERANCE:
+        out["warning"] = (f"the autopilot's clock ran at {rate:.3f} x real time during TRACK: "
+                          f"the reference, streamed in real time, was {1.0 / rate:.2f} x as "
+                          "fast for the vehicle (a loaded SITL host?); the figures do not "
+                          "compare with a flight at real time")
+    return out
 
 
 def tracking_summary(rows: Sequence[TrackRow], tolerance_m: float, hold_s: float) -> dict:
@@ -268,6 +294,7 @@ class Flight:
         self.type_mask = 0
         self.expect_mode: Mode | None = None  # once entered: another mode = taken over
         self.airborne = False  # armed for the flight: a disarm means it ended
+        self.armed_by_us = False  # an ARM was accepted: land before leaving it
         self.param_types: dict[str, int] = {}  # PARAM_VALUE param_type by name
         self.rows: list[TrackRow] = []
         self.track_t0_s: float | None = None
@@ -278,16 +305,25 @@ class Flight:
         self._recording = False
         self._stream_task: asyncio.Task | None = None
         self._boot_s = time.monotonic()
+        self.clock_first: tuple[float, float] | None = None  # TRACK: (remote, arrival) [s]
+        self.clock_last: tuple[float, float] | None = None
 
     # -- what comes in
 
-    def on_message(self, msg) -> None:
+    def on_message(self, msg, rx_s: float) -> None:
         kind = msg.get_type()
         if kind == "PARAM_VALUE":
             pid = msg.param_id
             pid = (pid.decode(errors="replace") if isinstance(pid, bytes) else pid)
             self.param_types[pid.rstrip("\x00")] = msg.param_type
-        elif self._recording and self.diagnostics is not None:
+            return
+        if not self._recording:
+            return
+        if kind == "ATTITUDE_QUATERNION":
+            self.clock_last = (msg.time_boot_ms * 1e-3, rx_s)
+            if self.clock_first is None:
+                self.clock_first = self.clock_last
+        if self.diagnostics is not None:
             stamp = getattr(msg, "time_boot_ms", None)
             if stamp is not None and self.session.intake.clock.offset_s is not None:
                 self.diagnostics.on_message(msg, self.session.intake.clock.to_local(
@@ -407,6 +443,7 @@ class Flight:
 
     async def arm(self) -> None:
         await self.session.arm(True)
+        self.armed_by_us = True
         await self.wait(lambda: self.session.status.armed, 3.0, "HEARTBEAT showing armed")
         self.airborne = True
 
@@ -503,7 +540,7 @@ async def fly(url: str, profile: Profile, anchors: Mapping[Flavor, AutopilotAnch
         s.handle(msg, peer.last_rx_monotonic_s)  # stamped at arrival, before decoding
         if link.accepted_peer is None and s.status.flavor is not None:
             link.accept_only(peer)  # as offboard fly: only the autopilot from now on
-        f.on_message(msg)
+        f.on_message(msg, peer.last_rx_monotonic_s)
 
     link = make_link(url, component_id=MAV_COMP_ID_ONBOARD_COMPUTER, on_message=on_message)
     s = VehicleSession(link.send, tlog=tlog)
@@ -566,7 +603,7 @@ async def fly(url: str, profile: Profile, anchors: Mapping[Flavor, AutopilotAnch
         log(f"failed: {summary['error']}")
     finally:
         try:
-            if s.status.armed and f.airborne and not taken_over:
+            if s.status.armed and f.armed_by_us and not taken_over:
                 log("landing (the autopilot's LAND)")
                 try:
                     await f.land()
@@ -592,6 +629,9 @@ async def fly(url: str, profile: Profile, anchors: Mapping[Flavor, AutopilotAnch
             summary["targets_sent"] = f.targets_sent
             summary.update(tracking_summary(f.rows, profile.score.response_tolerance_m,
                                             profile.score.response_hold_s))
+            summary.update(clock_check(f.clock_first, f.clock_last))
+            if "warning" in summary:
+                log("WARNING: " + summary["warning"])
             if f.diagnostics is not None and f.track_t0_s is not None:
                 summary["diagnostics"] = f.diagnostics.summary(traj, f.track_t0_s)
             s.close()
@@ -627,6 +667,9 @@ def format_summary(s: Mapping[str, Any]) -> str:
         rows += [f"{ax:4s}{s['md_m'][ax]:10.3f}{s['rmse_m'][ax]:10.3f}" for ax in "xyz"]
         rows.append(f"max error {s['max_error_m']:.2f} m; lag {s.get('lag_m', math.nan):.2f} "
                     f"m, cross-track {s.get('cross_track_m', math.nan):+.2f} m (+ right)")
+    if "autopilot_clock_rate" in s:
+        rows.append(f"autopilot clock {s['autopilot_clock_rate']:.3f} x real time during TRACK"
+                    + ("  WARNING: " + s["warning"] if "warning" in s else ""))
     if s.get("params_changed"):
         rows.append("parameters " + ", ".join(f"{c['name']} {c['old']:g} -> {c['new']:g}"
                                               for c in s["params_changed"])

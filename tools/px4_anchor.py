@@ -92,6 +92,7 @@ from tools.anchor_common import (
     CRUISE_FRACTION,
     HOLD_FOREVER_S,
     MOVING_M_S,
+    START_TOLERANCE_M,
     STREAM_HZ,
     TAKEOFF_ACCEL_M_S2,
     TAKEOFF_SPEED_M_S,
@@ -114,7 +115,6 @@ LIMITS = (
     ParamTarget("MPC_THR_MAX", 1.0),
 )
 PRIME_S = FlightOptions().prime_s  # targets streamed before OFFBOARD, as offboard fly
-CLIMB_TOLERANCE_M = 0.3
 CLIMB_TIMEOUT_S = 30.0
 MSG_ATTITUDE_TARGET = 83
 MSG_POSITION_TARGET_LOCAL_NED = 85
@@ -131,7 +131,7 @@ async def take_off(f: Flight, climb_m: Vec3, yaw: float) -> None:
     await f.enter_mode(Mode.OFFBOARD)
     await f.arm()
     await f.fly_leg(Transfer(ground, climb_m, TAKEOFF_SPEED_M_S, TAKEOFF_ACCEL_M_S2, yaw))
-    await f.settle_at(climb_m, yaw, CLIMB_TOLERANCE_M, CLIMB_TIMEOUT_S,
+    await f.settle_at(climb_m, yaw, START_TOLERANCE_M, CLIMB_TIMEOUT_S,
                       "PX4's take-off to the start altitude")
 
 
