@@ -47,9 +47,10 @@ MPC_JERK_AUTO/MAX, MPC_XY_ERR_MAX are read only by the flight tasks and GotoCont
 never on the OFFBOARD path (raising them only makes the final AUTO.LAND harsher; ``--param``
 sets them to check); MPC_THR_XY_MARG is a priority, not a limit.
 
-Take-off: OFFBOARD position targets from the ground, as PX4's own offboard examples
-(ROS 2 ``offboard_control``, MAVSDK ``offboard``) do and as ``offboard fly`` does: targets
-at the launch point streamed 1.2 s, OFFBOARD, arm, then ``offboard fly``'s climb leg (5 m/s,
+Take-off: OFFBOARD position targets from the ground, as PX4's ROS 2 example
+(px4_ros_com ``offboard_control``: setpoints streamed from the ground, then OFFBOARD and
+arm) and ``offboard fly`` do: targets at the launch point streamed 1.2 s, OFFBOARD, arm,
+then ``offboard fly``'s climb leg (5 m/s,
 4 m/s^2) held until PX4's smooth take-off (spool-up COM_SPOOLUP_TIME, MPC_TKO_RAMP_T) has
 caught up. One mode and one stream from the ground to the landing; PX4's AUTO.TAKEOFF
 would take an AMSL altitude, climb at MPC_TKO_SPEED, loiter, and need a second mode
@@ -67,6 +68,20 @@ During TRACK it records PX4's own setpoints (ATTITUDE_TARGET: attitude and thrus
 POSITION_TARGET_LOCAL_NED: the limited velocity setpoint and the acceleration demand,
 feed-forward + PID) and reports in ``diagnostics`` how often each limit was reached and
 how much acceleration the PID added along and across the direction of travel at cruise.
+
+Measured on PX4 SITL (../px4-sitl/, SIH quad X; flights whose PX4 clock ran at >= 0.98 x
+real time), RMSE x / y over TRACK: 0.5 g circle 2.04-2.13 / 1.81-1.96 m (3 s ramps) and
+1.92-2.01 / 1.84-1.87 m (8 s), max error 3.8-4.0 m; 1 g circle 2.20-2.50 / 2.02-2.21 m
+(3 s) and 2.09-2.11 / 2.10-2.13 m (8 s), max 4.1-4.9 m. At cruise the RMSE is the same
+with either ramp (2.3-2.5 m at 0.5 g, 2.8-3.1 m at 1 g): not a transient but a steady lag,
+2.5-3.0 m behind and 0.7-2.2 m inside the circle. With the limits raised none is reached
+(tilt setpoint <= 45 / 57 deg, thrust <= 0.69 / 0.89, velocity setpoint <= 10.8 / 15.1
+m/s); the velocity PID supplies 7.0-7.3 m/s^2 along the track against SIH's 7.0 of drag
+at 0.5 g, 8.8-9.4 against 9.9 at 1 g. A linear model of the PositionControl cascade with
+that drag (attitude loop ignored) gives 3.4 m of steady error at 0.5 g (2.8 m behind) and
+3.9 m at 1 g, and 0.6 / 1.2 m without the drag. PX4's default limits (MPC_TILTMAX_AIR 45,
+MPC_XY_VEL_MAX 12) bind on the 1 g circle: tilt at its limit in 31-37 % and the velocity
+setpoint in 56-61 % of TRACK, RMSE 4.3-5.4 m (on a loaded host, 0.71-0.91 x real time).
 """
 
 from __future__ import annotations
