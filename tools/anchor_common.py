@@ -669,7 +669,7 @@ def format_summary(s: Mapping[str, Any]) -> str:
                     f"m, cross-track {s.get('cross_track_m', math.nan):+.2f} m (+ right)")
     if "autopilot_clock_rate" in s:
         rows.append(f"autopilot clock {s['autopilot_clock_rate']:.3f} x real time during TRACK"
-                    + ("  WARNING: " + s["warning"] if "warning" in s else ""))
+                    + (": WARNING, the figures do not compare" if "warning" in s else ""))
     if s.get("params_changed"):
         rows.append("parameters " + ", ".join(f"{c['name']} {c['old']:g} -> {c['new']:g}"
                                               for c in s["params_changed"])
