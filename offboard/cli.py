@@ -73,11 +73,12 @@ def build_parser() -> argparse.ArgumentParser:
                         help="TOML file with an [airframe] table (mass_kg, "
                         "drag_coefficient_n_s2_m2); default: the profile's [airframe]")
     common.add_argument("--rate-hz", type=float, default=250.0, help="setpoint rate cap")
-    common.add_argument("--velocity-crossover-rad-s", type=float,
-                        default=DEFAULT_VELOCITY_CROSSOVER_RAD_S, metavar="K",
+    common.add_argument("--velocity-crossover-rad-s", type=float, metavar="K",
                         help="the velocity flown is the autopilot's above K rad/s and its "
                         "position's rate of change below (its estimator's velocity and "
-                        "position disagree); 0 = its velocity as sent (default %(default)g)")
+                        "position disagree); 0 = its velocity as sent (default: the "
+                        "profile's [estimator], else "
+                        f"{DEFAULT_VELOCITY_CROSSOVER_RAD_S:g})")
     common.add_argument("--log-dir", default="logs")
     common.add_argument("--configure", action="store_true",
                         help="set the autopilot parameters offboard flight needs (ArduPilot: "

@@ -8,8 +8,8 @@ companion before PX4 boots, at PX4's defaults; the SIH airframe's rate tune is t
 applied as a user's tuning would be). PX4 SITL runs in real time.
 
 Thresholds (issue 15): the 0.5 g circle within 0.03 m RMSE per horizontal axis and the
-most aggressive circle PX4 SIH's thrust and drag allow (1 g: 9.9 m/s on R 10 m, 88 % of
-the thrust PX4's hover estimate implies) within 0.06 m, with ``--configure``; with PX4's
+most aggressive circle PX4 SIH's thrust and drag leave room for (1 g: 6.26 m/s on R 4 m,
+77 % of the thrust PX4's hover estimate implies) within 0.06 m, with ``--configure``; with PX4's
 defaults (its untuned rate loop on SIH's airframe) every controller flies the circle to
 the end without hard ground contact.
 """
@@ -31,7 +31,15 @@ import pytest
 
 from offboard.companion.app import FlyArgs, fly, free_udp_port
 from offboard.mission.upload import upload_file
-from tests.px4_sitl import PX4_OFFBOARD, PX4_RTL, Px4Gcs, Px4Sitl
+from tests.px4_sitl import (
+    MAV_MODE_FLAG_SAFETY_ARMED,
+    MAV_STATE_CRITICAL,
+    PX4_OFFBOARD,
+    PX4_POSCTL,
+    PX4_RTL,
+    Px4Gcs,
+    Px4Sitl,
+)
 
 pytestmark = pytest.mark.px4_sitl
 
@@ -204,6 +212,29 @@ def test_one_g_circle_with_configure_within_6_cm(px4, tmp_path):
     _landed_softly(s)
 
 
+def test_px4s_own_controller_is_40_times_worse(px4, tmp_path):
+    # GIVEN PX4's own position controller on the same 0.5 g reference (tools/px4_anchor.py:
+    #       OFFBOARD position + velocity + acceleration targets at 50 Hz, its limits raised
+    #       to their documented maxima and restored after)
+    from tools.px4_anchor import fly_anchor
+
+    ours = REAL_RMSE.get("circle_05g")
+    if ours is None:
+        ours = _fly(px4, "circle_05g", tmp_path / "ours", configure=True,
+                    restore_params=True)["rmse_m"]
+    s = asyncio.run(asyncio.wait_for(fly_anchor(
+        px4.url, str(PROFILES / "circle_05g.toml"), log_dir=str(tmp_path / "anchor"),
+        log=lambda _line: None), FLIGHT_TIMEOUT_S))
+    _report("0.5 g circle, PX4's own position controller", s)
+    assert s["result"] == "done", s.get("error")
+    assert s["params_restored"] is True, s["params_changed"]
+    ratio = {a: s["rmse_m"][a] / ours[a] for a in "xy"}
+    print(f"PX4's own controller / offboard fly: x {ratio['x']:.0f}, y {ratio['y']:.0f}")
+    # THEN offboard fly tracks at least 40 x better on each horizontal axis
+    assert min(ratio.values()) >= 40.0, ratio
+    assert not _gcs(px4).armed()
+
+
 @pytest.mark.parametrize("controller", ["tc_eso", "pid"])
 def test_comparators_fly_the_half_g_circle(px4, tmp_path, controller):
     s = _fly(px4, "circle_05g", tmp_path, controller=controller, configure=True,
@@ -260,30 +291,44 @@ def test_px4s_own_reason_is_shown_when_its_preflight_checks_fail(px4, tmp_path):
     assert not any("booting" in line for line in log)
 
 
-def test_companion_lost_px4_leaves_offboard_and_holds(px4, tmp_path):
-    # GIVEN a flight in TRACK with --configure (COM_OF_LOSS_T 0.3 s)
+def test_companion_lost_px4_leaves_offboard_and_lands_itself(px4, tmp_path):
+    # GIVEN a flight in TRACK with --configure (COM_OF_LOSS_T 0.3 s; COM_OBL_RC_ACT 0,
+    #       position mode, PX4's default; no RC, as on this SITL)
     async def scenario():
         task = await _in_phase(px4, tmp_path, 2.0)
         # WHEN the companion dies (no hold, no land: its setpoints just stop)
-        t_dead = time.monotonic()
         task.cancel()
         with pytest.raises(asyncio.CancelledError):
             await task
-        return t_dead
+        return time.monotonic()
 
-    asyncio.run(scenario())
+    t_dead = asyncio.run(scenario())
     gcs = _gcs(px4)
-    # THEN PX4 leaves OFFBOARD on its own (COM_OBL_RC_ACT 0: position mode, which without
-    # RC falls back to Hold: measured) and holds its altitude: airborne, not falling
-    time.sleep(1.0)
+    # THEN PX4 leaves OFFBOARD on its own within a second ("Failsafe activated": POSCTL,
+    # HEARTBEAT CRITICAL; measured 0.35-0.6 s after the last setpoint) ...
     hb = gcs.heartbeat_msg()
-    assert hb is not None and hb.custom_mode != PX4_OFFBOARD, hb
-    z0 = gcs.altitude_m()
-    time.sleep(3.0)
-    z1 = gcs.altitude_m()
-    print(f"\ncompanion lost: PX4 mode {hb.custom_mode:#x}, altitude {z0:.1f} -> {z1:.1f} m")
-    assert abs(z1 - z0) < 1.5 and z1 > 5.0
-    gcs.land_and_wait()
+    while hb is not None and hb.custom_mode == PX4_OFFBOARD and time.monotonic() - t_dead < 3:
+        hb = gcs.heartbeat_msg()
+    assert hb is not None and hb.custom_mode == PX4_POSCTL, hb
+    assert hb.system_status == MAV_STATE_CRITICAL, hb
+    left_s = time.monotonic() - t_dead
+    # ... and, position mode having no sticks to follow, descends at a walking pace and
+    # lands (measured 0.5-0.6 m/s from 10 m, disarmed after 21 s), never falling
+    z = []
+    deadline = time.monotonic() + 40.0
+    while time.monotonic() < deadline:
+        m = gcs.recv_match(("LOCAL_POSITION_NED", "HEARTBEAT"), 2.0)
+        if m is None:
+            continue
+        if m.get_type() == "LOCAL_POSITION_NED":
+            z.append(m.vz)
+        elif m.get_srcComponent() == 1 and not m.base_mode & MAV_MODE_FLAG_SAFETY_ARMED:
+            break
+    else:
+        pytest.fail("PX4 still armed 40 s after the companion died")
+    print(f"\ncompanion lost: PX4 in POSCTL {left_s:.1f} s later, landed and disarmed "
+          f"{time.monotonic() - t_dead:.0f} s later, fastest descent {max(z):.2f} m/s")
+    assert max(z) < 1.5  # m/s down: a controlled descent
 
 
 def test_pilot_switches_to_return_companion_yields_px4_returns_and_lands(px4, tmp_path):
@@ -339,7 +384,7 @@ def test_ground_station_through_px4_pauses_continues_and_lands(px4, tmp_path):
         task = await _in_phase(px4, tmp_path, 3.0)
         t_pause = time.monotonic()
         pause = await asyncio.to_thread(gcs.command, 193, (0.0,), 191)
-        await asyncio.sleep(2.6 + 2.0)  # the stop (35/16 x 7 / 6 = 2.55 s), then held
+        await asyncio.sleep(2.6 + 3.0)  # the stop (35/16 x 7 / 6 = 2.55 s), then held
         t_continue = time.monotonic()
         cont = await asyncio.to_thread(gcs.command, 193, (1.0,), 191)
         await asyncio.sleep(3.0)
@@ -355,8 +400,10 @@ def test_ground_station_through_px4_pauses_continues_and_lands(px4, tmp_path):
     with open(s["trace"]) as f:
         rows = [{k: (v if k == "phase" else float(v)) for k, v in r.items()}
                 for r in csv.DictReader(f)]
-    # paused: the reference held still and the vehicle came to rest on the circle
-    held = [r for r in rows if t_pause + 2.7 < r["t_s"] < t_continue]
+    # paused: the reference held still and the vehicle came to rest on the circle; the
+    # stop (2.55 s) runs on PX4's clock, which may run slower than ours
+    a_pause = next(r["autopilot_t_s"] for r in rows if r["t_s"] >= t_pause)
+    held = [r for r in rows if r["autopilot_t_s"] > a_pause + 2.7 and r["t_s"] < t_continue]
     assert len(held) > 200
     assert max(math.hypot(r["ref_vx_m_s"], r["ref_vy_m_s"]) for r in held) < 1e-6
     assert math.hypot(held[-1]["vx_m_s"], held[-1]["vy_m_s"]) < 0.3, held[-1]
@@ -455,9 +502,23 @@ def test_mavsdk_backend_flies_real_px4(px4, tmp_path):
     s = _fly(px4, "circle_05g", tmp_path, configure=True, restore_params=True,
              backend="mavsdk")
     _report("0.5 g circle, MAVSDK backend", s)
-    # THEN it completes (MAVSDK's position has no stamp: receive time, so it is not held
-    # to the pymavlink backend's figure)
+    # THEN it completes, tracking within the 1 g bound (MAVSDK delivers 160-200 Hz here and
+    # its positions carry no stamp: receive time)
     assert s["result"] == "done", (s.get("error"), s["transitions"])
     assert s["backend"] == "mavsdk"
-    assert s["rmse_m"]["x"] <= 0.15 and s["rmse_m"]["y"] <= 0.15
+    assert s["rmse_m"]["x"] <= 0.06 and s["rmse_m"]["y"] <= 0.06
     assert not _gcs(px4).armed()
+
+
+def test_check_started_while_px4_boots(px4, tmp_path):
+    # GIVEN PX4 restarted (a fresh boot: parameters at its defaults) and, 1 s into its boot,
+    #       `offboard check`
+    px4.start()
+    time.sleep(1.0)
+    log: list[str] = []
+    s = _fly(px4, "circle_05g", tmp_path, log, dry_run=True, startup_timeout_s=90.0)
+    # THEN it waits through the boot (PX4's checks failing until EKF2 has a position) and
+    # passes, nothing armed
+    assert s["result"] == "checked", (s.get("error"), log[-5:])
+    assert any("PX4 pre-flight checks failing" in line for line in log), log[:10]
+    assert "arm" not in [p for _, p, _ in s["transitions"]]

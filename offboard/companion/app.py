@@ -43,7 +43,6 @@ from offboard.config.schema import ConfigError
 from offboard.control.cascade import for_inner_loop, make_position_controller
 from offboard.control.thrust_model import ThrustModel
 from offboard.control.translational import NO_DRAG, Drag
-from offboard.control.velocity_blend import DEFAULT_VELOCITY_CROSSOVER_RAD_S
 from offboard.mavlink import load_signing_key, open_link
 from offboard.mavlink.codec import SigningConfig
 from offboard.mavlink.tlog import TlogWriter
@@ -75,7 +74,7 @@ class FlyArgs:
     startup_timeout_s: float = 180.0  # for the autopilot's HEARTBEAT, then its estimator
     dry_run: bool = False  # `offboard check`: every pre-arm check, no parameter written, no arming
     gains: str | None = None  # a controller TOML over the default gains (offboard tune's)
-    velocity_crossover_rad_s: float = DEFAULT_VELOCITY_CROSSOVER_RAD_S  # 0: velocity as sent
+    velocity_crossover_rad_s: float | None = None  # None: the profile's [estimator]; 0: off
 
 
 def companion_airframe(args: FlyArgs, profile: Profile) -> Airframe:
@@ -197,7 +196,10 @@ async def fly(args: FlyArgs, log=print) -> dict[str, Any]:
                           linear_drag_n_s_m=airframe.linear_drag_n_s_m,
                           connect_timeout_s=args.startup_timeout_s,
                           startup_timeout_s=args.startup_timeout_s, dry_run=args.dry_run,
-                          velocity_crossover_rad_s=args.velocity_crossover_rad_s),
+                          velocity_crossover_rad_s=(
+                              profile.estimator.velocity_crossover_rad_s
+                              if args.velocity_crossover_rad_s is None
+                              else args.velocity_crossover_rad_s)),
             trace=trace, log=log)
         ground.pilot = manager
         loop = asyncio.get_running_loop()

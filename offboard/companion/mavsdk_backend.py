@@ -73,6 +73,7 @@ the MAVSDK version) -- tested here against the PX4 flavour only.
 from __future__ import annotations
 
 import asyncio
+import collections
 import contextlib
 import math
 import threading
@@ -255,12 +256,26 @@ class MavsdkSession:
 
     def _subscribe(self) -> None:
         tel, loop, now = self._tel, self._loop, time.monotonic
+        pending: collections.deque = collections.deque()  # (handler, data, rx_s)
+        scheduled = threading.Event()  # a drain is queued on the event loop
+
+        def drain() -> None:
+            scheduled.clear()  # first: what arrives from now on queues another drain
+            while pending:
+                handler, data, rx_s = pending.popleft()
+                handler(data, rx_s)
 
         def relay(handler):
-            # MAVSDK's callback thread: stamp here, run the handler on the event loop.
+            # MAVSDK's callback thread: stamp here, hand over to the event loop. One
+            # wake-up of the loop serves every sample that arrived meanwhile: a wake-up per
+            # sample (four 250 Hz streams) cost more than MAVSDK's thread left for them
+            # (measured on PX4 SITL: 73-107 Hz of setpoints and 104 ms stalls).
             def cb(data, _user_data):
-                with contextlib.suppress(RuntimeError):  # the loop closed under us
-                    loop.call_soon_threadsafe(handler, data, now())
+                pending.append((handler, data, now()))
+                if not scheduled.is_set():
+                    scheduled.set()
+                    with contextlib.suppress(RuntimeError):  # the loop closed under us
+                        loop.call_soon_threadsafe(drain)
             return cb
 
         tel.subscribe_position_velocity_ned(relay(self._on_pose))

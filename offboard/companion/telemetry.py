@@ -213,7 +213,9 @@ class TelemetryIntake:
         return self.state()
 
     def state(self) -> VehicleState | None:
-        """The current picture, stamped with its newest pose/attitude sample time ``t``.
+        """The current picture, stamped with its attitude sample's time ``t`` (the loop
+        ticks on attitude samples; a pose stamped later, as MAVSDK's by their receive
+        time, must not move the tick's time).
 
         A pose sample older than ``t`` by at most ``POSE_PROPAGATION_MAX_S`` is carried
         forward to ``t`` with its velocity and the IMU's acceleration (``p + v dt + a
@@ -229,9 +231,7 @@ class TelemetryIntake:
         else:
             r = q_rotate(self._q, self._f_body)
             a = (r[0], r[1], r[2] + G_M_S2)
-        newest_att = self._t_att >= self._t_pose
-        t = self._t_att if newest_att else self._t_pose
-        stamp = self._s_att if newest_att else self._s_pose
+        t, stamp = self._t_att, self._s_att  # the tick: the attitude sample
         p, v = self._p, self._v
         dt = stamp - self._s_pose  # on the autopilot's clock: the vehicle's time
         if 0.0 < dt <= POSE_PROPAGATION_MAX_S:

@@ -39,6 +39,7 @@ from offboard.config.geofence import GEOFENCE_FIELDS, Geofence, geofence_from_ta
 from offboard.config.schema import VEC3, ConfigError, Field, dotted, load_toml, read_table
 from offboard.config.schema_doc import Table, render_markdown
 from offboard.config.world import GustEvent, SensorConfig, WindConfig
+from offboard.control.velocity_blend import DEFAULT_VELOCITY_CROSSOVER_RAD_S
 from offboard.trajectory import (
     BUILDERS,
     DIRECTIONS,
@@ -83,6 +84,22 @@ class Score:
 
 
 @dataclass(frozen=True)
+class EstimatorModel:
+    """What the companion knows of the autopilot's state estimate (``[estimator]``)."""
+
+    velocity_crossover_rad_s: float = DEFAULT_VELOCITY_CROSSOVER_RAD_S
+    """The velocity flown is the autopilot's above this and the rate of change of its
+    position below (``offboard.control.velocity_blend``); 0: as reported."""
+
+
+ESTIMATOR_FIELDS = (
+    Field("velocity_crossover_rad_s", float, DEFAULT_VELOCITY_CROSSOVER_RAD_S, 0.0, 100.0,
+          "rad/s", doc="below it the velocity flown is the reported position's rate of "
+          "change, above it the reported velocity (0: the reported velocity)"),
+)
+
+
+@dataclass(frozen=True)
 class Profile:
     """A loaded mission profile (see the module docstring for the file layout)."""
 
@@ -114,6 +131,10 @@ class Profile:
     """``[[faults]]`` the bundled plant injects (``sitl-plant --profile``)."""
     airframe: Airframe | None = None
     """The ``[airframe]`` table: the companion's model of the vehicle, or None."""
+    estimator: EstimatorModel = EstimatorModel()
+    """The ``[estimator]`` table: what the companion knows of the autopilot's estimate."""
+
+
 
 
 def _position(key: str, doc: str) -> Field:
@@ -349,6 +370,7 @@ SECTIONS = (
     Field("faults", list, [], doc="[[faults]]: faults the bundled plant injects"),
     Field("vehicle", dict, {}, doc="the bundled plant's vehicle (the simulated truth)"),
     Field("airframe", dict, {}, doc="what the companion knows of the vehicle"),
+    Field("estimator", dict, {}, doc="what the companion knows of the autopilot's estimate"),
     Field("rates", dict, {}, doc="loop rates"),
     Field("wind", dict, {}, doc="mean wind, turbulence and scripted gusts"),
     Field("sensors", dict, {}, doc="measurement errors"),
@@ -401,6 +423,10 @@ def _schema() -> tuple[Table, ...]:
         Table("`[airframe]`", AIRFRAME_FIELDS,
               "What the companion knows of the vehicle (`offboard.config.airframe`); "
               "`offboard fly` needs it here, in `--airframe FILE` or as `--mass-kg`."),
+        Table("`[estimator]`", ESTIMATOR_FIELDS,
+              "What the companion knows of the autopilot's state estimate: how far its "
+              "velocity can be trusted against its position (`offboard fly "
+              "--velocity-crossover-rad-s` overrides it)."),
         Table("`[rates]`", RATE_FIELDS, "Integer loop rates."),
         Table("`[wind]`", WIND_FIELDS),
         Table("`[[wind.gust]]`", GUST_FIELDS, "One scripted 1-cos gust per entry."),
@@ -466,6 +492,8 @@ def load_profile(path: str | Path, overrides: Mapping[str, Any] | None = None) -
         geofence=geofence_from_table(doc["geofence"], file) if doc["geofence"] else None,
         faults=faults_from_table(list(doc["faults"]), file),
         airframe=airframe_from_table(doc["airframe"], file) if doc["airframe"] else None,
+        estimator=EstimatorModel(**read_table(doc["estimator"], ESTIMATOR_FIELDS,
+                                              "estimator", file)),
     )
 
 
