@@ -32,6 +32,15 @@ EKF_DELAY = ("--ekf-delay-s", "2")
 the estimator runs in every ArduPilot end-to-end test."""
 
 
+FAST_LANDING = {
+    "px4": ("--param", "MPC_LAND_SPEED=1.5", "--param", "COM_DISARM_LAND=1"),
+    "ardupilot": ("--param", "LAND_SPEED=150"),
+}
+"""Test convenience, not flight behaviour under test: the autopilot's LAND comes down at
+1.5 m/s, not 0.7 / 0.5 m/s (PX4 disarms 1 s after touch-down, not 2 s), so each landing
+from 2.5 m takes about 3 s, not 6 s (tests/test_px4_sitl.py does likewise on real PX4)."""
+
+
 class Plant:
     def __init__(self, flavor: str, tmp_path, extra: tuple[str, ...] = ()) -> None:
         self.flavor = flavor
@@ -40,7 +49,7 @@ class Plant:
             [sys.executable, "-m", "sitl_plant.cli", "--flavor", flavor, "--mavlink",
              f"udpin://127.0.0.1:{self.plant_port}", "--mavlink",
              f"udpout://127.0.0.1:{self.companion_port}",
-             *(EKF_DELAY if flavor == "ardupilot" else ()), *extra],
+             *(EKF_DELAY if flavor == "ardupilot" else ()), *FAST_LANDING[flavor], *extra],
             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
         time.sleep(0.5)
         assert self.proc.poll() is None, self.proc.stderr.read().decode()

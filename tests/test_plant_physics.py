@@ -609,6 +609,39 @@ def test_an_inconsistent_estimator_reports_its_velocity_scaled_turned_and_biased
     assert m.position_m == (1.0, 2.0, -3.0)
 
 
+def test_a_wandering_velocity_bias_has_its_std_and_is_smooth():
+    # GIVEN a noise-free estimate whose velocity bias wanders: std 0.17 m/s, tau 2.5 s
+    from types import SimpleNamespace
+
+    cfg = SensorConfig(position_noise_m=0.0, velocity_noise_m_s=0.0, attitude_noise_rad=0.0,
+                       gyro_noise_rad_s=0.0, accel_noise_m_s2=0.0,
+                       velocity_bias_walk_m_s=0.17, velocity_bias_tau_s=2.5)
+    truth = SimpleNamespace(t_s=0.0, position_m=(0.0, 0.0, 0.0), velocity_m_s=(0.0, 0.0, 0.0),
+                            attitude_q=(1.0, 0.0, 0.0, 0.0), body_rates_rad_s=(0.0, 0.0, 0.0),
+                            specific_force_body_m_s2=(0.0, 0.0, -G))
+
+    def north(dt_s, n):
+        sensors = Sensors(cfg, seed=3, plant_dt_s=dt_s)
+        out = []
+        for i in range(n):
+            truth.t_s = i * dt_s
+            sensors.record(truth)
+            out.append(sensors.measure().velocity_m_s[0])
+        return out
+
+    # WHEN sampled at 25 Hz for 2000 s (800 correlation times), and at 250 Hz for 10 s
+    slow, fast = north(0.04, 50_000), north(0.004, 2_500)
+    # THEN its std is 0.17 m/s (800 independent stretches: estimate within ~5 %, 15 %
+    # allowed), it is correlated over seconds (1 s apart, a second-order process with
+    # tau 2.5 s: (1 + 0.4) exp(-0.4) = 0.94; white: 0), and it is smooth: the second
+    # differences of consecutive 250 Hz samples are 1e-5 m/s, far below PX4 SITL's white
+    # noise at rest (3.4e-3 m/s), where a first-order walk's would be 5e-3 m/s
+    assert statistics.pstdev(slow) == pytest.approx(0.17, rel=0.15)
+    assert statistics.correlation(slow[:-25], slow[25:]) == pytest.approx(0.94, abs=0.03)
+    d2 = [a - 2 * b + c for a, b, c in zip(fast, fast[1:], fast[2:], strict=False)]
+    assert statistics.pstdev(d2) < 1e-4
+
+
 def test_telemetry_delay_ages_what_is_reported_not_what_the_autopilot_flies_on():
     from offboard.config.controller import load_controller_config
     from sitl_plant.autopilot import make_autopilot

@@ -110,7 +110,8 @@ def test_lockstep_arm_takeoff_hold_land_autodisarm(flavor):
         assert ap.takeoff(5.0).result == RESULT_DENIED  # disarmed
         assert ap.set_mode(Mode.OFFBOARD).result == RESULT_ACCEPTED  # GUIDED
     assert ap.arm().result == RESULT_ACCEPTED
-    # WHEN it takes off to 5 m (1.5 m/s climb: ~3.5 s), holds, then lands (0.7 m/s)
+    # WHEN it takes off to 5 m (1.5 m/s climb: ~3.5 s), holds, then lands (the flavour's
+    # default landing speed: PX4 MPC_LAND_SPEED 0.7 m/s, ArduPilot LAND_SPEED 50 cm/s)
     assert ap.command(22, (0, 0, 0, 0, 0, 0, 5.0)).result == RESULT_ACCEPTED
     ap.run_for(6.0)
     # THEN it holds 5 m within 0.2 m, in AUTO.LOITER (PX4) or still GUIDED (ArduPilot)
@@ -121,11 +122,39 @@ def test_lockstep_arm_takeoff_hold_land_autodisarm(flavor):
     assert ap.disarm().result == RESULT_DENIED  # in the air
     assert ap.command(21, (0,) * 7).result == RESULT_ACCEPTED
     assert ap.landed_state == 4  # MAV_LANDED_STATE_LANDING
-    ap.run_for(5.0 / 0.7 + 1.0)
+    ap.run_for(5.0 / (0.7 if flavor == "px4" else 0.5) + 1.0)
     assert ap.plant.on_ground and ap.landed_state == 1
     ap.run_for(2.5)  # COM_DISARM_LAND 2 s (ArduPilot 1 s)
     assert not ap.armed
     assert any("Disarmed" in text for _, text in ap.status_texts)
+
+
+@pytest.mark.parametrize(("flavor", "params"), [
+    ("px4", {"MPC_LAND_SPEED": 1.5, "COM_DISARM_LAND": 1.0}),
+    ("px4", {"MPC_LAND_SPEED": 1.5, "COM_DISARM_LAND": 0.0}),
+    ("ardupilot", {"LAND_SPEED": 150})])
+def test_lockstep_land_at_the_landing_speed_parameter(flavor, params):
+    # GIVEN a vehicle holding 5 m up, its landing speed set to 1.5 m/s (and PX4's auto-disarm
+    #       after landing to 1 s, or off)
+    ap = _autopilot(flavor)
+    ap.run_for(1.0)
+    for name, value in params.items():
+        assert ap.set_param(name, value)
+    if flavor == "ardupilot":
+        ap.set_mode(Mode.OFFBOARD)
+    ap.arm()
+    ap.command(22, (0, 0, 0, 0, 0, 0, 5.0))
+    ap.run_for(8.0)
+    # WHEN it is told to land
+    assert ap.command(21, (0,) * 7).result == RESULT_ACCEPTED
+    ap.run_for(2.0)
+    # THEN it descends at 1.5 m/s (2 s: 3 m down, less the ramp into the descent) ...
+    assert ap.plant.position_m[2] == pytest.approx(-2.0, abs=0.35)
+    ap.run_for(5.0 / 1.5 - 2.0 + 0.5)
+    assert ap.plant.on_ground
+    # ... and disarms after the delay PX4's COM_DISARM_LAND says (ArduPilot: 1 s), or never
+    ap.run_for(1.6)
+    assert ap.armed is (params.get("COM_DISARM_LAND") == 0.0)
 
 
 def test_lockstep_offboard_entry_rule_and_loss_failsafe():

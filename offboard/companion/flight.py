@@ -244,7 +244,7 @@ class FlightManager:
             raise Refused(f"pause: not flying a trajectory (phase {self.phase.value})")
         if self._ref.paused:
             return "already paused"
-        t = self._leg_time()
+        t = self._ramp_time()
         stop_s = self._ref.pause(t)
         where = self._ref.base.sample(self._ref.tau(t + stop_s)).position_m
         self.log(f"[{self.clock():10.3f}] pause: stopping along the path in {stop_s:.1f} s")
@@ -256,7 +256,7 @@ class FlightManager:
             raise Refused(f"continue: not flying a trajectory (phase {self.phase.value})")
         if not self._ref.paused:
             return "not paused: going on"
-        ramp_s = self._ref.resume(self._leg_time())
+        ramp_s = self._ref.resume(self._ramp_time())
         self.log(f"[{self.clock():10.3f}] continue: back to speed in {ramp_s:.1f} s")
         return f"continuing: back to speed in {ramp_s:.1f} s"
 
@@ -612,6 +612,16 @@ class FlightManager:
     def _leg_time(self) -> float:
         """Where the current leg is now (s since it began, on the vehicle's clock)."""
         return self.session.intake.vehicle_now_s(self.clock()) - self._ref_t0
+
+    def _ramp_time(self) -> float:
+        """Where a pause or continue ramp begins: the leg time of the last sample the loop
+        saw (s, vehicle's clock). Every later sample is newer, so the reference goes on
+        from what was flown without a step; the mapped "now" runs a few ms ahead of the
+        samples, and samples older than a ramp's start see its start (the reference jumped
+        3.4 ms of path, 1.3 cm at 4 m/s, in one CI run)."""
+        if self._last_tick_t is None:
+            return self._leg_time()
+        return max(self._last_tick_t - self._ref_t0, 0.0)
 
     def _fly(self, phase: Phase, ref: Trajectory, why: str = "") -> None:
         if phase is Phase.TAKEOFF:

@@ -401,6 +401,8 @@ class ArduPilotAutopilot(Autopilot):
             "GUID_OPTIONS": ParamSpec(0, 0, 1023, True, "guided options bitmask"),
             "GUID_TIMEOUT": ParamSpec(3.0, 0.1, 5.0, False, "guided setpoint timeout in s"),
             "ANGLE_MAX": ParamSpec(3000, 1000, 8000, True, "max lean angle in centidegrees"),
+            # mode_land.cpp: the descent below LAND_ALT_LOW, which is all of a landing here
+            "LAND_SPEED": ParamSpec(50, 30, 200, True, "landing descent rate, cm/s"),
             # AC_AttitudeControl: defaults as ArduCopter SITL reports them (4.7.0-dev).
             "ATC_ANGLE_BOOST": ParamSpec(1, 0, 1, True, "angle boost: thrust / cos(tilt)"),
             "ATC_ACCEL_R_MAX": ParamSpec(110000, 0, 180000, False,
@@ -426,6 +428,10 @@ class ArduPilotAutopilot(Autopilot):
             "ATC_THR_MIX_MAX": ParamSpec(0.5, 0.5, 0.9, False,
                                          "throttle vs attitude priority in flight"),
         }
+
+    @property
+    def land_speed_m_s(self) -> float:
+        return self.params["LAND_SPEED"] / 100.0
 
     @property
     def custom_mode(self) -> int:

@@ -105,7 +105,6 @@ LANDED_TAKEOFF = 3
 LANDED_LANDING = 4
 
 TAKEOFF_CLIMB_M_S = 1.5  # PX4 MPC_TKO_SPEED default
-LAND_DESCENT_M_S = 0.7  # PX4 MPC_LAND_SPEED default
 DEFAULT_TAKEOFF_ALT_M = 2.5  # PX4 MIS_TAKEOFF_ALT default, used when param7 is NaN
 TAKEOFF_DONE_M = 0.1  # takeoff complete within this of the target altitude
 RTL_ARRIVED_M = 0.5  # RTL switches to landing within this horizontal distance of home
@@ -184,9 +183,9 @@ class Autopilot:
     """One emulated autopilot and its airframe, advanced by :meth:`step` (1 ms).
 
     Abstract: ``Px4Autopilot`` and ``ArduPilotAutopilot`` fill in the flavour's hooks
-    (``flavor``, ``initial_mode``, ``land_disarm_s``, ``param_specs``, ``custom_mode``,
-    ``set_custom_mode``, ``set_attitude_target`` and the ``_attitude_control`` that flies
-    it, and the small ``_*_denial`` / ``_*_mode`` rules).
+    (``flavor``, ``initial_mode``, ``land_disarm_s``, ``land_speed_m_s``, ``param_specs``,
+    ``custom_mode``, ``set_custom_mode``, ``set_attitude_target`` and the
+    ``_attitude_control`` that flies it, and the small ``_*_denial`` / ``_*_mode`` rules).
 
     ``cfg`` (the companion's controller configuration) decides nothing here any more:
     each flavour runs its autopilot's own controllers with the autopilot's parameters;
@@ -200,8 +199,10 @@ class Autopilot:
 
     flavor: ClassVar[Flavor]
     initial_mode: ClassVar[Mode]
-    land_disarm_s: ClassVar[float]
-    """Time on the ground after a landing before the auto-disarm [s]."""
+    land_disarm_s: float
+    """Time on the ground after a landing before the auto-disarm [s] (<= 0: never)."""
+    land_speed_m_s: float
+    """The final descent's speed in LAND and RTL [m/s] (MPC_LAND_SPEED / LAND_SPEED)."""
     telemetry_tick_s: ClassVar[float] = PLANT_DT_S
     """The scheduler period [s] at which the autopilot checks its telemetry streams: a
     message is sent at the first tick at or after it is due."""
@@ -456,7 +457,7 @@ class Autopilot:
         self.mode = mode
         self._hold_here()
         if mode is Mode.LAND:
-            self._ref_vz = LAND_DESCENT_M_S
+            self._ref_vz = self.land_speed_m_s
         elif mode is Mode.RTL:
             self._target = (0.0, 0.0, self._target[2])
         return CommandResult(RESULT_ACCEPTED)
@@ -882,7 +883,7 @@ class Autopilot:
         # RTL: over home -> descend.
         if self.mode is Mode.RTL and self._ref_vz == 0.0 and math.hypot(
                 meas.position_m[0], meas.position_m[1]) < RTL_ARRIVED_M:
-            self._ref_vz = LAND_DESCENT_M_S
+            self._ref_vz = self.land_speed_m_s
         # Land detector (ground contact, not climbing) -> auto-disarm.
         descending = self.mode in (Mode.LAND, Mode.RTL) and self._ref_vz > 0.0
         if self.plant.on_ground and (descending or not self.airborne):
@@ -892,7 +893,7 @@ class Autopilot:
                     self.airborne = False
                     self._note(6, "Landing detected")
             wait = self.land_disarm_s if descending else 10.0  # COM_DISARM_PRFLT
-            if t - self._landed_since >= wait:
+            if 0.0 < wait <= t - self._landed_since:
                 self._disarm("Disarmed: landed")
         elif self.airborne:
             self._landed_since = None

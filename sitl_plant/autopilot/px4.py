@@ -402,7 +402,6 @@ class Px4Autopilot(Autopilot):
 
     flavor = Flavor.PX4
     initial_mode = Mode.HOLD  # measured: PX4 SITL boots in AUTO.LOITER (no RC)
-    land_disarm_s = 2.0  # COM_DISARM_LAND
     no_position_text = "Arming denied: Resolve system health failures first"
     # PX4 SITL runs in lockstep at 250 Hz (SIH's loop, IMU_INTEG_RATE 250): every topic
     # and stamp is on a 4 ms grid; EKF2 publishes its local position (so ODOMETRY and the
@@ -607,6 +606,10 @@ class Px4Autopilot(Autopilot):
             "COM_OF_LOSS_T": ParamSpec(1.0, 0.0, 60.0, False, "offboard loss timeout in s"),
             "COM_OBL_RC_ACT": ParamSpec(0, 0, 7, True, "offboard loss action"),
             "MPC_TILTMAX_AIR": ParamSpec(45.0, 20.0, 89.0, False, "max tilt in deg"),
+            # multicopter_takeoff_land_params.c, commander_params.c
+            "MPC_LAND_SPEED": ParamSpec(0.7, 0.6, 10.0, False, "landing descent rate, m/s"),
+            "COM_DISARM_LAND": ParamSpec(2.0, -1.0, 20.0, False,
+                                         "auto-disarm after landing in s (<= 0: off)"),
             # mc_att_control_params.c: bound PX4's own attitude controller, not offboard
             # body rates (mavlink_receiver.cpp passes those on unclamped).
             "MC_ROLLRATE_MAX": ParamSpec(220.0, 0.0, 1800.0, False, "max roll rate, deg/s"),
@@ -627,6 +630,14 @@ class Px4Autopilot(Autopilot):
     @property
     def custom_mode(self) -> int:
         return _MODES[self.mode]
+
+    @property
+    def land_disarm_s(self) -> float:
+        return self.params["COM_DISARM_LAND"]
+
+    @property
+    def land_speed_m_s(self) -> float:
+        return self.params["MPC_LAND_SPEED"]
 
     @property
     def offboard_stream_ok(self) -> bool:
