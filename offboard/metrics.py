@@ -20,6 +20,7 @@ evaluation and a flight log.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -46,9 +47,12 @@ def rmse(err: np.ndarray) -> tuple[float, float, float]:
 
 def response_time(t: np.ndarray, err_axis: np.ndarray, tolerance_m: float, hold_s: float) -> float:
     """First time (from ``t[0]``) after which ``|err_axis|`` stays within tolerance for
-    ``hold_s``, or until the end of the run if that comes sooner."""
-    out_idx = np.flatnonzero(np.abs(err_axis) > tolerance_m)
+    ``hold_s``, or until the end of the run if that comes sooner; NaN for no samples (a
+    track stopped within its first samples: a ground station's LAND at once)."""
     n = len(t)
+    if n == 0:
+        return math.nan
+    out_idx = np.flatnonzero(np.abs(err_axis) > tolerance_m)
     # Each run of in-band samples starts at 0 or just after an out-of-band sample.
     starts = [0] if (out_idx.size == 0 or out_idx[0] > 0) else []
     starts += [int(o) + 1 for o in out_idx if o + 1 < n]

@@ -178,6 +178,22 @@ def test_stream_rate_and_age_tracked():
     assert intake.age_s(1.6) == pytest.approx(0.11, abs=1e-6)
 
 
+def test_stream_rate_is_per_second_of_the_autopilots_clock():
+    # GIVEN positions stamped 8 ms apart (125 Hz) from a SITL running at 0.8 x real time
+    #       (they arrive 10 ms apart: 100 Hz of wall time) ...
+    slow = TelemetryIntake()
+    for k in range(200):
+        slow.handle(_pos(1000 + 8 * k), 1.0 + 0.010 * k)
+    # ... and from an autopilot in real time over a link that loses every other sample
+    lossy = TelemetryIntake()
+    for k in range(0, 200, 2):
+        lossy.handle(_pos(1000 + 8 * k), 1.0 + 0.008 * k)
+    # THEN the first counts 125 Hz (as many samples per second of its physics as ever), the
+    #      second 62.5 Hz
+    assert slow.rate_hz("LOCAL_POSITION_NED") == pytest.approx(125.0, rel=0.01)
+    assert lossy.rate_hz("LOCAL_POSITION_NED") == pytest.approx(62.5, rel=0.01)
+
+
 def test_geofence_box_and_cylinder():
     box = Geofence("box", (-20.0, -20.0, -30.0), (20.0, 20.0, 0.0), margin_m=1.0)
     assert box.violation((0.0, 0.0, -10.0)) is None

@@ -609,37 +609,41 @@ def test_an_inconsistent_estimator_reports_its_velocity_scaled_turned_and_biased
     assert m.position_m == (1.0, 2.0, -3.0)
 
 
-def test_a_wandering_velocity_bias_has_its_std_and_is_smooth():
-    # GIVEN a noise-free estimate whose velocity bias wanders: std 0.17 m/s, tau 2.5 s
+def test_a_wandering_velocity_bias_has_its_std_and_grows_with_speed():
+    # GIVEN a noise-free estimate whose velocity bias wanders (std 0.17 m/s, tau 2.5 s) in
+    #       proportion to the horizontal speed up to 3 m/s
     from types import SimpleNamespace
 
     cfg = SensorConfig(position_noise_m=0.0, velocity_noise_m_s=0.0, attitude_noise_rad=0.0,
                        gyro_noise_rad_s=0.0, accel_noise_m_s2=0.0,
-                       velocity_bias_walk_m_s=0.17, velocity_bias_tau_s=2.5)
-    truth = SimpleNamespace(t_s=0.0, position_m=(0.0, 0.0, 0.0), velocity_m_s=(0.0, 0.0, 0.0),
-                            attitude_q=(1.0, 0.0, 0.0, 0.0), body_rates_rad_s=(0.0, 0.0, 0.0),
-                            specific_force_body_m_s2=(0.0, 0.0, -G))
+                       velocity_bias_walk_m_s=0.17, velocity_bias_tau_s=2.5,
+                       velocity_bias_full_speed_m_s=3.0)
 
-    def north(dt_s, n):
+    def north_error(speed_m_s, dt_s, n):
+        truth = SimpleNamespace(t_s=0.0, position_m=(0.0, 0.0, 0.0),
+                                velocity_m_s=(speed_m_s, 0.0, 0.0),
+                                attitude_q=(1.0, 0.0, 0.0, 0.0), body_rates_rad_s=(0.0, 0.0, 0.0),
+                                specific_force_body_m_s2=(0.0, 0.0, -G))
         sensors = Sensors(cfg, seed=3, plant_dt_s=dt_s)
         out = []
         for i in range(n):
             truth.t_s = i * dt_s
             sensors.record(truth)
-            out.append(sensors.measure().velocity_m_s[0])
+            out.append(sensors.measure().velocity_m_s[0] - speed_m_s)
         return out
 
-    # WHEN sampled at 25 Hz for 2000 s (800 correlation times), and at 250 Hz for 10 s
-    slow, fast = north(0.04, 50_000), north(0.004, 2_500)
-    # THEN its std is 0.17 m/s (800 independent stretches: estimate within ~5 %, 15 %
-    # allowed), it is correlated over seconds (1 s apart, a second-order process with
-    # tau 2.5 s: (1 + 0.4) exp(-0.4) = 0.94; white: 0), and it is smooth: the second
-    # differences of consecutive 250 Hz samples are 1e-5 m/s, far below PX4 SITL's white
-    # noise at rest (3.4e-3 m/s), where a first-order walk's would be 5e-3 m/s
-    assert statistics.pstdev(slow) == pytest.approx(0.17, rel=0.15)
-    assert statistics.correlation(slow[:-25], slow[25:]) == pytest.approx(0.94, abs=0.03)
-    d2 = [a - 2 * b + c for a, b, c in zip(fast, fast[1:], fast[2:], strict=False)]
-    assert statistics.pstdev(d2) < 1e-4
+    # WHEN sampled at 25 Hz for 2000 s (800 correlation times) flying 7 m/s, at 1.5 m/s,
+    #      and at rest
+    fast = north_error(7.0, 0.04, 50_000)
+    slow = north_error(1.5, 0.04, 50_000)
+    rest = north_error(0.0, 0.04, 1_000)
+    # THEN at 7 m/s its std is 0.17 m/s (800 independent stretches: estimate within ~5 %,
+    # 15 % allowed) and it is correlated over seconds (1 s apart: exp(-1 / 2.5) = 0.670;
+    # white: 0); at 1.5 m/s it is half that (the same draws: exactly half); at rest none
+    assert statistics.pstdev(fast) == pytest.approx(0.17, rel=0.15)
+    assert statistics.correlation(fast[:-25], fast[25:]) == pytest.approx(0.670, abs=0.03)
+    assert slow == pytest.approx([0.5 * e for e in fast], abs=1e-12)
+    assert max(map(abs, rest)) == 0.0
 
 
 def test_telemetry_delay_ages_what_is_reported_not_what_the_autopilot_flies_on():

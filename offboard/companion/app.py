@@ -204,7 +204,6 @@ async def fly(args: FlyArgs, log=print) -> dict[str, Any]:
         ground.pilot = manager
         loop = asyncio.get_running_loop()
         interrupts = 0
-        tasks: set[asyncio.Task] = set()
 
         def on_sigint() -> None:
             nonlocal interrupts
@@ -215,9 +214,7 @@ async def fly(args: FlyArgs, log=print) -> dict[str, Any]:
                 manager.request_land()
             else:
                 log("Ctrl-C again: handing over to the autopilot's hold")
-                task = loop.create_task(manager.request_hold())
-                tasks.add(task)
-                task.add_done_callback(tasks.discard)
+                manager.request_hold()
 
         with contextlib.suppress(NotImplementedError, RuntimeError):
             loop.add_signal_handler(signal.SIGINT, on_sigint)

@@ -227,9 +227,11 @@ class FlightManager:
         module docstring for each phase)."""
         self._land_requested = True
 
-    async def request_hold(self) -> None:
-        """Second Ctrl-C: stop streaming and hand over to the autopilot's hold now."""
-        await self._failsafe("operator asked for hold", land=False)
+    def request_hold(self) -> None:
+        """Second Ctrl-C: stop streaming and hand over to the autopilot's hold now. The
+        hold command runs as one of the flight's own tasks, which :meth:`run` waits for:
+        the flight ends (FAILSAFE) at once, and the command must not die with it."""
+        self._spawn(self._failsafe("operator asked for hold", land=False))
 
     # -- ground-station commands (offboard.companion.ground): what happens, or Refused ------
 
@@ -290,7 +292,7 @@ class FlightManager:
                     await guard
                 else:
                     guard.cancel()
-            if self._tasks:  # failsafes started from the receive path (geofence, bad setpoint)
+            if self._tasks:  # failsafes from the receive path (geofence, bad setpoint), holds
                 await asyncio.gather(*self._tasks, return_exceptions=True)
 
     async def _run(self) -> Phase:

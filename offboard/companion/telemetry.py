@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from offboard.control.rotation import q_normalize, q_rotate
 from offboard.control.thrust_model import G_M_S2
@@ -125,19 +125,37 @@ class ClockMap:
         return (local_s - self._a + self._b * self._r0) / (1.0 + self._b)
 
 
+RATE_WINDOW_S = 1.0
+"""The span of the autopilot's stamps over which a stream's rate is counted [s]."""
+
+
 @dataclass
 class StreamStats:
-    """Per-message receive statistics (local monotonic time)."""
+    """Per-message receive statistics: arrival on the local monotonic clock, and the rate
+    per second of the autopilot's own clock (its stamps), counted over the last
+    ``RATE_WINDOW_S`` of them. A lockstep SITL slowed by a busy host (PX4 SITL at 0.8 x
+    real time under steal time: 125 Hz of positions arrived at 99 Hz) sends as many
+    samples per second of its physics as ever; a link that loses samples shows in the
+    stamps as much as in the arrivals."""
 
     count: int = 0
     last_local_s: float = -math.inf
     last_sample_s: float = -math.inf  # the sample's own (mapped) time
-    rate_hz: float = 0.0
+    _stamps: deque = field(default_factory=deque)  # the autopilot's stamps (s), last 1 s
 
-    def seen(self, local_s: float, sample_s: float) -> None:
-        if self.count and local_s > self.last_local_s:
-            inst = 1.0 / (local_s - self.last_local_s)
-            self.rate_hz = inst if self.count == 1 else 0.9 * self.rate_hz + 0.1 * inst
+    @property
+    def rate_hz(self) -> float:
+        st = self._stamps
+        span = st[-1] - st[0] if len(st) > 1 else 0.0
+        return (len(st) - 1) / span if span > 0.0 else 0.0
+
+    def seen(self, local_s: float, sample_s: float, remote_s: float) -> None:
+        st = self._stamps
+        if st and remote_s < st[-1]:
+            st.clear()  # the autopilot's clock went back (a reboot): count afresh
+        st.append(remote_s)
+        while remote_s - st[0] > RATE_WINDOW_S:
+            st.popleft()
         self.count += 1
         self.last_local_s = local_s
         self.last_sample_s = sample_s
@@ -167,7 +185,7 @@ class TelemetryIntake:
     def _stamp(self, name: str, remote_s: float, local_s: float) -> float:
         self.clock.update(remote_s, local_s)
         t = self.clock.to_local(remote_s)
-        self.streams.setdefault(name, StreamStats()).seen(local_s, t)
+        self.streams.setdefault(name, StreamStats()).seen(local_s, t, remote_s)
         return t
 
     def handle(self, msg, local_s: float) -> VehicleState | None:

@@ -339,9 +339,11 @@ SENSOR_FIELDS = (*(
     Field("velocity_bias_m_s", VEC3, (0.0, 0.0, 0.0), -1.0, 1.0, "m/s",
           doc="... plus this constant, NED"),
     Field("velocity_bias_walk_m_s", float, 0.0, 0.0, 2.0, "m/s",
-          doc="... plus a wandering bias per axis (smooth second-order Gauss-Markov), this std"),
+          doc="... plus a wandering bias per axis (first-order Gauss-Markov), this std"),
     Field("velocity_bias_tau_s", float, 2.5, 0.01, 100.0, "s",
           doc="... with this correlation time"),
+    Field("velocity_bias_full_speed_m_s", float, 0.0, 0.0, 50.0, "m/s",
+          doc="... scaled by horizontal speed / this up to 1 (0: full at any speed)"),
 )
 LIMIT_FIELDS = (
     Field("max_speed_m_s", float, 15.0, 0.1, 50.0, "m/s", doc="peak speed"),

@@ -37,11 +37,14 @@ class SensorConfig:
     velocity_scale_error: float = 0.0
     velocity_rotation_rad: float = 0.0
     velocity_bias_m_s: Vec3 = ZERO3
-    # ... and plus a bias that wanders (a smooth second-order Gauss-Markov process per axis, this
-    # stationary std and correlation time): PX4 SITL's EKF2 output on a circle reads a
-    # velocity 0.1-0.3 m/s off its position's rate, correlated over 1-4 s (measured).
+    # ... and plus a bias that wanders (a first-order Gauss-Markov process per axis, this
+    # stationary std and correlation time), in proportion to the horizontal speed up to
+    # velocity_bias_full_speed_m_s (0: at any speed): PX4 SITL's EKF2 output on a circle
+    # reads a velocity 0.1-0.3 m/s off its position's rate, correlated over 1-4 s, while
+    # at rest and in a hover its velocity is smooth to 3.4e-3 m/s (measured).
     velocity_bias_walk_m_s: float = 0.0
     velocity_bias_tau_s: float = 2.5
+    velocity_bias_full_speed_m_s: float = 0.0
 
     SIGNED = ("velocity_scale_error", "velocity_rotation_rad", "velocity_bias_m_s")
 

@@ -7,10 +7,11 @@ with ``outlier_probability`` and adds ``outlier_scale`` times that sensor's sigm
 a random sign per axis, on top of the noise. An estimator whose velocity disagrees with
 its position (``velocity_scale_error``, ``velocity_rotation_rad``, ``velocity_bias_m_s``)
 reports ``(1 + s) R(psi) v + b`` for the horizontal velocity ``v`` (vertical: ``v_z +
-b_z``) before the noise, and ``b`` may wander (``velocity_bias_walk_m_s``: a smooth, second-order
+b_z``) before the noise, and ``b`` may wander (``velocity_bias_walk_m_s``: a first-order
 Gauss-Markov process per axis with that stationary std and ``velocity_bias_tau_s``,
-advanced at each new sample time, from its own random stream ``[seed, 2]``, so the other
-draws are the same with or without it).
+scaled by the horizontal speed up to ``velocity_bias_full_speed_m_s`` (full strength
+from there; 0: always), advanced at each new sample time, from its own random stream
+``[seed, 2]``, so the other draws are the same with or without it).
 """
 
 from __future__ import annotations
@@ -113,7 +114,6 @@ class Sensors:
         self._v_bias = config.velocity_bias_m_s
         self._walk = [0.0, 0.0, 0.0]  # the wandering part of the bias (m/s, NED)
         self._walk_t: float | None = None
-        self._walk_u = [0.0, 0.0, 0.0]  # the walk's first stage (m/s)
         self._walk_rng = (np.random.default_rng([seed, 2])
                           if config.velocity_bias_walk_m_s > 0.0 else None)
 
@@ -152,7 +152,9 @@ class Sensors:
         bx, by, bz = self._v_bias
         if self._walk_rng is not None:
             w = self._wander(t_s)
-            bx, by, bz = bx + w[0], by + w[1], bz + w[2]
+            full = self.config.velocity_bias_full_speed_m_s
+            k = 1.0 if full <= 0.0 else min(1.0, math.hypot(vx, vy) / full)
+            bx, by, bz = bx + k * w[0], by + k * w[1], bz + k * w[2]
         return Measurement(
             t_s=t_s,
             position_m=(px + e[0], py + e[1], pz + e[2]),
@@ -165,34 +167,25 @@ class Sensors:
         )
 
     def _wander(self, t_s: float) -> list[float]:
-        """The wandering bias at sample time ``t_s``, a second-order Gauss-Markov process.
-
-        A first-order one (``u <- phi u + sqrt(1 - phi^2) s n``, ``phi = exp(-dt / tau)``)
-        low-passed once more with the same ``tau`` (``w <- phi w + (1 - phi) u``), and
-        ``s = sqrt(2) sigma`` so that ``w``'s stationary std is ``sigma``. The second stage
-        makes the wander smooth, as EKF2's is: on PX4 SITL at rest the velocity's second
-        differences are at the white-noise level (3.4e-3 m/s) while the velocity wanders
-        by 0.08-0.32 m/s over 1-4 s; a first-order walk at 250 Hz would add 5e-3 m/s of
-        sample-to-sample roughness.
-        """
+        """The wandering bias at sample time ``t_s`` at full strength: a first-order
+        Gauss-Markov process, ``b <- phi b + sigma sqrt(1 - phi^2) n``, ``phi = exp(-dt /
+        tau)`` over the time since the last new sample time. PX4 SITL's EKF2 wanders so in
+        flight down to its 8 ms samples: the velocity's difference from the position's rate
+        on three 0.5 g circles has the structure function of this process with 0.17 m/s and
+        2.5 s (0.030 / 0.035 / 0.050 / 0.079 / 0.13 m/s at 40 / 100 / 200 / 500 / 1000 ms
+        apart, the process 0.022 / 0.034 / 0.047 / 0.077 / 0.11)."""
         w = self._walk
         if self._walk_t is None or t_s > self._walk_t:
             cfg = self.config
-            s = math.sqrt(2.0) * cfg.velocity_bias_walk_m_s
-            n = self._walk_rng.standard_normal(6)
+            sigma = cfg.velocity_bias_walk_m_s
+            n = self._walk_rng.standard_normal(3)
             if self._walk_t is None:
-                # start near the stationary distribution: u ~ N(0, s^2), w ~ N(0, sigma^2)
-                # correlated with u (cov s^2 / 2, so w = u / 2 + N(0, s^2 / 4))
-                u = [s * n[i] for i in range(3)]
-                self._walk_u = u
-                w[:] = [0.5 * u[i] + 0.5 * s * n[3 + i] for i in range(3)]
+                w[:] = (sigma * n).tolist()  # start from the stationary distribution
             else:
                 phi = math.exp(-(t_s - self._walk_t) / cfg.velocity_bias_tau_s)
-                k = s * math.sqrt(1.0 - phi * phi)
-                u = self._walk_u
-                for i in range(3):
-                    u[i] = phi * u[i] + k * n[i]
-                    w[i] = phi * w[i] + (1.0 - phi) * u[i]
+                k = sigma * math.sqrt(1.0 - phi * phi)
+                w[0], w[1], w[2] = (phi * w[0] + k * n[0], phi * w[1] + k * n[1],
+                                    phi * w[2] + k * n[2])
             self._walk_t = t_s
         return w
 
