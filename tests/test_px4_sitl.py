@@ -63,7 +63,7 @@ SIH_RATE_TUNE = {
 TEST_PARAMS = {
     # Test convenience, not flight behaviour: land at 1.2 m/s below MPC_LAND_ALT2 (default
     # 0.7 m/s), so each landing from 10 m takes about 10 s, not 14 s.
-    "MPC_LAND_SPEED": 1.2,
+    "MPC_LAND_SPEED": 1.2, "COM_DISARM_LAND": 1.0,  # and disarm 1 s after touch-down, not 2
     # ... and Return flies home at the altitude it is at (10 m) and descends there, where
     # PX4's defaults climb to 30 m first (RTL_DESCEND_ALT 30, RTL_RETURN_ALT 60 within
     # RTL_CONE_ANG's cone): 170 s for the Return test, not about 50 s.
@@ -388,8 +388,8 @@ def test_ground_station_through_px4_pauses_continues_and_lands(px4, tmp_path):
 
     async def scenario():
         task = await _in_phase(px4, tmp_path, 3.0)
-        t_pause = time.monotonic()
         pause = await asyncio.to_thread(gcs.command, 193, (0.0,), 191)
+        t_pause = time.monotonic()  # acknowledged: the stop began before this
         await asyncio.sleep(2.6 + 3.0)  # the stop (35/16 x 7 / 6 = 2.55 s), then held
         t_continue = time.monotonic()
         cont = await asyncio.to_thread(gcs.command, 193, (1.0,), 191)
@@ -407,7 +407,9 @@ def test_ground_station_through_px4_pauses_continues_and_lands(px4, tmp_path):
         rows = [{k: (v if k == "phase" else float(v)) for k, v in r.items()}
                 for r in csv.DictReader(f)]
     # paused: the reference held still and the vehicle came to rest on the circle; the
-    # stop (2.55 s) runs on PX4's clock, which may run slower than ours
+    # stop (2.55 s from the companion's handling of the command, before its ACK arrived
+    # here: the command's way through PX4's forwarding took up to 0.2 s on a loaded
+    # machine) runs on PX4's clock, which may run slower than ours
     a_pause = next(r["autopilot_t_s"] for r in rows if r["t_s"] >= t_pause)
     held = [r for r in rows if r["autopilot_t_s"] > a_pause + 2.7 and r["t_s"] < t_continue]
     assert len(held) > 200
