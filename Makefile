@@ -15,12 +15,9 @@ $(STAMP): pyproject.toml
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
 
-# Two workers, one test module each at a time (--dist loadfile keeps a module's fixtures
-# in one process): most tests fly the plant in real time, so they wait more than they
-# compute (9.8 min serial, 5.2 min on two workers on this 2-core machine).
 test: $(STAMP)
 	$(VENV)/bin/ruff check .
-	$(VENV)/bin/pytest -q -n 2 --dist loadfile
+	$(VENV)/bin/pytest -q
 
 # Real ArduCopter SITL (../shared/ardupilot-sitl/, or ARDUPILOT_SITL=path): real time,
 # one boot (~42 s) and a few short flights, under 15 minutes.

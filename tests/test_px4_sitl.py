@@ -456,14 +456,17 @@ def test_uploaded_plan_is_flown_where_it_is_on_the_map(px4, tmp_path):
     _report("uploaded .plan", s)
     assert s["result"] == "done", (s.get("error"), log[-5:])
     # THEN the companion used EKF2's own origin (within GPS noise of SIH's home) and the
-    # vehicle passed within 0.5 m of every waypoint at its place on the map
+    # vehicle passed within 0.5 m of every waypoint at its place on the map, 10 m above
+    # PX4's home (the plan's relative altitudes): where PX4 armed, the trace's first row,
+    # which after earlier flights is up to 0.5 m off EKF2's origin height (measured 0.38 m)
     lat0, lon0 = (float(x) for x in
                   next(line for line in log if "vehicle origin at " in line).split()[3:5])
     assert abs(lat0 - 47.397742) < 1e-5 and abs(lon0 - 8.545594) < 1e-5
     with open(s["trace"]) as f:
         pos = [(float(r["x_m"]), float(r["y_m"]), float(r["z_m"])) for r in csv.DictReader(f)]
+    home_z = pos[0][2]
     for lat, lon in PX4_DESK_WAYPOINTS:
-        w = ((lat - lat0) * M_PER_DEG_N, (lon - lon0) * M_PER_DEG_E, -10.0)
+        w = ((lat - lat0) * M_PER_DEG_N, (lon - lon0) * M_PER_DEG_E, home_z - 10.0)
         miss = min(math.dist(w, p) for p in pos)
         assert miss < 0.5, (w, miss)
 
