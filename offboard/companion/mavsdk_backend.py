@@ -125,8 +125,8 @@ class MavsdkIntake(TelemetryIntake):
     and ``rate_hz(name)`` are ``TelemetryIntake``'s; only the inputs (MAVSDK's types
     instead of MAVLink messages) differ."""
 
-    def _seen(self, name: str, local_s: float, sample_s: float, remote_s: float) -> None:
-        self.streams.setdefault(name, StreamStats()).seen(local_s, sample_s, remote_s)
+    def _seen(self, name: str, remote_s: float) -> None:
+        self.streams.setdefault(name, StreamStats()).seen(remote_s)
 
     def _mapped(self, timestamp_us: int, local_s: float) -> tuple[float, float]:
         """(local, autopilot) time of a sample stamped ``timestamp_us``."""
@@ -144,9 +144,9 @@ class MavsdkIntake(TelemetryIntake):
             self.rejected += 1
             return None
         remote = self.vehicle_now_s(local_s)
-        self._seen(POSE, local_s, local_s, remote)
+        self._seen(POSE, remote)
         self._p, self._v = vals[:3], vals[3:]
-        self._t_pose = self._rx_pose = local_s
+        self._rx_pose = local_s
         self._s_pose = remote
         return None  # the attitude stream ticks the loop (offboard.companion.telemetry)
 
@@ -157,7 +157,7 @@ class MavsdkIntake(TelemetryIntake):
             self.rejected += 1
             return None
         t, stamp = self._mapped(q.timestamp_us, local_s)
-        self._seen(ATTITUDE, local_s, t, stamp)
+        self._seen(ATTITUDE, stamp)
         self._q = q_normalize(vals)
         self._t_att, self._rx_att, self._s_att = t, local_s, stamp
         return self.state()
@@ -177,9 +177,9 @@ class MavsdkIntake(TelemetryIntake):
         if not all(map(math.isfinite, vals)):
             self.rejected += 1
             return
-        t, stamp = self._mapped(imu.timestamp_us, local_s)
-        self._seen(IMU, local_s, t, stamp)
-        self._t_imu, self._rx_imu = t, local_s
+        _, stamp = self._mapped(imu.timestamp_us, local_s)
+        self._seen(IMU, stamp)
+        self._rx_imu = local_s
         self._f_body = vals
 
 

@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass, field
 
 from offboard.control.rotation import q_normalize, q_rotate
 from offboard.control.thrust_model import G_M_S2
@@ -129,19 +128,15 @@ RATE_WINDOW_S = 1.0
 """The span of the autopilot's stamps over which a stream's rate is counted [s]."""
 
 
-@dataclass
 class StreamStats:
-    """Per-message receive statistics: arrival on the local monotonic clock, and the rate
-    per second of the autopilot's own clock (its stamps), counted over the last
-    ``RATE_WINDOW_S`` of them. A lockstep SITL slowed by a busy host (PX4 SITL at 0.8 x
-    real time under steal time: 125 Hz of positions arrived at 99 Hz) sends as many
+    """A stream's rate per second of the autopilot's own clock (its stamps), counted over
+    the last ``RATE_WINDOW_S`` of them. A lockstep SITL slowed by a busy host (PX4 SITL at
+    0.8 x real time under steal time: 125 Hz of positions arrived at 99 Hz) sends as many
     samples per second of its physics as ever; a link that loses samples shows in the
     stamps as much as in the arrivals."""
 
-    count: int = 0
-    last_local_s: float = -math.inf
-    last_sample_s: float = -math.inf  # the sample's own (mapped) time
-    _stamps: deque = field(default_factory=deque)  # the autopilot's stamps (s), last 1 s
+    def __init__(self) -> None:
+        self._stamps: deque[float] = deque()  # the autopilot's stamps (s), the last 1 s
 
     @property
     def rate_hz(self) -> float:
@@ -149,16 +144,14 @@ class StreamStats:
         span = st[-1] - st[0] if len(st) > 1 else 0.0
         return (len(st) - 1) / span if span > 0.0 else 0.0
 
-    def seen(self, local_s: float, sample_s: float, remote_s: float) -> None:
+    def seen(self, remote_s: float) -> None:
+        """One sample, stamped ``remote_s`` by the autopilot."""
         st = self._stamps
         if st and remote_s < st[-1]:
             st.clear()  # the autopilot's clock went back (a reboot): count afresh
         st.append(remote_s)
         while remote_s - st[0] > RATE_WINDOW_S:
             st.popleft()
-        self.count += 1
-        self.last_local_s = local_s
-        self.last_sample_s = sample_s
 
 
 class TelemetryIntake:
@@ -172,9 +165,7 @@ class TelemetryIntake:
         self._q: Quat | None = None
         self._w: Vec3 = ZERO3
         self._f_body: Vec3 | None = None
-        self._t_pose = -math.inf  # sample times (local clock, mapped from the stamps)
-        self._t_att = -math.inf
-        self._t_imu = -math.inf
+        self._t_att = -math.inf  # its sample time (local clock, mapped from the stamp)
         self._rx_pose = -math.inf  # arrival times (local clock) of the same samples
         self._rx_att = -math.inf
         self._rx_imu = -math.inf
@@ -185,7 +176,7 @@ class TelemetryIntake:
     def _stamp(self, name: str, remote_s: float, local_s: float) -> float:
         self.clock.update(remote_s, local_s)
         t = self.clock.to_local(remote_s)
-        self.streams.setdefault(name, StreamStats()).seen(local_s, t, remote_s)
+        self.streams.setdefault(name, StreamStats()).seen(remote_s)
         return t
 
     def handle(self, msg, local_s: float) -> VehicleState | None:
@@ -205,7 +196,7 @@ class TelemetryIntake:
             stamp = msg.time_boot_ms * 1e-3
             t = self._stamp(kind, stamp, local_s)
             self._p, self._v = vals[:3], vals[3:]
-            self._t_pose, self._rx_pose, self._s_pose = t, local_s, stamp
+            self._rx_pose, self._s_pose = local_s, stamp
             return None  # the attitude sample of the same tick runs the loop
         elif kind == "ATTITUDE_QUATERNION":
             vals = (msg.q1, msg.q2, msg.q3, msg.q4, msg.rollspeed, msg.pitchspeed, msg.yawspeed)
@@ -222,7 +213,7 @@ class TelemetryIntake:
             if not all(map(math.isfinite, vals)):
                 self.rejected += 1
                 return None
-            self._t_imu = self._stamp(kind, msg.time_usec * 1e-6, local_s)
+            self._stamp(kind, msg.time_usec * 1e-6, local_s)
             self._rx_imu = local_s
             self._f_body = vals[:3]
             return None

@@ -136,7 +136,6 @@ class Profile:
 
 
 
-
 def _position(key: str, doc: str) -> Field:
     return Field(key, VEC3, min=-POSITION_LIMIT_M, max=POSITION_LIMIT_M, unit="m", doc=doc)
 
