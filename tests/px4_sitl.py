@@ -154,13 +154,17 @@ class Px4Gcs:
         self.send(self.mav.heartbeat_encode(6, 8, 0, 0, 4))  # MAV_TYPE_GCS, INVALID
 
     def drain(self) -> None:
-        """Forget everything received so far (so the next message is fresh)."""
+        """Forget everything received so far (so the next message is fresh): what is queued
+        in the socket now, not what keeps streaming in."""
         self._pending.clear()
-        while True:
-            try:
+        self.sock.setblocking(False)  # with a timeout, recv waits for the next datagram
+        try:
+            while True:
                 self.sock.recv(65536)
-            except (TimeoutError, BlockingIOError):
-                return
+        except BlockingIOError:
+            pass
+        finally:
+            self.sock.settimeout(0.05)
 
     def recv_match(self, kinds: tuple[str, ...] | str, timeout_s: float = 5.0):
         kinds = (kinds,) if isinstance(kinds, str) else kinds
@@ -255,23 +259,24 @@ class Px4Gcs:
 
     def param(self, name: str) -> float:
         for _ in range(3):
+            self.drain()  # a PARAM_VALUE broadcast earlier is not the answer
             self.send(self.mav.param_request_read_encode(self.sitl.system_id, 1,
                                                          name.encode(), -1))
-            deadline = time.monotonic() + 2.0
-            while time.monotonic() < deadline:
-                v = self.recv_match("PARAM_VALUE", 0.5)
-                if v is not None and v.param_id == name:
-                    return _param_value(v)
+            v = self._param_value_msg(name, 2.0)
+            if v is not None:
+                return _param_value(v)
         pytest.fail(f"no PARAM_VALUE for {name}")
 
     def set_param(self, name: str, value: float) -> float:
-        """PARAM_SET until echoed; PX4 sends INT32 parameters byte-wise in the float."""
+        """PARAM_SET until PX4 reports the value; PX4 sends INT32 parameters byte-wise in
+        the float. A PARAM_VALUE with the old value may still arrive after the PARAM_SET
+        (the answer to a read, or PX4's broadcast of an earlier change): waited past."""
+        got = None
         for _ in range(3):
+            self.drain()
             self.send(self.mav.param_request_read_encode(self.sitl.system_id, 1,
                                                          name.encode(), -1))
-            cur = self.recv_match("PARAM_VALUE", 2.0)
-            while cur is not None and cur.param_id != name:
-                cur = self.recv_match("PARAM_VALUE", 2.0)
+            cur = self._param_value_msg(name, 2.0)
             if cur is None:
                 continue
             ptype = cur.param_type
@@ -280,13 +285,21 @@ class Px4Gcs:
             self.send(self.mav.param_set_encode(self.sitl.system_id, 1, name.encode(), wire,
                                                 ptype))
             deadline = time.monotonic() + 2.0
-            while time.monotonic() < deadline:
-                v = self.recv_match("PARAM_VALUE", 0.5)
-                if v is not None and v.param_id == name:
-                    got = _param_value(v)
-                    assert math.isclose(got, value, rel_tol=1e-6, abs_tol=1e-6), (name, got)
+            while (v := self._param_value_msg(name, deadline - time.monotonic())) is not None:
+                got = _param_value(v)
+                if math.isclose(got, value, rel_tol=1e-6, abs_tol=1e-6):
                     return got
-        pytest.fail(f"no PARAM_VALUE for {name} after PARAM_SET")
+        pytest.fail(f"PX4 did not take {name} = {value:g} (PARAM_SET three times; "
+                    f"last reported {got})")
+
+    def _param_value_msg(self, name: str, timeout_s: float):
+        """The next PARAM_VALUE of ``name`` within ``timeout_s``, or None."""
+        deadline = time.monotonic() + timeout_s
+        while (left := deadline - time.monotonic()) > 0:
+            v = self.recv_match("PARAM_VALUE", left)
+            if v is not None and v.param_id == name:
+                return v
+        return None
 
 
 def _param_value(v) -> float:
