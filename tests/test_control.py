@@ -55,7 +55,8 @@ from offboard.control.rotation import (
     tilt_angle_rad,
 )
 from offboard.control.thrust_model import G_M_S2, ThrustModel
-from offboard.control.translational import TrackingController, limit_thrust_vector
+from offboard.control.translational import Drag, TrackingController, limit_thrust_vector
+from offboard.trajectory.circle import Circle
 from offboard.types import IDENTITY_Q, ZERO3, Reference, VehicleState
 from sitl_plant.physics import load_vehicle
 
@@ -747,6 +748,40 @@ def test_flatness_rates_match_finite_difference_of_desired_attitude(
     _, xb, yb = desired_attitude(zb, yaw)
     w = flatness_rates(f, MASS_KG, jerk, yaw_rate, xb, yb, zb, yaw)
     assert close(w, body_rates_by_finite_difference(q_of_t), 1e-4)
+
+
+@pytest.mark.parametrize("controller", ["proposed", "tc_eso"])
+def test_rate_feed_forward_follows_the_turning_drag_compensation(controller):
+    # GIVEN a known drag D(v) = -(1.0 + 0.05 |v|) v and the vehicle exactly on a 0.5 g
+    #       circle (R 10 m, 7 m/s, cruise), level with the thrust direction (26) asks for:
+    #       z_B(t) along m (g e3 - a_r(t)) + D(v_r(t)), the observer's own part zero
+    drag = Drag(1.0, 0.05)
+    circle = Circle((0.0, 0.0, -10.0), 10.0, 7.0, 3.0, 9.0)
+    t0 = 6.0
+
+    def thrust_at(t):
+        r = circle.sample(t)
+        d = drag.force_n(r.velocity_m_s)
+        return (-MASS_KG * r.acceleration_m_s2[0] + d[0],
+                -MASS_KG * r.acceleration_m_s2[1] + d[1],
+                MASS_KG * (G_M_S2 - r.acceleration_m_s2[2]) + d[2])
+
+    def q_of_t(t):
+        th = thrust_at(t)
+        f = math.sqrt(dot(th, th))
+        return desired_attitude(tuple(c / f for c in th), circle.sample(t).yaw_rad)[0]
+
+    ref = circle.sample(t0)
+    state = VehicleState(t0, ref.position_m, ref.velocity_m_s, ref.acceleration_m_s2,
+                         q_of_t(t0), ZERO3)
+    ctrl = make_position_controller(controller, CFG, MASS_KG, THRUST_MODEL, drag)
+    sp = ctrl.update(state, ref, DT_OUTER_S)
+    # THEN the commanded body rates are the rate of that direction (central difference of
+    # q_d(t)), which turns with the drag compensation as well as with the jerk (0.65 rad/s
+    # here; from the jerk alone the feed-forward gave 0.26)
+    expected = body_rates_by_finite_difference(lambda t: q_of_t(t0 + t))
+    assert math.hypot(*expected) > 0.5
+    assert close(sp.body_rates_rad_s, expected, 2e-3)
 
 
 def test_flatness_rates_without_thrust_returns_yaw_rate_only():

@@ -18,7 +18,8 @@ One ``update(state, reference, dt)`` per new position sample (250 Hz default):
    autopilot slew-limits rate targets (ArduPilot), the vector is first low-passed
    (``attitude.CommandLowPass``: not in the paper, whose inner loop is unshaped);
 4. desired attitude (27)-(29) from ``z_Bd`` and the reference heading;
-5. reference body rates ``w_r`` from the reference jerk (flatness);
+5. reference body rates ``w_r`` from the reference jerk (flatness), and from the rate of
+   the known drag at the reference velocity;
 6. tilt-prioritized rate setpoint (32)-(35) (``attitude.rate_setpoint``).
 """
 
@@ -53,6 +54,19 @@ class Drag:
         if self.quadratic_n_s2_m2:
             k += self.quadratic_n_s2_m2 * math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
         return (-k * v[0], -k * v[1], -k * v[2])
+
+    def rate_n_s(self, v: Vec3, a: Vec3) -> Vec3:
+        """``d/dt D(v)`` [N/s] at velocity ``v`` and acceleration ``a``:
+        ``-(k + c |v|) a - c (v . a / |v|) v``."""
+        k = self.linear_n_s_m
+        c = self.quadratic_n_s2_m2
+        va = 0.0
+        if c:
+            speed = math.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+            k += c * speed
+            if speed > 1e-9:
+                va = c * (v[0] * a[0] + v[1] * a[1] + v[2] * a[2]) / speed
+        return (-k * a[0] - va * v[0], -k * a[1] - va * v[1], -k * a[2] - va * v[2])
 
 
 NO_DRAG = Drag()
@@ -180,7 +194,16 @@ class TrackingController:
         f_d, zx, zy, zz = limit_thrust_vector(tx, ty, tz, g.max_tilt_rad, f_min, tm.max_thrust_n)
         z_bd = (zx, zy, zz)
         q_d, xb, yb = desired_attitude(z_bd, ref.yaw_rad)  # (27)-(29)
-        w_r = flatness_rates(f_d, m, ref.jerk_m_s3, ref.yaw_rate_rad_s, xb, yb, z_bd, ref.yaw_rad)
+        jerk = ref.jerk_m_s3
+        if known:
+            # (26) holds D(v_r), which turns with the reference's acceleration: its rate
+            # belongs in the feed-forward as the jerk's does (f z_B' = -m j + D(v_r)').
+            # On SIH's 0.5 g circle (1 N s/m, 7 m/s) it is 4.9 N/s beside m j's 3.4:
+            # without it the circle was flown 2.5 cm inside (on real PX4 SITL and on the
+            # plant alike; plant RMSE 0.021 -> 0.013 m).
+            dd = self.drag.rate_n_s(vr, ar)
+            jerk = (jerk[0] - dd[0] * inv_m, jerk[1] - dd[1] * inv_m, jerk[2] - dd[2] * inv_m)
+        w_r = flatness_rates(f_d, m, jerk, ref.yaw_rate_rad_s, xb, yb, z_bd, ref.yaw_rad)
         w_cmd = rate_setpoint(q, q_d, w_r, self.att)  # (32)-(35)
         u = tm.to_normalized(f_d)
         self._f_applied = tm.to_newtons(u)
