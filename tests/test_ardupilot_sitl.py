@@ -89,8 +89,8 @@ async def _in_track(sitl: ArduPilotSitl, tmp_path: Path, after_s: float | Callab
 
 
 def _into_transfer(line: str) -> float:
-    """From "take-off: climb C s, transfer T s ...": half a second into the transfer (a
-    transfer lasts at least 1 s, however near the start the vehicle stands)."""
+    """From "take-off: climb C s, transfer T s ...": half a second into the transfer (the
+    circle's start is its radius from the take-off: a transfer of a few seconds)."""
     return float(line.split("climb ")[1].split()[0]) + 0.5
 
 

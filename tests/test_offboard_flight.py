@@ -152,7 +152,8 @@ CTRL_C_CASES = {
     "prime": ("phase prime", ["prime", "aborted"]),
     "lift-off": ("lift-off: level", ["takeoff", "land", "done"]),
     "take-off climb": ("takeoff reference", ["takeoff", "hover", "land", "done"]),
-    # half a second after the climb ("take-off: climb C s, transfer T s ...", T >= 1 s)
+    # half a second after the climb ("take-off: climb C s, transfer T s ...", T >= 1 s; the
+    # hover 3 m north of the take-off, so that there is a transfer)
     "take-off transfer": ("take-off: climb", ["takeoff", "hover", "land", "done"]),
     "track": ("phase track", ["track", "hover", "land", "done"]),
     "final hover": ("phase hover", ["hover", "hover", "land", "done"]),
@@ -167,6 +168,9 @@ def test_ctrl_c_answers_in_every_phase(tmp_path, flavor, case):
     # GIVEN a flight in the phase of ``case``
     marker, tail = CTRL_C_CASES[case]
     plant = Plant(flavor, tmp_path)
+    if case == "take-off transfer":
+        plant.profile.write_text(PROFILE.replace("position_m = [0.0, 0.0, -2.5]",
+                                                 "position_m = [3.0, 0.0, -2.5]"))
 
     async def scenario():
         task = asyncio.create_task(fly(plant.args(), log=plant.log))

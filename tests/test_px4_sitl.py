@@ -387,13 +387,14 @@ def test_ground_station_through_px4_pauses_continues_and_lands(px4, tmp_path):
     gcs = _gcs(px4)
 
     async def scenario():
-        task = await _in_phase(px4, tmp_path, 3.0)
+        task = await _in_phase(px4, tmp_path, 0.0)
+        # (waits on PX4's clock: its SITL ran at 0.55-0.95 x real time on a loaded machine)
+        t_pause = await _until_px4(gcs, 4.0)  # at 7 m/s (the ramp up takes 3 s)
         pause = await asyncio.to_thread(gcs.command, 193, (0.0,), 191)
-        t_pause = time.monotonic()  # acknowledged: the stop began before this
-        await asyncio.sleep(2.6 + 3.0)  # the stop (35/16 x 7 / 6 = 2.55 s), then held
-        t_continue = time.monotonic()
+        # the stop (35/16 x 7 / 6 = 2.55 s), then held 3 s
+        t_continue = await _until_px4(gcs, 2.6 + 3.0, t_pause)
         cont = await asyncio.to_thread(gcs.command, 193, (1.0,), 191)
-        await asyncio.sleep(3.0)
+        await _until_px4(gcs, 3.0, t_continue)
         land = await asyncio.to_thread(gcs.command, 21, (), 191)
         return (pause, cont, land), (t_pause, t_continue), await task
 
@@ -406,15 +407,27 @@ def test_ground_station_through_px4_pauses_continues_and_lands(px4, tmp_path):
     with open(s["trace"]) as f:
         rows = [{k: (v if k == "phase" else float(v)) for k, v in r.items()}
                 for r in csv.DictReader(f)]
-    # paused: the reference held still and the vehicle came to rest on the circle; the
-    # stop (2.55 s from the companion's handling of the command, before its ACK arrived
-    # here: the command's way through PX4's forwarding took up to 0.2 s on a loaded
-    # machine) runs on PX4's clock, which may run slower than ours
-    a_pause = next(r["autopilot_t_s"] for r in rows if r["t_s"] >= t_pause)
-    held = [r for r in rows if r["autopilot_t_s"] > a_pause + 2.7 and r["t_s"] < t_continue]
-    assert len(held) > 200
-    assert max(math.hypot(r["ref_vx_m_s"], r["ref_vy_m_s"]) for r in held) < 1e-6
-    assert math.hypot(held[-1]["vx_m_s"], held[-1]["vy_m_s"]) < 0.3, held[-1]
+    # paused: the reference came to rest within the stop's 35/16 x 7 / 6 = 2.55 s from the
+    # companion's handling of the command (the reference's speed starting to fall) and
+    # stayed there until the continue was sent, and the vehicle came to rest on the
+    # circle. All on PX4's clock (its stamps in the trace; the commands sent at the
+    # ground station's newest ATTITUDE): PX4 SITL ran at 0.55-0.95 x real time here,
+    # changing within seconds, and the commands' way through PX4's forwarding took up to
+    # 0.2 s on a loaded machine.
+    stop = _first_slowing(r for r in rows if r["autopilot_t_s"] >= t_pause)
+    assert stop["autopilot_t_s"] < t_pause + 0.5, (stop, t_pause)
+    after = [r for r in rows if r["autopilot_t_s"] > stop["autopilot_t_s"]]
+    rest = next(i for i, r in enumerate(after) if _ref_speed(r) < 1e-9)
+    resume = next(i for i in range(rest, len(after)) if _ref_speed(after[i]) > 1e-9)
+    assert after[rest]["autopilot_t_s"] - stop["autopilot_t_s"] < 2.6, after[rest]
+    assert after[resume]["autopilot_t_s"] >= t_continue - 0.05, (after[resume], t_continue)
+    held = after[rest:resume]
+    # (at rest by its position: EKF2's velocity is off the position's rate by a bias of
+    # 0.1-0.3 m/s for seconds after fast flight, and read 0.32 m/s here)
+    last_s = [r for r in held if r["autopilot_t_s"] >= held[-1]["autopilot_t_s"] - 1.0]
+    assert held[-1]["autopilot_t_s"] - last_s[0]["autopilot_t_s"] > 0.9, len(held)
+    moved = math.hypot(last_s[-1]["x_m"] - last_s[0]["x_m"], last_s[-1]["y_m"] - last_s[0]["y_m"])
+    assert moved < 0.1, moved  # m in the hold's last second
     # landed: the operator's stop (brake, hover) then PX4's LAND
     assert [p for _, p, _ in s["transitions"]][-3:] == ["hover", "land", "done"]
 
@@ -428,6 +441,39 @@ def test_ground_station_through_px4_pauses_continues_and_lands(px4, tmp_path):
 PX4_DESK_WAYPOINTS = [(47.3979219, 8.545594), (47.3979219, 8.5458589), (47.397742, 8.5458589)]
 M_PER_DEG_N = 6370064.34 * math.pi / 180.0
 M_PER_DEG_E = 4325243.67 * math.pi / 180.0
+
+
+def _px4_now_s(gcs: Px4Gcs) -> float:
+    """PX4's clock now (s since its boot): the next ATTITUDE on the GCS link, the socket's
+    backlog dropped first."""
+    return gcs.fresh("ATTITUDE").time_boot_ms * 1e-3
+
+
+async def _until_px4(gcs: Px4Gcs, wait_s: float, since_s: float | None = None) -> float:
+    """Until ``wait_s`` of PX4's clock have passed since ``since_s`` (PX4's time; default
+    now); returns PX4's time then."""
+    t0 = await asyncio.to_thread(_px4_now_s, gcs) if since_s is None else since_s
+    while True:
+        now = await asyncio.to_thread(_px4_now_s, gcs)
+        if now >= t0 + wait_s:
+            return now
+        await asyncio.sleep(0.05)
+
+
+def _ref_speed(row: dict) -> float:
+    return math.hypot(row["ref_vx_m_s"], row["ref_vy_m_s"])
+
+
+def _first_slowing(rows) -> dict:
+    """The first trace row whose reference speed is below the row before's (the speed
+    ramps up, cruises, then a stop ramps it down)."""
+    prev = None
+    for r in rows:
+        speed = _ref_speed(r)
+        if prev is not None and speed < prev - 1e-6:
+            return r
+        prev = speed
+    pytest.fail("the reference never slowed down")
 
 
 def test_uploaded_plan_is_flown_where_it_is_on_the_map(px4, tmp_path):

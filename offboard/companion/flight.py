@@ -96,6 +96,9 @@ class Phase(StrEnum):
 ENDED = (Phase.DONE, Phase.FAILSAFE, Phase.YIELDED, Phase.FAILED, Phase.ABORTED,
          Phase.CHECKED)
 FLYING = (Phase.OFFBOARD, Phase.TAKEOFF, Phase.TRACK, Phase.HOVER)
+TRANSFER_MIN_M = 0.1
+"""Take-off: a start this near (m) above the lift-off point is reached by the climb and the
+hover before the track; no transfer leg (it would hover 1 s in place)."""
 TRACE_COLUMNS = (
     "t_s", "autopilot_t_s", "phase",
     "ref_x_m", "ref_y_m", "ref_z_m", "ref_vx_m_s", "ref_vy_m_s", "ref_vz_m_s",
@@ -351,15 +354,17 @@ class FlightManager:
         state = s.intake.state()
         start = self.trajectory.sample(0.0)
         climb = (state.position_m[0], state.position_m[1], start.position_m[2])
-        legs = (Transfer(state.position_m, climb, self.opt.takeoff_speed_m_s,
-                         self.opt.takeoff_accel_m_s2, start.yaw_rad),
-                Transfer(climb, start.position_m, self.opt.takeoff_speed_m_s,
-                         self.opt.takeoff_accel_m_s2, start.yaw_rad),
-                Hover(start.position_m, 1.0, start.yaw_rad))
+        away_m = math.dist(climb, start.position_m)
+        legs = [Transfer(state.position_m, climb, self.opt.takeoff_speed_m_s,
+                         self.opt.takeoff_accel_m_s2, start.yaw_rad)]
+        if away_m > TRANSFER_MIN_M:  # (a transfer lasts at least 1 s, however short)
+            legs.append(Transfer(climb, start.position_m, self.opt.takeoff_speed_m_s,
+                                 self.opt.takeoff_accel_m_s2, start.yaw_rad))
+        transfer_s = legs[1].duration_s if len(legs) > 1 else 0.0
+        legs.append(Hover(start.position_m, 1.0, start.yaw_rad))
         self.log(f"take-off: climb {legs[0].duration_s:.2f} s, transfer "
-                 f"{legs[1].duration_s:.2f} s to the start "
-                 f"{math.dist(climb, start.position_m):.1f} m away, hover 1 s")
-        takeoff = Chain(list(legs))
+                 f"{transfer_s:.2f} s to the start {away_m:.1f} m away, hover 1 s")
+        takeoff = Chain(legs)
         end = self.trajectory.sample(self.trajectory.duration_s + 1.0)
         for phase, ref in ((Phase.TAKEOFF, takeoff), (Phase.TRACK, self.trajectory),
                            (Phase.HOVER, Hover(end.position_m, self.opt.hover_s,
