@@ -73,6 +73,14 @@ class Plant:
     def saw(self, text: str) -> bool:
         return any(text in line for line in self.lines)
 
+    def status(self) -> str:
+        """The plant process's state, for a failure message: running, or its exit code and
+        the end of what it printed."""
+        code = self.proc.poll()
+        if code is None:
+            return "the plant is running"
+        return f"the plant exited with {code}: {self.proc.stderr.read().decode()[-1500:]}"
+
     def stop(self) -> None:
         if self.proc.poll() is None:
             self.proc.send_signal(signal.SIGINT)
@@ -87,10 +95,17 @@ def _run(coro, timeout_s: float = 90.0):
     return asyncio.run(asyncio.wait_for(coro, timeout_s))
 
 
-async def _when(plant: Plant, text: str, timeout_s: float = 40.0) -> None:
+async def _when(plant: Plant, text: str, timeout_s: float = 40.0,
+                task: asyncio.Task | None = None) -> None:
+    """Until the flight's log has a line with ``text``; fails after ``timeout_s``, or as
+    soon as ``task`` (the flight) has ended without it."""
     deadline = time.monotonic() + timeout_s
     while not plant.saw(text):
-        assert time.monotonic() < deadline, f"never saw {text!r}: {plant.lines[-5:]}"
+        if task is not None and task.done():
+            raise AssertionError(f"the flight ended before {text!r}: "
+                                 f"{task.exception() or task.result()}; {plant.status()}")
+        assert time.monotonic() < deadline, \
+            f"never saw {text!r}: {plant.lines[-5:]}; {plant.status()}"
         await asyncio.sleep(0.05)
 
 

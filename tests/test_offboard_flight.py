@@ -174,7 +174,7 @@ def test_ctrl_c_answers_in_every_phase(tmp_path, flavor, case):
 
     async def scenario():
         task = asyncio.create_task(fly(plant.args(), log=plant.log))
-        await _when(plant, marker)
+        await _when(plant, marker, task=task)
         if case == "take-off transfer":
             line = next(x for x in plant.lines if marker in x)
             await asyncio.sleep(float(line.split("climb ")[1].split()[0]) + 0.5)

@@ -97,8 +97,8 @@ ENDED = (Phase.DONE, Phase.FAILSAFE, Phase.YIELDED, Phase.FAILED, Phase.ABORTED,
          Phase.CHECKED)
 FLYING = (Phase.OFFBOARD, Phase.TAKEOFF, Phase.TRACK, Phase.HOVER)
 TRANSFER_MIN_M = 0.1
-"""Take-off: a start this near (m) above the lift-off point is reached by the climb and the
-hover before the track; no transfer leg (it would hover 1 s in place)."""
+"""Take-off: a start this near (m) to the point above the lift-off is the climb's end; no
+transfer leg (it would hover 1 s in place before the hover)."""
 TRACE_COLUMNS = (
     "t_s", "autopilot_t_s", "phase",
     "ref_x_m", "ref_y_m", "ref_z_m", "ref_vx_m_s", "ref_vy_m_s", "ref_vz_m_s",
@@ -355,6 +355,8 @@ class FlightManager:
         start = self.trajectory.sample(0.0)
         climb = (state.position_m[0], state.position_m[1], start.position_m[2])
         away_m = math.dist(climb, start.position_m)
+        if away_m <= TRANSFER_MIN_M:
+            climb = start.position_m  # the climb ends there: no step into the hover
         legs = [Transfer(state.position_m, climb, self.opt.takeoff_speed_m_s,
                          self.opt.takeoff_accel_m_s2, start.yaw_rad)]
         if away_m > TRANSFER_MIN_M:  # (a transfer lasts at least 1 s, however short)
