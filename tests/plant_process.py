@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import math
 import signal
 import subprocess
 import sys
@@ -89,6 +90,11 @@ class Plant:
             except subprocess.TimeoutExpired:
                 self.proc.kill()
                 self.proc.wait()
+
+
+def horizontal_rmse_m(rmse: dict) -> float:
+    """RMS over both horizontal axes of a flight summary's per-axis RMSEs (m)."""
+    return math.sqrt((rmse["x"] ** 2 + rmse["y"] ** 2) / 2.0)
 
 
 def _run(coro, timeout_s: float = 90.0):

@@ -32,6 +32,7 @@ from pymavlink import mavutil
 from offboard.companion.app import FlyArgs, fly, free_tcp_port, free_udp_port
 from offboard.mission.upload import upload_file
 from tests.ardupilot_sitl import ArduPilotSitl, ground_hits, hit_speed_m_s
+from tests.plant_process import horizontal_rmse_m
 
 pytestmark = pytest.mark.ardupilot_sitl
 
@@ -384,18 +385,13 @@ def test_bundled_plant_agrees_with_real_sitl(sitl, tmp_path, profile, configure)
     ratios = {a: s["rmse_m"][a] / real[a] for a in "xy"}
     # one flight on each side: the horizontal RMSE (both axes, the same circle a quarter
     # lap apart) carries less of each flight's own spread than either axis alone
-    ratio = _horizontal_rmse_m(s["rmse_m"]) / _horizontal_rmse_m(real)
+    ratio = horizontal_rmse_m(s["rmse_m"]) / horizontal_rmse_m(real)
     print(f"\n{profile} configure={configure}: real SITL rmse x/y {real['x']:.3f}/"
           f"{real['y']:.3f}, plant {s['rmse_m']['x']:.3f}/{s['rmse_m']['y']:.3f}, ratio x/y "
           f"{ratios['x']:.2f}/{ratios['y']:.2f}, horizontal {ratio:.2f}")
     # THEN the plant's horizontal tracking error is within 1.5 x of the real autopilot's,
     # either way
     assert 1 / 1.5 <= ratio <= 1.5, (ratio, ratios)
-
-
-def _horizontal_rmse_m(rmse: dict) -> float:
-    """RMS over both horizontal axes of per-axis RMSEs (m)."""
-    return math.sqrt((rmse["x"] ** 2 + rmse["y"] ** 2) / 2.0)
 
 
 # -- the pilot's ground station (serial 1) ------------------------------------------------

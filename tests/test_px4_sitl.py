@@ -31,6 +31,7 @@ import pytest
 
 from offboard.companion.app import FlyArgs, fly, free_udp_port
 from offboard.mission.upload import upload_file
+from tests.plant_process import horizontal_rmse_m
 from tests.px4_sitl import (
     MAV_MODE_FLAG_SAFETY_ARMED,
     MAV_STATE_CRITICAL,
@@ -556,7 +557,7 @@ def test_bundled_plant_agrees_with_real_px4(px4, tmp_path, profile):
     ratios = {a: s["rmse_m"][a] / real[a] for a in "xy"}
     # one flight on each side: the horizontal RMSE (both axes, the same circle a quarter
     # lap apart) carries less of each flight's own spread than either axis alone
-    ratio = _horizontal_rmse_m(s["rmse_m"]) / _horizontal_rmse_m(real)
+    ratio = horizontal_rmse_m(s["rmse_m"]) / horizontal_rmse_m(real)
     print(f"\n{profile}: real PX4 SITL rmse x/y {real['x']:.3f}/{real['y']:.3f}, plant "
           f"{s['rmse_m']['x']:.3f}/{s['rmse_m']['y']:.3f}, ratio x/y "
           f"{ratios['x']:.2f}/{ratios['y']:.2f}, horizontal {ratio:.2f}")
@@ -564,11 +565,6 @@ def test_bundled_plant_agrees_with_real_px4(px4, tmp_path, profile):
     # autopilot's
     low, high = PLANT_AGREEMENT[profile]
     assert low <= ratio <= high, (ratio, ratios)
-
-
-def _horizontal_rmse_m(rmse: dict) -> float:
-    """RMS over both horizontal axes of per-axis RMSEs (m)."""
-    return math.sqrt((rmse["x"] ** 2 + rmse["y"] ** 2) / 2.0)
 
 
 def test_mavsdk_backend_flies_real_px4(px4, tmp_path):

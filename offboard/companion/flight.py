@@ -355,14 +355,14 @@ class FlightManager:
         start = self.trajectory.sample(0.0)
         climb = (state.position_m[0], state.position_m[1], start.position_m[2])
         away_m = math.dist(climb, start.position_m)
-        if away_m <= TRANSFER_MIN_M:
-            climb = start.position_m  # the climb ends there: no step into the hover
-        legs = [Transfer(state.position_m, climb, self.opt.takeoff_speed_m_s,
-                         self.opt.takeoff_accel_m_s2, start.yaw_rad)]
-        if away_m > TRANSFER_MIN_M:  # (a transfer lasts at least 1 s, however short)
-            legs.append(Transfer(climb, start.position_m, self.opt.takeoff_speed_m_s,
-                                 self.opt.takeoff_accel_m_s2, start.yaw_rad))
-        transfer_s = legs[1].duration_s if len(legs) > 1 else 0.0
+        speed, accel = self.opt.takeoff_speed_m_s, self.opt.takeoff_accel_m_s2
+        if away_m <= TRANSFER_MIN_M:  # the climb ends at the start: no step into the hover
+            legs = [Transfer(state.position_m, start.position_m, speed, accel, start.yaw_rad)]
+            transfer_s = 0.0
+        else:  # (a transfer lasts at least 1 s, however short)
+            legs = [Transfer(state.position_m, climb, speed, accel, start.yaw_rad),
+                    Transfer(climb, start.position_m, speed, accel, start.yaw_rad)]
+            transfer_s = legs[1].duration_s
         legs.append(Hover(start.position_m, 1.0, start.yaw_rad))
         self.log(f"take-off: climb {legs[0].duration_s:.2f} s, transfer "
                  f"{transfer_s:.2f} s to the start {away_m:.1f} m away, hover 1 s")
