@@ -17,7 +17,7 @@ import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
-from offboard.companion.app import fly
+from offboard.companion.app import fly, free_udp_port
 from tests.plant_process import PROFILE, Plant, _run, _when
 
 
@@ -349,3 +349,70 @@ def test_bad_controller_output_is_never_sent_and_holds(px4_plant, monkeypatch, f
         assert all(map(math.isfinite, (m.body_roll_rate, m.body_pitch_rate,
                                        m.body_yaw_rate, m.thrust)))
     assert sent > 250
+
+
+@pytest.mark.parametrize("wait", ["connect", "checks"])
+def test_ctrl_c_while_waiting_for_the_autopilot_stops_at_once(tmp_path, wait):
+    # GIVEN the companion waiting for the autopilot: for its HEARTBEAT (nothing on the
+    #       port), or in its checks (ArduPilot's EKF reports ready only after 60 s)
+    plant = Plant("ardupilot", tmp_path, extra=("--ekf-delay-s", "60"))
+    args = plant.args()
+    if wait == "connect":
+        plant.stop()
+        args = dataclasses.replace(args, connect=f"udpin://127.0.0.1:{free_udp_port()}")
+    marker = "waiting up to" if wait == "connect" else "waiting for the autopilot:"
+
+    async def scenario():
+        task = asyncio.create_task(fly(args, log=plant.log))
+        await _when(plant, marker, task=task)
+        # WHEN the operator presses Ctrl-C once
+        os.kill(os.getpid(), signal.SIGINT)
+        pressed = time.monotonic()
+        s = await task
+        return time.monotonic() - pressed, s
+
+    try:
+        took_s, s = _run(scenario())
+    finally:
+        plant.stop()
+    # THEN the wait ends and so does the flight: ABORTED where it was, nothing armed or
+    #      streamed (measured 2-20 ms from the signal to fly's return on this machine; the
+    #      bound leaves room for a loaded one)
+    phases = [p for _, p, _ in s["transitions"]]
+    assert s["result"] == "aborted", s["transitions"]
+    assert s["transitions"][-1][2] == f"operator stop in {wait}"
+    assert "prime" not in phases and "arm" not in phases
+    assert took_s < 0.25, took_s
+    assert plant.saw(f"Ctrl-C: stopping: nothing armed yet (in {wait})")
+
+
+def test_third_ctrl_c_exits_without_waiting_for_the_holds_answer(px4_plant):
+    # GIVEN a flight in TRACK stopped by a first Ctrl-C, then the autopilot frozen (SIGSTOP:
+    #       no answer will come) and a second Ctrl-C (the hold commanded, its ACK awaited
+    #       with retries: about 3 s)
+    async def scenario():
+        task = asyncio.create_task(fly(px4_plant.args(), log=px4_plant.log))
+        await _when(px4_plant, "phase track", task=task)
+        os.kill(os.getpid(), signal.SIGINT)
+        await _when(px4_plant, "operator stop", task=task)
+        px4_plant.proc.send_signal(signal.SIGSTOP)
+        try:
+            os.kill(os.getpid(), signal.SIGINT)
+            await _when(px4_plant, "Ctrl-C again", task=task)
+            await asyncio.sleep(0.2)
+            # WHEN the operator presses Ctrl-C a third time
+            os.kill(os.getpid(), signal.SIGINT)
+            pressed = time.monotonic()
+            s = await task
+            return time.monotonic() - pressed, s
+        finally:
+            px4_plant.proc.send_signal(signal.SIGCONT)
+
+    took_s, s = _run(scenario())
+    # THEN the companion exits at once (measured 2-20 ms), the flight ended in the
+    #      failsafe the second press began, and no hold was confirmed
+    assert took_s < 0.25, took_s
+    assert s["result"] == "failsafe", s["transitions"]
+    assert s["transitions"][-1][2] == "operator asked for hold"
+    assert px4_plant.saw("Ctrl-C a third time: exiting now")
+    assert not px4_plant.saw("autopilot hold commanded")

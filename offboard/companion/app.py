@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from offboard.companion.flight import (
+    PRE_ARM,
     TRACE_COLUMNS,
     FlightError,
     FlightManager,
@@ -153,7 +154,8 @@ async def fly(args: FlyArgs, log=print) -> dict[str, Any]:
                 args.connect, args.startup_timeout_s, log, system_id=args.system_id,
                 component_id=MAV_COMP_ID_ONBOARD_COMPUTER, signing=signing,
                 on_message=on_message)
-            session = VehicleSession(link.send, tlog=tlog)
+            session = VehicleSession(link.send, tlog=tlog,
+                                     own_ids=(args.system_id, MAV_COMP_ID_ONBOARD_COMPUTER))
             holder["s"] = session
         session.start_heartbeat()
         if args.gcs_connect is not None:
@@ -208,13 +210,20 @@ async def fly(args: FlyArgs, log=print) -> dict[str, Any]:
         def on_sigint() -> None:
             nonlocal interrupts
             interrupts += 1
-            if interrupts == 1:
+            if interrupts == 1 and manager.phase in PRE_ARM:
+                log(f"Ctrl-C: stopping: nothing armed yet (in {manager.phase.value})")
+                manager.request_land()
+            elif interrupts == 1:
                 log("Ctrl-C: stopping: hover where the vehicle is and land (again: autopilot "
                     "hold now)")
                 manager.request_land()
-            else:
-                log("Ctrl-C again: handing over to the autopilot's hold")
+            elif interrupts == 2:
+                log("Ctrl-C again: handing over to the autopilot's hold (a third time: exit "
+                    "at once)")
                 manager.request_hold()
+            else:
+                log("Ctrl-C a third time: exiting now, waiting for no answer")
+                manager.abandon()
 
         with contextlib.suppress(NotImplementedError, RuntimeError):
             loop.add_signal_handler(signal.SIGINT, on_sigint)
@@ -240,6 +249,9 @@ async def fly(args: FlyArgs, log=print) -> dict[str, Any]:
                 if session.status.armed:
                     # e.g. GUID_TIMEOUT back to 3 s while the vehicle flies on: unsafe
                     log("parameters not restored: the vehicle is still armed")
+                    summary["params_restored"] = False
+                elif manager.abandoned:
+                    log("parameters not restored: the operator exited at once")
                     summary["params_restored"] = False
                 else:
                     failed = await restore_params(session, changes, log)

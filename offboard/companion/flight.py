@@ -11,12 +11,19 @@ else changed the mode: stop streaming at once, do nothing else), ``FAILED`` (a c
 or command refused; nothing was armed, or the vehicle is handed to the autopilot's hold)
 and ``ABORTED`` (the operator stopped before lift-off: disarmed if it was armed).
 
+A terminal phase (``ENDED``) is final: ``_enter`` out of one raises :class:`FlightEnded`,
+which stops the sequence where it is (a failsafe or yield from the guard task ends the
+flight while the sequence awaits something), and no command is sent after it.
+
 The operator's stop (:meth:`FlightManager.request_land`, the first Ctrl-C) is answered in
-every phase within one 10 ms poll: before arming the flight ends ABORTED; armed on the
+every phase: waiting for the autopilot (CONNECT, CHECKS) the wait is cancelled and the
+flight ends ABORTED at once (not while parameters are written: right after); from PRIME
+on within one 10 ms poll: before arming the flight ends ABORTED; armed on the
 ground it disarms; during lift-off the autopilot lands; in a take-off leg, the track or
 the final hover the current leg ends and the vehicle brakes to rest from where it is
 (:class:`~offboard.trajectory.transfer.Brake`), hovers there and lands. The second Ctrl-C
-(:meth:`FlightManager.request_hold`) hands over to the autopilot's hold at once. A ground
+(:meth:`FlightManager.request_hold`) hands over to the autopilot's hold at once, its
+answer awaited; the third (:meth:`FlightManager.abandon`) exits at once. A ground
 station's commands (``offboard.companion.ground``) call :meth:`~FlightManager.pause`,
 :meth:`~FlightManager.resume`, :meth:`~FlightManager.ground_land` (the operator's stop) and
 :meth:`~FlightManager.ground_return` (brake, back above the launch point, land); every leg
@@ -95,6 +102,9 @@ class Phase(StrEnum):
 
 ENDED = (Phase.DONE, Phase.FAILSAFE, Phase.YIELDED, Phase.FAILED, Phase.ABORTED,
          Phase.CHECKED)
+"""Terminal phases: once in one, nothing leaves it (``FlightManager._enter``)."""
+PRE_ARM = (Phase.CONNECT, Phase.CHECKS)
+"""Nothing armed, nothing streamed for the flight: the operator's stop ends the wait."""
 FLYING = (Phase.OFFBOARD, Phase.TAKEOFF, Phase.TRACK, Phase.HOVER)
 TRANSFER_MIN_M = 0.1
 """Take-off: a start this near (m) to the point above the lift-off is the climb's end; no
@@ -107,6 +117,12 @@ TRACE_COLUMNS = (
     "qw", "qx", "qy", "qz",
     "d_fx_n", "d_fy_n", "d_fz_n", "rate_x_rad_s", "rate_y_rad_s", "rate_z_rad_s", "thrust",
 )
+
+
+class FlightEnded(Exception):
+    """The flight reached a terminal phase while the sequence went on (a failsafe, a yield
+    or the operator from another task): the sequence stops where it is, and nothing in it
+    arms, switches mode or streams again."""
 
 
 class FlightError(RuntimeError):
@@ -215,11 +231,20 @@ class FlightManager:
         self._land_gap_logged = False  # a telemetry gap in LAND is said once
         self._track_rows: list[tuple[float, tuple, tuple]] = []
         self._velocity = ConsistentVelocity(self.opt.velocity_crossover_rad_s)
+        self._seq_task: asyncio.Task | None = None  # run()'s task
+        self._in_sequence = False  # run() is in the sequence (not yet in its clean-up)
+        self.abandoned = False  # the operator's third Ctrl-C: exit, waiting for nothing
+        self._interruptible = False  # the sequence waits where a stop may cancel it
+        self._cancelled_by: str | None = None  # why run()'s task was cancelled (ours)
         session.on_state = self._on_state
 
     # -- phases ----------------------------------------------------------------------------
 
     def _enter(self, phase: Phase, why: str = "") -> None:
+        """Go to ``phase``; from a terminal phase (ENDED) nothing goes anywhere: FlightEnded
+        stops the sequence that tried."""
+        if self.phase in ENDED:
+            raise FlightEnded(self.phase)
         self.phase = phase
         t = self.clock()
         self.transitions.append((t, phase, why))
@@ -227,14 +252,44 @@ class FlightManager:
 
     def request_land(self) -> None:
         """First Ctrl-C: stop the current leg, hover where the vehicle is, land (see the
-        module docstring for each phase)."""
+        module docstring for each phase). Waiting for the autopilot (CONNECT, CHECKS), the
+        wait is cancelled: the flight ends ABORTED at once."""
         self._land_requested = True
+        if self.phase in PRE_ARM:
+            self._cancel_sequence(f"operator stop in {self.phase.value}")
 
     def request_hold(self) -> None:
         """Second Ctrl-C: stop streaming and hand over to the autopilot's hold now. The
         hold command runs as one of the flight's own tasks, which :meth:`run` waits for:
-        the flight ends (FAILSAFE) at once, and the command must not die with it."""
+        the flight ends (FAILSAFE) at once, and the command must not die with it. Before
+        anything is armed there is no hold: the operator's stop."""
+        if self.phase in PRE_ARM:
+            self.request_land()
+            return
         self._spawn(self._failsafe("operator asked for hold", land=False))
+
+    def abandon(self) -> None:
+        """Third Ctrl-C: stop at once, waiting for nothing (not a command's answer either);
+        what was commanded stays commanded."""
+        self.abandoned = True
+        self._land_requested = True
+        self._stop_streaming()
+        for task in list(self._tasks):
+            task.cancel()
+        if self._guard_task is not None:
+            self._guard_task.cancel()
+        if self._in_sequence:  # (after it, run() only waits for the tasks just cancelled)
+            self._interruptible = True
+            self._cancel_sequence("operator exit")
+
+    def _cancel_sequence(self, why: str) -> None:
+        """Cancel run()'s task where it waits (only in an interruptible wait: never in the
+        middle of writing parameters or of a command that arms)."""
+        task = self._seq_task
+        if task is not None and not task.done() and self._interruptible \
+                and self._cancelled_by is None:
+            self._cancelled_by = why
+            task.cancel()
 
     # -- ground-station commands (offboard.companion.ground): what happens, or Refused ------
 
@@ -286,13 +341,28 @@ class FlightManager:
 
     async def run(self) -> Phase:
         """Fly; return the final phase (DONE on success)."""
+        self._seq_task = asyncio.current_task()
+        self._in_sequence = True
         try:
             return await self._run()
+        except FlightEnded:
+            return self.phase
+        except asyncio.CancelledError:
+            why = self._cancelled_by
+            if why is None:  # not ours: whoever cancelled the flight gets it
+                raise
+            self._seq_task.uncancel()
+            self._stop_streaming()
+            if self.phase not in ENDED:
+                self._enter(Phase.FAILSAFE if why == "operator exit" else Phase.ABORTED, why)
+            return self.phase
         finally:
+            self._interruptible = self._in_sequence = False
             guard = self._guard_task
             if guard is not None and not guard.done():
                 if self.phase in ENDED:  # let its failsafe (hold, land) finish: it exits then
-                    await guard
+                    with contextlib.suppress(asyncio.CancelledError):
+                        await guard
                 else:
                     guard.cancel()
             if self._tasks:  # failsafes from the receive path (geofence, bad setpoint), holds
@@ -300,6 +370,9 @@ class FlightManager:
 
     async def _run(self) -> Phase:
         s = self.session
+        if self._land_requested:
+            return await self._abort("before connecting")
+        self._interruptible = True  # waiting for the autopilot: a stop cancels the wait
         try:
             st = await s.wait_heartbeat(min(2.0, self.opt.connect_timeout_s))
         except TimeoutError:
@@ -317,14 +390,16 @@ class FlightManager:
         except BaseException:
             self._stop_streaming()  # the idle stream for PX4's checks, if any
             raise
+        finally:
+            self._interruptible = False
+        if self._land_requested:  # the operator stopped while parameters were written
+            return await self._abort("in checks")
         if self.opt.dry_run:
             self._stop_streaming()
             would = ", ".join(f"{c.name} {c.old:g} -> {c.new:g}" for c in self.inner_loop.changes)
             self._enter(Phase.CHECKED, "every pre-arm check passed, not armed"
                         + (f"; --configure would set {would}" if would else ""))
             return self.phase
-        if self._land_requested:
-            return await self._abort("before streaming")
         self._enter(Phase.PRIME, f"streaming setpoints for {self.opt.prime_s:.1f} s")
         self._streaming = True
         self._last_send_s = self.clock()  # the stall check counts from here
@@ -444,6 +519,9 @@ class FlightManager:
         return True
 
     async def _cmd(self, phase: Phase, coro) -> None:
+        if self.phase in ENDED:  # the flight ended while the sequence went on
+            coro.close()
+            raise FlightEnded(self.phase)
         try:
             await coro
         except CommandError as exc:
@@ -462,6 +540,8 @@ class FlightManager:
         PX4 refuses until the stream has run > 1 s (proof of life), so a refusal is
         usually cured by streaming a little longer."""
         for attempt in range(1, tries + 1):
+            if self.phase in ENDED or self._land_requested:
+                return  # the caller ends the flight (FlightEnded, or the operator's stop)
             try:
                 await self.session.set_mode(Mode.OFFBOARD)
                 break
@@ -506,6 +586,9 @@ class FlightManager:
                                   f"{o.min_telemetry_hz:.0f} Hz")
         if s.intake.state() is None or s.intake.age_s(self.clock()) > o.stale_s:
             raise FlightError(Phase.CHECKS, "no fresh position/attitude estimate")
+        self._interruptible = False  # parameters are read and written: finish that first
+        if self._land_requested:
+            return
         try:
             self.inner_loop = await prepare_inner_loop(s, s.status.flavor, o.configure,
                                                        self.log, dry_run=o.dry_run)
@@ -712,7 +795,7 @@ class FlightManager:
             drop()
 
     async def _failsafe(self, why: str, land: bool | None = None) -> None:
-        if self.phase in (Phase.FAILSAFE, Phase.YIELDED, Phase.DONE):
+        if self.phase in ENDED:  # ended already: its own exit (hold, disarm) is done
             return
         self._stop_streaming()
         self._enter(Phase.FAILSAFE, why)

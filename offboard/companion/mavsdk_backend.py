@@ -394,6 +394,7 @@ class MavsdkSession:
     async def arm(self, arm: bool = True) -> None:
         a = self._action
         await self._command(MAV_CMD_COMPONENT_ARM_DISARM, a.arm if arm else a.disarm)
+        self.status.armed = arm  # from the ACK at once, as VehicleSession.arm
 
     async def set_mode(self, mode: Mode) -> None:
         if self.system is None:

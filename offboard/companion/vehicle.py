@@ -146,8 +146,13 @@ class VehicleSession:
         send_msg: Callable[[object], int],
         tlog: TlogWriter | None = None,
         clock: Callable[[], float] = time.monotonic,
+        own_ids: tuple[int, int] | None = None,
     ) -> None:
+        """``own_ids``: our (system, component) as the link sends them; a COMMAND_ACK
+        addressed to anyone else is not ours (None: not checked)."""
         self._send_msg = send_msg
+        self.own_ids = own_ids
+        self._command_locks: dict[int, asyncio.Lock] = {}
         self.mav = mavlink.MAVLink(None, 0, 0)  # message constructors; the link packs
         self.tlog = tlog
         self.clock = clock
@@ -169,6 +174,8 @@ class VehicleSession:
         kind = msg.get_type()
         src_comp = msg.get_srcComponent()
         st = self.status
+        if st.flavor is not None and msg.get_srcSystem() != st.system_id:
+            return  # another system routed onto this link: not the vehicle (tlog has it)
         if kind == "HEARTBEAT":
             if src_comp == MAV_COMP_ID_AUTOPILOT1 and msg.type != MAV_TYPE_ONBOARD_CONTROLLER:
                 flavor = Flavor.from_heartbeat(msg.autopilot)
@@ -267,9 +274,26 @@ class VehicleSession:
         p = tuple(params) + (0.0,) * (7 - len(params))
         sys_id, comp_id = self.target
 
-        def is_ack(m) -> bool:
-            return m.get_type() == "COMMAND_ACK" and m.command == command
+        own = self.own_ids
 
+        def is_ack(m) -> bool:
+            # the answer to this command: from its target, to us (MAVLink 2's target fields;
+            # 0 where the sender leaves them empty)
+            return (m.get_type() == "COMMAND_ACK" and m.command == command
+                    and m.get_srcSystem() == sys_id and m.get_srcComponent() == comp_id
+                    and (own is None or (getattr(m, "target_system", 0) in (0, own[0])
+                                         and getattr(m, "target_component", 0) in (0, own[1]))))
+
+        # one command of an id in flight at a time: an ACK carries only the id (HOLD and
+        # LAND are both DO_SET_MODE), so two at once could take each other's answer
+        lock = self._command_locks.setdefault(command, asyncio.Lock())
+        async with lock:
+            return await self._command(command, p, sys_id, comp_id, is_ack, timeout_s,
+                                       retries, progress_timeout_s)
+
+    async def _command(self, command: int, p: tuple[float, ...], sys_id: int, comp_id: int,
+                       is_ack: Callable[[object], bool], timeout_s: float, retries: int,
+                       progress_timeout_s: float) -> int:
         sent_s = self.clock()
         for attempt in range(retries):
             self.send(self.mav.command_long_encode(sys_id, comp_id, command, attempt, *p))
@@ -295,7 +319,10 @@ class VehicleSession:
         raise CommandError(command, None, f"after {retries} tries")
 
     async def arm(self, arm: bool = True) -> None:
+        """Arm or disarm; accepted, the armed state is taken from the ACK at once (the next
+        HEARTBEAT, up to 1 s later, confirms it)."""
         await self.command(MAV_CMD_COMPONENT_ARM_DISARM, (1.0 if arm else 0.0,))
+        self.status.armed = arm
 
     async def set_mode(self, mode: Mode) -> None:
         if self.status.flavor is None:
