@@ -277,3 +277,41 @@ def test_plant_killed_mid_flight_fails_safe(px4_plant):
     assert "telemetry stale" in s["transitions"][-1][2]
     assert any("hold/land command failed" in line for line in px4_plant.lines)
     assert time.monotonic() - t0 < 60.0
+
+
+def test_mavsdk_backend_hands_arducopter_to_its_hold(tmp_path):
+    # GIVEN a MAVSDK-backed flight on the ArduPilot plant, in TRACK, stopped by a first
+    #       Ctrl-C (MAVSDK's Action.hold() answers UNSUPPORTED on ArduCopter)
+    import os
+    import signal
+
+    from pymavlink import mavutil
+
+    plant = Plant("ardupilot", tmp_path)
+    try:
+        async def scenario():
+            task = asyncio.create_task(fly(FlyArgs(
+                plant.url, str(plant.profile), log_dir=str(plant.log_dir), configure=True,
+                backend="mavsdk"), log=plant.log))
+            await _when(plant, "phase track", task=task)
+            os.kill(os.getpid(), signal.SIGINT)
+            await _when(plant, "operator stop", task=task)
+            # WHEN the operator presses Ctrl-C again
+            os.kill(os.getpid(), signal.SIGINT)
+            return await task
+
+        s = _run(scenario())
+        # THEN the companion commands the hold and the autopilot takes it: LOITER
+        assert s["result"] == "failsafe", s["transitions"]
+        assert plant.saw("autopilot hold commanded"), plant.lines[-5:]
+        with mavutil.mavlink_connection(f"udpout:127.0.0.1:{plant.plant_port}",
+                                        source_system=250) as gcs:
+            deadline = time.monotonic() + 5.0
+            mode = None
+            while time.monotonic() < deadline and mode != "LOITER":
+                gcs.mav.heartbeat_send(6, 8, 0, 0, 0)
+                hb = gcs.recv_match(type="HEARTBEAT", blocking=True, timeout=0.5)
+                mode = hb and mavutil.mode_string_v10(hb)
+            assert mode == "LOITER", mode
+    finally:
+        plant.stop()

@@ -86,13 +86,15 @@ from offboard.companion.vehicle import (
     MAV_CMD_DO_SET_MODE,
     MAV_CMD_RUN_PREARM_CHECKS,
     MAV_CMD_SET_MESSAGE_INTERVAL,
+    MAV_COMP_ID_AUTOPILOT1,
+    MAV_RESULT_ACCEPTED,
     STATUS_TEXTS_KEPT,
     AutopilotStatus,
     CommandError,
     StatusText,
 )
 from offboard.control.rotation import q_normalize
-from offboard.mavlink.dialect import Flavor, Mode
+from offboard.mavlink.dialect import Flavor, Mode, set_mode_params
 from offboard.types import Vec3, VehicleState
 
 MSG_LOCAL_POSITION_NED = 32
@@ -206,6 +208,7 @@ class MavsdkSession:
         self.stale_resends_dropped = 0  # times MAVSDK's re-send timer was dropped
         self.system = None
         self._raw = None  # mavsdk.system.System (the plugins' constructor argument)
+        self._direct = None  # MavlinkDirect, made when first needed
         self._tel = self._action = self._param = None
         self._off = None  # mavsdk.plugins.offboard.Offboard while setpoints are set
         self._off_lock = threading.Lock()
@@ -408,12 +411,47 @@ class MavsdkSession:
         # Leaving offboard (failsafe hold, landing, ...): MAVSDK must not keep re-sending
         # the last setpoint, whatever the command's fate.
         self.drop_setpoint_resend()
+        if mode is Mode.HOLD and self.status.flavor is Flavor.ARDUPILOT:
+            # MAVSDK itself refuses Action.hold() for ArduCopter (ActionResult UNSUPPORTED,
+            # nothing sent: seen on the plant): the mode itself (LOITER) by DO_SET_MODE
+            # through MAVSDK's own command sender (MavlinkDirect.send_command: retries,
+            # IN_PROGRESS, the final ACK)
+            await self._set_mode_direct(mode)
+            return
         a = self._action
         action = {Mode.HOLD: a.hold, Mode.LAND: a.land, Mode.RTL: a.return_to_launch,
                   Mode.TAKEOFF: a.takeoff}.get(mode)
         if action is None:
             raise CommandError(MAV_CMD_DO_SET_MODE, 3, f"MAVSDK has no action for {mode.value}")
         await self._command(MAV_CMD_DO_SET_MODE, action)
+
+    async def _set_mode_direct(self, mode: Mode) -> None:
+        """MAV_CMD_DO_SET_MODE with this flavour's mode numbers (``set_mode_params``), sent
+        and answered through MAVSDK's MavlinkDirect plugin; CommandError unless ACCEPTED."""
+        import json
+
+        from mavsdk.plugins.mavlink_direct import MavlinkDirect, MavlinkMessage
+
+        if self._direct is None:
+            self._direct = MavlinkDirect(self._raw)
+        p1, p2, p3 = set_mode_params(self.status.flavor, mode)
+        target = self.status.system_id
+        fields = {"target_system": target, "target_component": MAV_COMP_ID_AUTOPILOT1,
+                  "command": MAV_CMD_DO_SET_MODE, "confirmation": 0, "param1": p1,
+                  "param2": p2, "param3": p3, "param4": 0, "param5": 0, "param6": 0,
+                  "param7": 0}
+        cmd = MavlinkMessage("COMMAND_LONG", 0, 0, target, MAV_COMP_ID_AUTOPILOT1,
+                             json.dumps(fields))
+        ack = None
+
+        def send():
+            nonlocal ack
+            ack = self._direct.send_command(cmd)
+
+        await self._command(MAV_CMD_DO_SET_MODE, send)
+        result = json.loads(ack.fields_json).get("result")
+        if result != MAV_RESULT_ACCEPTED:
+            raise CommandError(MAV_CMD_DO_SET_MODE, result, f"{mode.value} (MAVLink direct)")
 
     # -- setpoints -------------------------------------------------------------------------------
 
