@@ -165,6 +165,8 @@ def _default_cell(default) -> str:
         return "unset"
     if isinstance(default, str):
         return f'"{default}"'
+    if isinstance(default, bool):  # as TOML writes it
+        return "true" if default else "false"
     if isinstance(default, tuple | list):
         return "[" + ", ".join(f"{v:g}" for v in default) + "]"
     if isinstance(default, dict):

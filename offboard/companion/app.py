@@ -194,6 +194,7 @@ async def fly(args: FlyArgs, log=print) -> dict[str, Any]:
             FlightOptions(rate_hz=args.rate_hz, configure=args.configure,
                           land_on_failsafe=args.land_on_failsafe, prime_s=args.prime_s,
                           geofence=profile.geofence, limits=profile.limits,
+                          envelope=profile.envelope,
                           drag_coefficient_n_s2_m2=airframe.drag_coefficient_n_s2_m2,
                           linear_drag_n_s_m=airframe.linear_drag_n_s_m,
                           connect_timeout_s=args.startup_timeout_s,

@@ -55,12 +55,14 @@ from typing import Any
 import numpy as np
 
 from offboard import metrics
+from offboard.companion.envelope import EnvelopeGuard
 from offboard.companion.ground import Refused
 from offboard.companion.inner_loop import InnerLoop, InnerLoopError, prepare_inner_loop
 from offboard.companion.readiness import PX4_READY_STATES, estimator_waits, px4_needs_our_stream
 from offboard.companion.trace import TraceWriter
 from offboard.companion.vehicle import CommandError, ParamError, VehicleSession, texts_since
 from offboard.config.geofence import Geofence
+from offboard.config.profile import Envelope
 from offboard.control.cascade import PositionController
 from offboard.control.rotation import q_body_z
 from offboard.control.thrust_model import ThrustModel
@@ -157,6 +159,7 @@ class FlightOptions:
     startup_report_s: float = 10.0  # how often the wait is reported when nothing changes
     land_timeout_s: float = 60.0
     geofence: Geofence | None = None
+    envelope: Envelope = Envelope()  # the guard in flight (offboard.companion.envelope)
     limits: Limits | None = None  # checked on the whole trajectory before flight
     drag_coefficient_n_s2_m2: float = 0.0  # the airframe's, for the feasibility check
     linear_drag_n_s_m: float = 0.0  # likewise
@@ -234,6 +237,9 @@ class FlightManager:
         self._seq_task: asyncio.Task | None = None  # run()'s task
         self._in_sequence = False  # run() is in the sequence (not yet in its clean-up)
         self.abandoned = False  # the operator's third Ctrl-C: exit, waiting for nothing
+        self._envelope = EnvelopeGuard(self.opt.envelope)
+        self._guarding = False  # in one of our planned legs: the envelope guard runs
+        self._envelope_trip: str | None = None  # why the guard ended the legs
         self._interruptible = False  # the sequence waits where a stop may cancel it
         self._cancelled_by: str | None = None  # why run()'s task was cancelled (ours)
         session.on_state = self._on_state
@@ -447,8 +453,13 @@ class FlightManager:
                            (Phase.HOVER, Hover(end.position_m, self.opt.hover_s,
                                                end.yaw_rad))):
             self._fly(phase, ref)
+            self._envelope.reset()
+            self._guarding = True
             if not await self._wait_reference_done():
                 return self.phase
+            self._guarding = False
+            if self._envelope_trip is not None:
+                return await self._envelope_stop()
             if self._land_requested:
                 await self._operator_stop()
                 if self.phase not in FLYING:
@@ -501,6 +512,34 @@ class FlightManager:
             self._fly(Phase.HOVER, hold, why)
             if not await self._wait_reference_done() or not self._land_requested:
                 return
+
+    async def _envelope_stop(self) -> Phase:
+        """The envelope guard ended our legs: brake to rest from where the vehicle is, then
+        the autopilot's hold (and its LAND if ``land_on_failsafe``); on ground contact its
+        LAND at once. The flight ends ABORTED with the reason."""
+        why = self._envelope_trip
+        ground = why.startswith("ground contact")
+        if not ground:
+            state = self.session.intake.state()
+            yaw = self._ref.sample(self._leg_time()).yaw_rad
+            brake = Brake(state.position_m, state.velocity_m_s, self.opt.brake_accel_m_s2, yaw)
+            self._fly(Phase.HOVER, brake, f"envelope: {why}: braking")
+            if not await self._wait_reference_done():
+                return self.phase  # a failsafe or yield meanwhile
+        self._stop_streaming()
+        land = ground or self.opt.land_on_failsafe
+        hand_over = "LAND" if ground else "hold, then LAND" if land else "hold"
+        try:
+            if not ground:
+                await self.session.set_mode(Mode.HOLD)
+                self.log("autopilot hold commanded")
+            if land:
+                await self.session.set_mode(Mode.LAND)
+                self.log("autopilot land commanded")
+        except CommandError as exc:
+            self.log(f"hold/land command failed: {exc}")
+        self._enter(Phase.ABORTED, f"envelope: {why}; the autopilot's {hand_over}")
+        return self.phase
 
     async def _guard(self) -> None:
         """The watchdog, from PRIME until the flight ends."""
@@ -733,7 +772,7 @@ class FlightManager:
         while not self._ref.done(self._leg_time()):
             if self.phase not in FLYING:
                 return False
-            if self._land_requested:
+            if self._land_requested or (self._guarding and self._envelope_trip is not None):
                 return True
             now = self.clock()
             if self.opt.status_period_s > 0 and now >= next_status:
@@ -876,6 +915,9 @@ class FlightManager:
                     f"controller update failed: {type(exc).__name__}: {exc}"))
                 return
             rates, thrust, d_f = sp.body_rates_rad_s, sp.thrust_normalized, sp.disturbance_force_n
+            if self._guarding and self._envelope_trip is None:
+                self._envelope_trip = self._envelope.update(t, ref.position_m,
+                                                            ref.velocity_m_s, flown, thrust)
             if not all(map(math.isfinite, (*rates, thrust))):  # never sent: the autopilot holds
                 self._streaming = False
                 self._spawn(self._failsafe(

@@ -92,6 +92,35 @@ class EstimatorModel:
     position below (``offboard.control.velocity_blend``); 0: as reported."""
 
 
+@dataclass(frozen=True, slots=True)
+class Envelope:
+    """The companion's envelope guard in flight (``[envelope]``): what ends our legs (the
+    take-off, the track, the final hover) with a brake and the autopilot's hold, the result
+    ``aborted`` with the reason, however well the feasibility check thought of them."""
+
+    enabled: bool = True
+    max_tracking_error_m: float = 3.0
+    """Distance from the reference (m) that ends the flight at once."""
+    saturation_s: float = 1.0
+    """Thrust commanded at the vehicle's maximum this long without a break (s)."""
+    ground_contact_m: float = 0.5
+    """Below the reference by this (m), not moving vertically (< 0.2 m/s) for 0.3 s while
+    the reference is not descending: the ground (or an obstacle) holds the vehicle."""
+
+
+ENVELOPE_FIELDS = (
+    Field("enabled", bool, True, doc="the guard is on (off only for tests of the "
+          "autopilot's own failsafes)"),
+    Field("max_tracking_error_m", float, 3.0, 0.05, 100.0, "m",
+          doc="distance from the reference that ends the flight"),
+    Field("saturation_s", float, 1.0, 0.05, 30.0, "s",
+          doc="thrust at the vehicle's maximum this long without a break ends it"),
+    Field("ground_contact_m", float, 0.5, 0.05, 10.0, "m",
+          doc="below the reference by this, not moving vertically for 0.3 s, the "
+          "reference not descending: ground contact ends it"),
+)
+
+
 ESTIMATOR_FIELDS = (
     Field("velocity_crossover_rad_s", float, DEFAULT_VELOCITY_CROSSOVER_RAD_S, 0.0, 100.0,
           "rad/s", doc="below it the velocity flown is the reported position's rate of "
@@ -132,6 +161,7 @@ class Profile:
     airframe: Airframe | None = None
     """The ``[airframe]`` table: the companion's model of the vehicle, or None."""
     estimator: EstimatorModel = EstimatorModel()
+    envelope: Envelope = Envelope()
     """The ``[estimator]`` table: what the companion knows of the autopilot's estimate."""
 
 
@@ -372,6 +402,7 @@ SECTIONS = (
     Field("vehicle", dict, {}, doc="the bundled plant's vehicle (the simulated truth)"),
     Field("airframe", dict, {}, doc="what the companion knows of the vehicle"),
     Field("estimator", dict, {}, doc="what the companion knows of the autopilot's estimate"),
+    Field("envelope", dict, {}, doc="what ends a flight that leaves its envelope"),
     Field("rates", dict, {}, doc="loop rates"),
     Field("wind", dict, {}, doc="mean wind, turbulence and scripted gusts"),
     Field("sensors", dict, {}, doc="measurement errors"),
@@ -428,6 +459,10 @@ def _schema() -> tuple[Table, ...]:
               "What the companion knows of the autopilot's state estimate: how far its "
               "velocity can be trusted against its position (`offboard fly "
               "--velocity-crossover-rad-s` overrides it)."),
+        Table("`[envelope]`", ENVELOPE_FIELDS,
+              "The companion's guard in flight: any of these ends the take-off, track or "
+              "final hover with a brake and the autopilot's hold (ground contact: its "
+              "LAND), the result `aborted` with the reason."),
         Table("`[rates]`", RATE_FIELDS, "Integer loop rates."),
         Table("`[wind]`", WIND_FIELDS),
         Table("`[[wind.gust]]`", GUST_FIELDS, "One scripted 1-cos gust per entry."),
@@ -495,6 +530,7 @@ def load_profile(path: str | Path, overrides: Mapping[str, Any] | None = None) -
         airframe=airframe_from_table(doc["airframe"], file) if doc["airframe"] else None,
         estimator=EstimatorModel(**read_table(doc["estimator"], ESTIMATOR_FIELDS,
                                               "estimator", file)),
+        envelope=Envelope(**read_table(doc["envelope"], ENVELOPE_FIELDS, "envelope", file)),
     )
 
 
