@@ -529,6 +529,9 @@ class FlightManager:
         self._stop_streaming()
         land = ground or self.opt.land_on_failsafe
         hand_over = "LAND" if ground else "hold, then LAND" if land else "hold"
+        # ended first, as a failsafe is: the guard must not take the hold for a pilot's
+        # mode change, and nothing else runs after the hand-over
+        self._enter(Phase.ABORTED, f"envelope: {why}; the autopilot's {hand_over}")
         try:
             if not ground:
                 await self.session.set_mode(Mode.HOLD)
@@ -538,7 +541,6 @@ class FlightManager:
                 self.log("autopilot land commanded")
         except CommandError as exc:
             self.log(f"hold/land command failed: {exc}")
-        self._enter(Phase.ABORTED, f"envelope: {why}; the autopilot's {hand_over}")
         return self.phase
 
     async def _guard(self) -> None:
