@@ -101,8 +101,10 @@ class Envelope:
     enabled: bool = True
     max_tracking_error_m: float = 3.0
     """Distance from the reference (m) that ends the flight at once."""
-    saturation_s: float = 1.0
-    """Thrust commanded at the vehicle's maximum this long without a break (s)."""
+    saturation_s: float = 3.0
+    """Thrust commanded at the vehicle's maximum this long without a break (s). PX4 SITL
+    at its default rate tune saturates for up to 1.76 s at a time on the 0.5 g circle's
+    take-off and track, and completes it (max error 0.5 m): 3 s is above that."""
     ground_contact_m: float = 0.5
     """Below the reference by this (m), not moving vertically (< 0.2 m/s) for 0.3 s while
     the reference is not descending: the ground (or an obstacle) holds the vehicle."""
@@ -113,7 +115,7 @@ ENVELOPE_FIELDS = (
           "autopilot's own failsafes)"),
     Field("max_tracking_error_m", float, 3.0, 0.05, 100.0, "m",
           doc="distance from the reference that ends the flight"),
-    Field("saturation_s", float, 1.0, 0.05, 30.0, "s",
+    Field("saturation_s", float, 3.0, 0.05, 30.0, "s",
           doc="thrust at the vehicle's maximum this long without a break ends it"),
     Field("ground_contact_m", float, 0.5, 0.05, 10.0, "m",
           doc="below the reference by this, not moving vertically for 0.3 s, the "
