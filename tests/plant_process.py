@@ -82,6 +82,21 @@ class Plant:
             return "the plant is running"
         return f"the plant exited with {code}: {self.proc.stderr.read().decode()[-1500:]}"
 
+    def wait_mode(self, mode: str, timeout_s: float = 5.0) -> str | None:
+        """The plant's mode (pymavlink's name, e.g. "LOITER") as a ground station on its
+        port sees it in HEARTBEAT, waiting up to ``timeout_s`` for ``mode``."""
+        from pymavlink import mavutil
+
+        with mavutil.mavlink_connection(f"udpout:127.0.0.1:{self.plant_port}",
+                                        source_system=250) as gcs:
+            deadline = time.monotonic() + timeout_s
+            seen = None
+            while time.monotonic() < deadline and seen != mode:
+                gcs.mav.heartbeat_send(6, 8, 0, 0, 0)
+                hb = gcs.recv_match(type="HEARTBEAT", blocking=True, timeout=0.5)
+                seen = hb and mavutil.mode_string_v10(hb)
+            return seen
+
     def stop(self) -> None:
         if self.proc.poll() is None:
             self.proc.send_signal(signal.SIGINT)

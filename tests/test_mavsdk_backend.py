@@ -285,8 +285,6 @@ def test_mavsdk_backend_hands_arducopter_to_its_hold(tmp_path):
     import os
     import signal
 
-    from pymavlink import mavutil
-
     plant = Plant("ardupilot", tmp_path)
     try:
         async def scenario():
@@ -304,14 +302,7 @@ def test_mavsdk_backend_hands_arducopter_to_its_hold(tmp_path):
         # THEN the companion commands the hold and the autopilot takes it: LOITER
         assert s["result"] == "failsafe", s["transitions"]
         assert plant.saw("autopilot hold commanded"), plant.lines[-5:]
-        with mavutil.mavlink_connection(f"udpout:127.0.0.1:{plant.plant_port}",
-                                        source_system=250) as gcs:
-            deadline = time.monotonic() + 5.0
-            mode = None
-            while time.monotonic() < deadline and mode != "LOITER":
-                gcs.mav.heartbeat_send(6, 8, 0, 0, 0)
-                hb = gcs.recv_match(type="HEARTBEAT", blocking=True, timeout=0.5)
-                mode = hb and mavutil.mode_string_v10(hb)
-            assert mode == "LOITER", mode
+        mode = plant.wait_mode("LOITER")
+        assert mode == "LOITER", mode
     finally:
         plant.stop()

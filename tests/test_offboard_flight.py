@@ -222,15 +222,8 @@ def test_second_ctrl_c_hands_over_to_the_autopilots_hold(px4_plant):
     assert s["transitions"][-1][2] == "operator asked for hold"
     assert px4_plant.saw("autopilot hold commanded")
     assert not px4_plant.saw("autopilot land commanded")
-    with mavutil.mavlink_connection(f"udpout:127.0.0.1:{px4_plant.plant_port}",
-                                    source_system=250) as gcs:
-        deadline = time.monotonic() + 5.0
-        mode = None
-        while time.monotonic() < deadline and mode != "LOITER":
-            gcs.mav.heartbeat_send(6, 8, 0, 0, 0)
-            hb = gcs.recv_match(type="HEARTBEAT", blocking=True, timeout=0.5)
-            mode = hb and mavutil.mode_string_v10(hb)
-        assert mode == "LOITER", mode  # PX4's AUTO.LOITER: its hold
+    mode = px4_plant.wait_mode("LOITER")
+    assert mode == "LOITER", mode  # PX4's AUTO.LOITER: its hold
 
 
 def test_geofence_breach_in_flight_holds(tmp_path):

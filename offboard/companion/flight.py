@@ -285,14 +285,13 @@ class FlightManager:
         if self._guard_task is not None:
             self._guard_task.cancel()
         if self._in_sequence:  # (after it, run() only waits for the tasks just cancelled)
-            self._interruptible = True
-            self._cancel_sequence("operator exit")
+            self._cancel_sequence("operator exit", anywhere=True)
 
-    def _cancel_sequence(self, why: str) -> None:
-        """Cancel run()'s task where it waits (only in an interruptible wait: never in the
-        middle of writing parameters or of a command that arms)."""
+    def _cancel_sequence(self, why: str, anywhere: bool = False) -> None:
+        """Cancel run()'s task where it waits: only in an interruptible wait (never in the
+        middle of writing parameters or of a command that arms) unless ``anywhere``."""
         task = self._seq_task
-        if task is not None and not task.done() and self._interruptible \
+        if task is not None and not task.done() and (self._interruptible or anywhere) \
                 and self._cancelled_by is None:
             self._cancelled_by = why
             task.cancel()
@@ -532,15 +531,7 @@ class FlightManager:
         # ended first, as a failsafe is: the guard must not take the hold for a pilot's
         # mode change, and nothing else runs after the hand-over
         self._enter(Phase.ABORTED, f"envelope: {why}; the autopilot's {hand_over}")
-        try:
-            if not ground:
-                await self.session.set_mode(Mode.HOLD)
-                self.log("autopilot hold commanded")
-            if land:
-                await self.session.set_mode(Mode.LAND)
-                self.log("autopilot land commanded")
-        except CommandError as exc:
-            self.log(f"hold/land command failed: {exc}")
+        await self._safe_hold(land, hold=not ground)
         return self.phase
 
     async def _guard(self) -> None:
@@ -845,11 +836,14 @@ class FlightManager:
             return
         await self._safe_hold(self.opt.land_on_failsafe if land is None else land)
 
-    async def _safe_hold(self, land: bool = False) -> None:
+    async def _safe_hold(self, land: bool = False, hold: bool = True) -> None:
+        """The autopilot's hold, then its LAND if ``land`` (``hold`` False: LAND only);
+        a refusal is logged, not raised: the flight has ended already."""
         s = self.session
         try:
-            await s.set_mode(Mode.HOLD)
-            self.log("autopilot hold commanded")
+            if hold:
+                await s.set_mode(Mode.HOLD)
+                self.log("autopilot hold commanded")
             if land:
                 await s.set_mode(Mode.LAND)
                 self.log("autopilot land commanded")
