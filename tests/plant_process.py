@@ -10,6 +10,7 @@ import sys
 import time
 
 from offboard.companion.app import FlyArgs, free_udp_port
+from offboard.companion.flight import unexpected_steps
 
 PROFILE = """
 [profile]
@@ -113,7 +114,12 @@ def horizontal_rmse_m(rmse: dict) -> float:
 
 
 def _run(coro, timeout_s: float = 90.0):
-    return asyncio.run(asyncio.wait_for(coro, timeout_s))
+    """Run a flight (or a scenario returning its summary); a summary whose transitions
+    step outside the sequence's table fails here, whatever the test looks at."""
+    result = asyncio.run(asyncio.wait_for(coro, timeout_s))
+    if isinstance(result, dict) and "transitions" in result:
+        assert not unexpected_steps(result["transitions"]), result["transitions"]
+    return result
 
 
 async def _when(plant: Plant, text: str, timeout_s: float = 40.0,

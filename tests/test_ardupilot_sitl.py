@@ -30,9 +30,10 @@ import pytest
 from pymavlink import mavutil
 
 from offboard.companion.app import FlyArgs, fly, free_tcp_port, free_udp_port
+from offboard.companion.flight import unexpected_steps
 from offboard.mission.upload import upload_file
 from tests.ardupilot_sitl import ArduPilotSitl, ground_hits, hit_speed_m_s
-from tests.plant_process import horizontal_rmse_m
+from tests.plant_process import _run, horizontal_rmse_m
 
 pytestmark = pytest.mark.ardupilot_sitl
 
@@ -71,7 +72,7 @@ def sitl(sitl_process):
 def _fly(sitl: ArduPilotSitl, profile: str, tmp_path: Path, log: list[str], **kw) -> dict:
     args = FlyArgs(sitl.url, str(PROFILES / f"{profile}.toml"), log_dir=str(tmp_path / "logs"),
                    **kw)
-    return asyncio.run(asyncio.wait_for(fly(args, log=log.append), FLIGHT_TIMEOUT_S))
+    return _run(fly(args, log=log.append), FLIGHT_TIMEOUT_S)  # (checks transitions)
 
 
 async def _in_track(sitl: ArduPilotSitl, tmp_path: Path, after_s: float | Callable,
@@ -206,6 +207,7 @@ def test_ctrl_c_brakes_hovers_and_lands(sitl, tmp_path, marker, after_s):
         return pressed, await task
 
     pressed, s = asyncio.run(asyncio.wait_for(scenario(), FLIGHT_TIMEOUT_S))
+    assert not unexpected_steps(s["transitions"]), s["transitions"]
     phases = [p for _, p, _ in s["transitions"]]
     # THEN within 0.5 s the leg ends and the vehicle brakes to rest from where it is,
     # hovers, and ArduPilot lands it: DONE, no hard ground contact

@@ -110,6 +110,25 @@ def test_plant_killed_mid_flight(px4_plant):
         assert sum(1 for _ in f) > 100
 
 
+def test_a_pause_of_the_companion_is_not_taken_for_stale_telemetry(px4_plant):
+    # GIVEN a flight in TRACK, the plant streaming telemetry all along
+    # WHEN the companion's own process stops for 0.2 s (a loaded computer, a full garbage
+    #      collection: the event loop blocked), twice the 100 ms staleness limit and below
+    #      the autopilot's 0.3 s setpoint timeout (--configure), while the telemetry of
+    #      those 0.2 s waits in its socket
+    # THEN the watchdog judges the telemetry after reading what waited, finds it fresh,
+    #      and the flight goes on to DONE.
+    async def scenario():
+        task = asyncio.create_task(fly(px4_plant.args(), log=px4_plant.log))
+        await _when(px4_plant, "phase track", task=task)
+        await asyncio.sleep(0.3)
+        time.sleep(0.2)  # noqa: ASYNC251 - blocks the event loop: nothing of ours runs
+        return await task
+
+    s = _run(scenario())
+    assert s["result"] == "done", (s["transitions"][-1], px4_plant.lines[-5:])
+
+
 def test_telemetry_dropout_triggers_hold_then_land(tmp_path):
     # GIVEN an 8 s hover and a plant that stops sending telemetry for 0.5 s at t = 12 s
     #       (plant time; the track phase runs from about 9 s to 17 s)

@@ -29,6 +29,7 @@ from offboard.companion.flight import (
     FlightOptions,
     Phase,
 )
+from offboard.companion.gcwatch import GcWatch
 from offboard.companion.ground import GroundCommands, GroundConfig
 from offboard.companion.inner_loop import InnerLoop, restore_params
 from offboard.companion.trace import TraceWriter
@@ -121,6 +122,7 @@ async def fly(args: FlyArgs, log=print) -> dict[str, Any]:
     summary: dict[str, Any] = {"profile": profile.name, "tlog": str(tlog.path),
                                "trace": str(trace.path)}
     manager: FlightManager | None = None
+    gc_watch = GcWatch()
     ground = GroundCommands(lambda msg, peer: None, GroundConfig(
         args.system_id, frozenset(args.gcs_systems), require_signed=signing is not None),
         log_line=log)
@@ -157,6 +159,7 @@ async def fly(args: FlyArgs, log=print) -> dict[str, Any]:
             session = VehicleSession(link.send, tlog=tlog,
                                      own_ids=(args.system_id, MAV_COMP_ID_ONBOARD_COMPUTER))
             holder["s"] = session
+            session.drain = link.drain
         session.start_heartbeat()
         if args.gcs_connect is not None:
             def on_gcs(msg, peer) -> None:
@@ -228,6 +231,7 @@ async def fly(args: FlyArgs, log=print) -> dict[str, Any]:
 
         with contextlib.suppress(NotImplementedError, RuntimeError):
             loop.add_signal_handler(signal.SIGINT, on_sigint)
+        gc_watch.start()
         phase = await manager.run()
         summary["result"] = phase.value
     except (FlightError, OSError, ConnectionError) as exc:
@@ -236,6 +240,8 @@ async def fly(args: FlyArgs, log=print) -> dict[str, Any]:
     finally:
         with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
             asyncio.get_running_loop().remove_signal_handler(signal.SIGINT)
+        gc_watch.stop()
+        summary.update(gc_watch.summary())
         if manager is not None:
             summary["transitions"] = [(round(t, 3), p.value, why)
                                       for t, p, why in manager.transitions]

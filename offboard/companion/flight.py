@@ -4,7 +4,8 @@ Phases, each transition logged (``FlightManager.transitions``):
 
     CONNECT -> CHECKS -> PRIME -> ARM -> OFFBOARD -> TAKEOFF -> TRACK -> HOVER -> LAND -> DONE
 
-(``CHECKS -> CHECKED`` for a dry run, ``offboard check``)
+(``CHECKS -> CHECKED`` for a dry run, ``offboard check``; on ArduPilot GUIDED is set in PRIME,
+before ARM: ``ARM -> TAKEOFF``; every allowed step is in :data:`TRANSITIONS`)
 and the exits ``FAILSAFE`` (stale telemetry, a stalled loop or a geofence breach: stop
 streaming, command the autopilot's hold, then land if configured), ``YIELDED`` (someone
 else changed the mode: stop streaming at once, do nothing else), ``FAILED`` (a check
@@ -105,6 +106,43 @@ class Phase(StrEnum):
 ENDED = (Phase.DONE, Phase.FAILSAFE, Phase.YIELDED, Phase.FAILED, Phase.ABORTED,
          Phase.CHECKED)
 """Terminal phases: once in one, nothing leaves it (``FlightManager._enter``)."""
+_EXITS = frozenset({Phase.FAILSAFE, Phase.ABORTED, Phase.FAILED})
+TRANSITIONS: dict[Phase, frozenset[Phase]] = {
+    # from: every phase it may go to. FAILSAFE: the guard (stale telemetry, a stalled loop,
+    # a geofence breach), the second and third Ctrl-C. ABORTED: the operator's stop (before
+    # lift-off: no flight; in flight: only the envelope guard ends in ABORTED). FAILED: a
+    # refused command or check. YIELDED: someone else's mode change while flying.
+    Phase.CONNECT: frozenset({Phase.CHECKS, Phase.ABORTED, Phase.FAILSAFE}),
+    Phase.CHECKS: frozenset({Phase.PRIME, Phase.CHECKED}) | _EXITS,
+    Phase.PRIME: frozenset({Phase.ARM}) | _EXITS,  # (ArduPilot: GUIDED is set in PRIME)
+    Phase.ARM: frozenset({Phase.OFFBOARD, Phase.TAKEOFF}) | _EXITS,  # (PX4, ArduPilot)
+    Phase.OFFBOARD: frozenset({Phase.TAKEOFF}) | _EXITS,
+    Phase.TAKEOFF: frozenset({Phase.TRACK, Phase.HOVER, Phase.LAND, Phase.YIELDED}) | _EXITS,
+    Phase.TRACK: frozenset({Phase.HOVER, Phase.YIELDED}) | _EXITS,
+    Phase.HOVER: frozenset({Phase.HOVER, Phase.LAND, Phase.YIELDED}) | _EXITS,  # a 2nd stop
+    Phase.LAND: frozenset({Phase.DONE, Phase.FAILED, Phase.FAILSAFE}),
+    **{end: frozenset() for end in (Phase.DONE, Phase.FAILSAFE, Phase.YIELDED, Phase.FAILED,
+                                     Phase.ABORTED, Phase.CHECKED)},
+}
+"""The sequence's transitions: ``_enter`` allows nothing else. A step forward that the table
+does not list ends the flight instead (FAILED: streaming stops, the autopilot's hold if
+armed, FlightEnded); an exit (FAILSAFE, ABORTED, FAILED, YIELDED) is never blocked: one
+the table does not list is logged as unexpected and taken."""
+
+
+def unexpected_steps(transitions) -> list[tuple[str, str]]:
+    """The steps of a flight's ``transitions`` ((t, phase, why) from CONNECT on, as the
+    summary has them) that :data:`TRANSITIONS` does not have."""
+    bad = []
+    prev = Phase.CONNECT
+    for _, name, _ in transitions:
+        phase = Phase(name)
+        if phase not in TRANSITIONS[prev]:
+            bad.append((prev.value, phase.value))
+        prev = phase
+    return bad
+
+
 PRE_ARM = (Phase.CONNECT, Phase.CHECKS)
 """Nothing armed, nothing streamed for the flight: the operator's stop ends the wait."""
 FLYING = (Phase.OFFBOARD, Phase.TAKEOFF, Phase.TRACK, Phase.HOVER)
@@ -251,6 +289,18 @@ class FlightManager:
         stops the sequence that tried."""
         if self.phase in ENDED:
             raise FlightEnded(self.phase)
+        if phase not in TRANSITIONS[self.phase]:
+            self.log(f"unexpected transition {self.phase.value} -> {phase.value}")
+            if phase not in ENDED:  # a step forward the table does not have: stop here
+                self._stop_streaming()
+                self._record(Phase.FAILED, f"internal error: {self.phase.value} -> "
+                             f"{phase.value} is not a transition of the sequence")
+                if self.session.status.armed:
+                    self._spawn(self._safe_hold(self.opt.land_on_failsafe))
+                raise FlightEnded(self.phase)
+        self._record(phase, why)
+
+    def _record(self, phase: Phase, why: str) -> None:
         self.phase = phase
         t = self.clock()
         self.transitions.append((t, phase, why))
@@ -798,6 +848,12 @@ class FlightManager:
                 return
         age = s.intake.age_s(now)
         imu_age = s.intake.imu_age_s(now)
+        if (age > self.opt.stale_s or imu_age > self.opt.imu_stale_s) and s.drain():
+            # This process was paused (a busy computer): what arrived meanwhile is still
+            # in the socket, unread. Judged after it is delivered, not before.
+            now = self.clock()
+            age = s.intake.age_s(now)
+            imu_age = s.intake.imu_age_s(now)
         if self.phase is Phase.LAND:
             # The autopilot lands on its own and nothing is streamed: a telemetry gap here
             # must not command HOLD over its LAND (_wait_landed bounds the wait).

@@ -213,6 +213,7 @@ class MavsdkSession:
         self._off = None  # mavsdk.plugins.offboard.Offboard while setpoints are set
         self._off_lock = threading.Lock()
         self._last_send_s = -math.inf
+        self.drain: Callable[[], int] = lambda: 0  # set by _subscribe
         self._loop: asyncio.AbstractEventLoop | None = None
         self._guard: threading.Thread | None = None
         self._closed = threading.Event()
@@ -263,11 +264,16 @@ class MavsdkSession:
         pending: collections.deque = collections.deque()  # (handler, data, rx_s)
         scheduled = threading.Event()  # a drain is queued on the event loop
 
-        def drain() -> None:
+        def drain() -> int:
             scheduled.clear()  # first: what arrives from now on queues another drain
+            n = 0
             while pending:
                 handler, data, rx_s = pending.popleft()
                 handler(data, rx_s)
+                n += 1
+            return n
+
+        self.drain = drain  # the watchdog's: samples relayed but not yet handled
 
         def relay(handler):
             # MAVSDK's callback thread: stamp here, hand over to the event loop. One

@@ -162,6 +162,8 @@ class VehicleSession:
         self.status_texts: list[StatusText] = []
         self._waiters: list[tuple[Callable[[object], bool], asyncio.Future]] = []
         self._hb_task: asyncio.Task | None = None
+        # the link's drain (Link.drain): what the socket holds, delivered now
+        self.drain: Callable[[], int] = lambda: 0
 
     # -- receive ---------------------------------------------------------------------------
 

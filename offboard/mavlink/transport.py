@@ -42,6 +42,8 @@ DEFAULT_COMPONENT_ID = 191  # MAV_COMP_ID_ONBOARD_COMPUTER
 MAX_WRITE_BUFFER_B = 1 << 20  # a stream peer that does not read loses messages, not memory
 MAX_UDP_PEERS = 32  # udpin: the least recently heard learnt peer is forgotten beyond this
 CONNECT_TIMEOUT_S = 5.0
+MAX_DATAGRAM_B = 65535
+MAX_DRAIN_DATAGRAMS = 4096  # one drain: a 2 MiB receive buffer of telemetry, bounded
 log = logging.getLogger(__name__)
 
 
@@ -139,6 +141,13 @@ class Link:
             self._queue.put_nowait(None)  # wake any other reader too
             raise LinkClosedError(f"{self.url}: closed")
         return item
+
+    def drain(self) -> int:
+        """Deliver what is waiting in the operating system's buffers now, before a
+        staleness judgement; returns how many datagrams. UDP reads its socket here; a
+        stream (TCP, serial) has nothing to add: asyncio hands it every byte available in
+        one callback."""
+        return 0
 
     def accept_only(self, peer: Peer) -> None:
         """From now on, drop (and count) everything that does not come from ``peer``;
@@ -266,21 +275,16 @@ class _StreamProtocol(asyncio.Protocol):
         self.link._stream_lost(self)
 
 
-class _DatagramProtocol(asyncio.DatagramProtocol):
-    def __init__(self, link: UdpLink) -> None:
-        self.link = link
-
-    def datagram_received(self, data: bytes, addr: Any) -> None:
-        self.link._datagram(data, (addr[0], addr[1]))
-
-    def error_received(self, exc: Exception) -> None:
-        pass  # ICMP port unreachable from a peer that is not (yet) listening
-
-
 class UdpLink(Link):
     """One UDP socket bound to ``local``; sends to ``remotes`` (fixed peers) and to every
     address that has sent to it (learnt peers), so ``udpin`` answers whoever talks to it
-    and ``udpout`` is a socket with one fixed peer. Parser reset per datagram."""
+    and ``udpout`` is a socket with one fixed peer. Parser reset per datagram.
+
+    The socket is read by :meth:`drain`, which takes every datagram the kernel holds at
+    once (asyncio's datagram transport takes one per event-loop pass): after a pause of
+    the process (a loaded computer, a garbage collection) the backlog is delivered before
+    any timer of that pass runs, so a watchdog never judges telemetry by what is still
+    unread in the socket."""
 
     def __init__(self, url: str, local: Address, remotes: Sequence[Address] = (),
                  max_peers: int = MAX_UDP_PEERS, **kwargs: Any) -> None:
@@ -288,27 +292,47 @@ class UdpLink(Link):
         self._local = local
         self._remotes = tuple(remotes)
         self._max_peers = max_peers
-        self._transport: asyncio.DatagramTransport | None = None
+        self._sock: socket.socket | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
         self._by_address: dict[Address, Peer] = {}
 
     async def start(self) -> None:
         loop = asyncio.get_running_loop()
         remotes = [await _resolve(loop, self.url, a) for a in self._remotes]
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        sock.setblocking(False)
         try:
-            transport, _ = await loop.create_datagram_endpoint(
-                lambda: _DatagramProtocol(self), local_addr=self._local,
-                family=socket.AF_INET)
+            sock.bind(self._local)
         except OSError as error:
+            sock.close()
             raise OSError(error.errno, f"{self.url}: cannot bind {self._local[0]}:"
                           f"{self._local[1]}: {error.strerror}") from None
-        self._transport = transport
-        sock = transport.get_extra_info("socket")
         with contextlib.suppress(OSError):  # bursts of 250 Hz telemetry: a deep buffer
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 21)
-        self.local_address = tuple(transport.get_extra_info("sockname")[:2])
+        self._sock, self._loop = sock, loop
+        loop.add_reader(sock.fileno(), self.drain)
+        self.local_address = tuple(sock.getsockname()[:2])
         for address in remotes:
             if address not in self._by_address:
                 self._by_address[address] = self._new_peer(address, fixed=True)
+
+    def drain(self) -> int:
+        """Deliver every datagram waiting in the socket now; returns how many."""
+        sock = self._sock
+        n = 0
+        for _ in range(MAX_DRAIN_DATAGRAMS):
+            if sock is None:
+                break
+            try:
+                data, address = sock.recvfrom(MAX_DATAGRAM_B)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:  # ICMP port unreachable from a peer not (yet) listening
+                continue
+            n += 1
+            self._datagram(data, (address[0], address[1]))
+            sock = self._sock  # a callback may have closed the link
+        return n
 
     def _datagram(self, data: bytes, address: Address) -> None:
         only = self._only
@@ -326,18 +350,24 @@ class UdpLink(Link):
         self._deliver(peer, data, datagram=True)
 
     def _write(self, peer: Peer, data: bytes) -> bool:
-        if self._transport is None or self._transport.is_closing():
+        if self._sock is None or self._closed:
             return False
-        self._transport.sendto(data, peer.address)
+        try:
+            self._sock.sendto(data, peer.address)
+        except (BlockingIOError, InterruptedError):  # the kernel's send buffer is full
+            peer.counters.dropped_tx += 1
+            return False
+        except OSError:  # unreachable (no route, ICMP error queued): not sent
+            return False
         peer.counters.bytes_tx += len(data)
         return True
 
-    def _main_transport(self) -> asyncio.BaseTransport | None:
-        return self._transport
-
     def _close_transport(self) -> None:
-        if self._transport is not None:
-            self._transport.close()
+        sock, self._sock = self._sock, None
+        if sock is not None:
+            if self._loop is not None and not self._loop.is_closed():
+                self._loop.remove_reader(sock.fileno())
+            sock.close()
 
 
 class TcpClientLink(Link):
