@@ -41,6 +41,7 @@ PX4_RTL = (4 << 16) | (5 << 24)
 PX4_LAND = (4 << 16) | (6 << 24)
 PX4_OFFBOARD = 6 << 16
 PX4_POSCTL = 3 << 16
+SIM_SENSOR_LOST = "Preflight Fail: No valid data from"  # commander: a sensor silent
 
 
 def sitl_script() -> Path:
@@ -86,6 +87,7 @@ class Px4Sitl:
         self.log_path = workdir / "px4.log"
         self.proc: subprocess.Popen | None = None
         self.started_s = 0.0
+        self.started_at = 0
         self.starts = 0
 
     @property
@@ -102,6 +104,7 @@ class Px4Sitl:
         self.stop()
         self.starts += 1
         work = self.workdir / f"run{self.starts}"
+        self.started_at = self.log_size()  # this run's output begins here
         self._log = open(self.log_path, "a")
         self.proc = subprocess.Popen(
             [str(self.script), "-i", str(self.instance), "-w", str(work)],
@@ -126,6 +129,26 @@ class Px4Sitl:
 
     def output(self) -> str:
         return self.log_path.read_text(errors="replace") if self.log_path.exists() else ""
+
+    def log_size(self) -> int:
+        """Where PX4's output ends now: a mark for :meth:`simulator_fault`."""
+        return self.log_path.stat().st_size if self.log_path.exists() else 0
+
+    def simulator_fault(self, since: int = 0) -> str | None:
+        """PX4's own line saying that SIH's simulated sensors stopped, in its output after
+        byte ``since``, or None. On a starved host (measured on this VM: 40 % of CPU time
+        stolen by its host while the suite runs; PX4's clock then runs 5-10 % slower than
+        real time) PX4 SITL's 20 Hz sensor simulators (baro, mag, GPS: scheduled work
+        items) fell silent in flight while the IMU went on, and PX4 itself reported
+        "Preflight Fail: No valid data from Baro 0" and failed safe: the simulator broke,
+        not the flight under test."""
+        if not self.log_path.exists():
+            return None
+        with open(self.log_path, "rb") as f:
+            f.seek(since)
+            text = f.read().decode(errors="replace")
+        return next((line.strip() for line in text.splitlines()
+                     if SIM_SENSOR_LOST in line), None)
 
 
 class Px4Gcs:

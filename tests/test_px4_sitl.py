@@ -30,8 +30,9 @@ from pathlib import Path
 import pytest
 
 from offboard.companion.app import FlyArgs, fly, free_udp_port
+from offboard.companion.flight import unexpected_steps
 from offboard.mission.upload import upload_file
-from tests.plant_process import horizontal_rmse_m
+from tests.plant_process import _run, horizontal_rmse_m
 from tests.px4_sitl import (
     MAV_MODE_FLAG_SAFETY_ARMED,
     MAV_STATE_CRITICAL,
@@ -85,6 +86,14 @@ def px4_process(tmp_path_factory):
     s.stop()
 
 
+@pytest.fixture(autouse=True)
+def _px4_log_mark(request, px4_process):
+    """Where this test's part of PX4's output begins (tests/conftest.py: a test under
+    which PX4 SITL broke runs again)."""
+    request.node.px4_sitl = px4_process
+    request.node.px4_log_mark = px4_process.log_size()
+
+
 def _gcs(sitl: Px4Sitl) -> Px4Gcs:
     if sitl.gcs is None:
         sitl.gcs = Px4Gcs(sitl)
@@ -96,12 +105,13 @@ def px4(px4_process):
     """The module's PX4, running (started here when the first test did not run), the
     vehicle disarmed on the ground with the SIH rate tune and TEST_PARAMS, the rest at
     PX4's defaults: an earlier test that failed mid-flight (armed, or --configure's
-    parameters left set) gets a fresh PX4 instead, so no test depends on another."""
+    parameters left set, or its simulated sensors silent) gets a fresh PX4 instead, so no
+    test depends on another."""
     s = px4_process
     if s.alive():
         gcs = _gcs(s)
         try:
-            clean = not gcs.armed() and all(
+            clean = s.simulator_fault(s.started_at) is None and not gcs.armed() and all(
                 math.isclose(gcs.param(k), v, rel_tol=1e-6) for k, v in CONFIGURED.items())
         except BaseException:  # noqa: B036 - pytest.fail inside: PX4 not answering
             clean = False
@@ -134,7 +144,7 @@ def _fly(sitl: Px4Sitl, profile: str, tmp_path: Path, log: list[str] | None = No
     args = FlyArgs(sitl.url, str(PROFILES / f"{profile}.toml"), log_dir=str(tmp_path / "logs"),
                    system_id=sitl.system_id, **kw)
     log = [] if log is None else log
-    return asyncio.run(asyncio.wait_for(fly(args, log=log.append), FLIGHT_TIMEOUT_S))
+    return _run(fly(args, log=log.append), FLIGHT_TIMEOUT_S)  # (checks transitions)
 
 
 async def _in_phase(sitl: Px4Sitl, tmp_path: Path, after_s: float,
@@ -369,6 +379,7 @@ def test_ctrl_c_brakes_hovers_and_lands(px4, tmp_path, marker, after_s):
         return pressed, await task
 
     pressed, s = asyncio.run(asyncio.wait_for(scenario(), FLIGHT_TIMEOUT_S))
+    assert not unexpected_steps(s["transitions"]), s["transitions"]
     phases = [p for _, p, _ in s["transitions"]]
     # THEN within 0.5 s the leg ends and the vehicle brakes to rest from where it is,
     # hovers, and PX4 lands it
