@@ -1,10 +1,12 @@
-"""The flight's garbage-collection watch (offboard/companion/gcwatch.py)."""
+"""The flight's garbage-collection watch (offboard/companion/gcwatch.py) and tick
+statistics (offboard/companion/flight.py, LoopStats)."""
 
 from __future__ import annotations
 
 import gc
 
 from offboard.companion.app import fly
+from offboard.companion.flight import LoopStats
 from offboard.companion.gcwatch import GcWatch
 from tests.plant_process import Plant, _run
 
@@ -34,7 +36,7 @@ def test_every_collection_is_timed_and_full_ones_counted():
     assert s["gc_pause_max_ms"] == 4.0
 
 
-def test_a_flight_summary_reports_its_collections(tmp_path):
+def test_a_flight_summary_reports_its_collections_and_tick_intervals(tmp_path):
     plant = Plant("px4", tmp_path)
     try:
         s = _run(fly(plant.args(), log=plant.log))
@@ -45,3 +47,16 @@ def test_a_flight_summary_reports_its_collections(tmp_path):
           f"longest {s['gc_pause_max_ms']:.1f} ms")
     assert s["gc_collections"] > 0
     assert 0.0 < s["gc_pause_max_ms"] < 1000.0
+    ti = s["tick_interval_ms"]
+    assert 0.0 < ti["p50"] <= ti["p99"] <= ti["max"]
+    assert 0 <= s["late_ticks"] < s["updates"]
+
+
+def test_tick_intervals_and_late_ticks_from_the_send_times():
+    # 250 Hz with one tick 12 ms late and one of 9 ms: intervals 4, 4, 12, 4, 9 ms
+    st = LoopStats(send_times_s=[0.0, 0.004, 0.008, 0.020, 0.024, 0.033])
+    s = st.summary(period_s=0.004)
+    assert s["late_ticks"] == 2  # 12 and 9 ms > 8 ms
+    assert abs(s["tick_interval_ms"]["max"] - 12.0) < 1e-9
+    assert abs(s["tick_interval_ms"]["p50"] - 4.0) < 1e-9
+    assert "tick_interval_ms" not in st.summary()  # no period: no tick figures

@@ -198,6 +198,7 @@ def test_after_a_terminal_phase_the_sequence_never_arms_or_switches_mode():
                             lambda *_: None, 1.0, log=lambda _line: None)
 
     async def sequence_goes_on():
+        manager._enter(Phase.CHECKS)
         manager._enter(Phase.PRIME)
         await manager._failsafe("telemetry stale (150 ms)")
         assert manager.phase is Phase.FAILSAFE
@@ -214,4 +215,4 @@ def test_after_a_terminal_phase_the_sequence_never_arms_or_switches_mode():
     #      is the failsafe's
     assert ap.count("COMMAND_LONG") == 0
     assert manager.phase is Phase.FAILSAFE
-    assert [p for _, p, _ in manager.transitions] == [Phase.PRIME, Phase.FAILSAFE]
+    assert [p for _, p, _ in manager.transitions] == [Phase.CHECKS, Phase.PRIME, Phase.FAILSAFE]

@@ -247,7 +247,7 @@ async def fly(args: FlyArgs, log=print) -> dict[str, Any]:
                                       for t, p, why in manager.transitions]
             summary.update(manager.tracking_summary(profile.score.response_tolerance_m,
                                                     profile.score.response_hold_s))
-            summary.update(manager.stats.summary())
+            summary.update(manager.stats.summary(1.0 / args.rate_hz))
             summary["requested_rate_hz"] = args.rate_hz
             changes = manager.inner_loop.changes if manager.inner_loop is not None else ()
             summary["params_to_change" if args.dry_run else "params_changed"] = [
@@ -373,6 +373,12 @@ def format_summary(s: dict[str, Any]) -> str:
         rows.append(f"setpoints: {s['updates']} at {s['setpoint_rate_hz']:.1f} Hz (requested "
                     f"{s['requested_rate_hz']:.0f}); e2e latency p50 "
                     f"{s['e2e_latency_us']['p50']:.0f} us, p99 {s['e2e_latency_us']['p99']:.0f} us")
+        if "tick_interval_ms" in s:
+            ti = s["tick_interval_ms"]
+            rows.append(f"ticks: interval p50 {ti['p50']:.1f} ms, p99 {ti['p99']:.1f} ms, max "
+                        f"{ti['max']:.1f} ms, {s['late_ticks']} late (> 2 periods); garbage "
+                        f"collections {s.get('gc_collections', 0)}, longest "
+                        f"{s.get('gc_pause_max_ms', 0.0):.1f} ms")
     rows.append(f"logs: {s.get('tlog')}, {s.get('trace')}")
     return "\n".join(rows)
 

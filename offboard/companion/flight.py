@@ -221,13 +221,23 @@ class LoopStats:
     latency_us: list[float] = field(default_factory=list)
     send_times_s: list[float] = field(default_factory=list)
 
-    def summary(self) -> dict[str, Any]:
+    def summary(self, period_s: float | None = None) -> dict[str, Any]:
+        """Updates, setpoint rate, end-to-end latency (datagram received -> setpoint sent)
+        and, with the loop's ``period_s``, the intervals between setpoints sent (local
+        clock, ms: p50, p99, max) and the late ticks: intervals above 2 periods."""
         lat = np.asarray(self.latency_us) if self.latency_us else np.zeros(1)
         st = np.asarray(self.send_times_s)
         rate = float((len(st) - 1) / (st[-1] - st[0])) if len(st) > 2 else 0.0
-        return {"updates": self.updates, "setpoint_rate_hz": rate,
-                "e2e_latency_us": {"p50": float(np.percentile(lat, 50)),
-                                   "p99": float(np.percentile(lat, 99))}}
+        out = {"updates": self.updates, "setpoint_rate_hz": rate,
+               "e2e_latency_us": {"p50": float(np.percentile(lat, 50)),
+                                  "p99": float(np.percentile(lat, 99))}}
+        if period_s is not None:
+            gaps = np.diff(st) if len(st) > 1 else np.zeros(1)
+            out["tick_interval_ms"] = {"p50": float(np.percentile(gaps, 50)) * 1e3,
+                                       "p99": float(np.percentile(gaps, 99)) * 1e3,
+                                       "max": float(gaps.max()) * 1e3}
+            out["late_ticks"] = int(np.count_nonzero(gaps > 2.0 * period_s))
+        return out
 
 
 class FlightManager:
