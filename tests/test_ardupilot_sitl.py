@@ -221,6 +221,45 @@ def test_ctrl_c_brakes_hovers_and_lands(sitl, tmp_path, marker, after_s):
     _no_hard_ground_contact(sitl, s)  # (landed and disarmed: --restore-params restored)
 
 
+@pytest.mark.parametrize(("marker", "after_s"), [("phase checks", 0.2),
+                                               ("phase prime", 0.3),
+                                               ("phase arm", 0.0)],
+                         ids=["checks", "prime", "arm"])
+def test_ctrl_c_before_lift_off_ends_the_flight_disarmed(sitl, tmp_path, marker, after_s):
+    # GIVEN `offboard fly --configure` on real ArduPilot, in CHECKS (its EKF, parameters
+    #       read and written), in PRIME (idle setpoints, disarmed) or just after the ARM
+    #       command (GUIDED set in PRIME, before arming)
+    async def scenario():
+        task = await _in_track(sitl, tmp_path, after_s, marker)
+        # WHEN the operator presses Ctrl-C once
+        os.kill(os.getpid(), signal.SIGINT)
+        pressed = time.monotonic()
+        return pressed, await task
+
+    pressed, s = asyncio.run(asyncio.wait_for(scenario(), FLIGHT_TIMEOUT_S))
+    assert not unexpected_steps(s["transitions"]), s["transitions"]
+    phases = [p for _, p, _ in s["transitions"]]
+    # THEN the flight ends ABORTED within 0.5 s (the ARM case: 1.5 s, once ArduPilot has
+    # answered the arm and the disarm), nothing took off, ArduPilot is disarmed and
+    # --configure's parameters are back
+    answer = next(tr for tr in s["transitions"] if tr[0] >= pressed)
+    assert answer[0] - pressed < (1.5 if marker == "phase arm" else 0.5), answer[0] - pressed
+    if marker == "phase arm" and s["result"] == "done":
+        # the press came after the arm's answer, in the lift-off (the thrust ramp from
+        # the ground): the lift-off stops and the autopilot lands
+        assert phases[-3:] == ["takeoff", "land", "done"], s["transitions"]
+        assert answer[2] == "operator stop during lift-off", answer
+    else:
+        assert s["result"] == "aborted", s["transitions"]
+        assert answer[2].startswith("operator stop"), answer
+        assert "takeoff" not in phases
+    if marker != "phase arm":
+        assert "arm" not in phases
+    with _gcs(sitl.gcs_port) as m:
+        assert not _armed(m)
+    assert s.get("params_restored", True), s.get("params_restore_errors")
+
+
 def test_ground_station_through_ardupilot_pauses_continues_and_returns(sitl, tmp_path):
     # GIVEN the 0.5 g circle (7 m/s) on real ArduPilot, in TRACK, and a ground station on
     #       ArduPilot's serial 1 (not connected to the companion: ArduPilot routes what it

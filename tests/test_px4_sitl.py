@@ -391,6 +391,44 @@ def test_ctrl_c_brakes_hovers_and_lands(px4, tmp_path, marker, after_s):
     _landed_softly(s)
 
 
+@pytest.mark.parametrize(("marker", "after_s"), [("phase checks", 0.2),
+                                               ("phase prime", 0.3),
+                                               ("phase arm", 0.0)],
+                         ids=["checks", "prime", "arm"])
+def test_ctrl_c_before_lift_off_ends_the_flight_disarmed(px4, tmp_path, marker, after_s):
+    # GIVEN `offboard fly --configure` on real PX4, in CHECKS (waiting for PX4's readiness,
+    #       reading and writing its parameters), in PRIME (streaming idle setpoints,
+    #       disarmed) or just after the ARM command
+    async def scenario():
+        task = await _in_phase(px4, tmp_path, after_s, marker)
+        # WHEN the operator presses Ctrl-C once
+        os.kill(os.getpid(), signal.SIGINT)
+        pressed = time.monotonic()
+        return pressed, await task
+
+    pressed, s = asyncio.run(asyncio.wait_for(scenario(), FLIGHT_TIMEOUT_S))
+    assert not unexpected_steps(s["transitions"]), s["transitions"]
+    phases = [p for _, p, _ in s["transitions"]]
+    # THEN the flight ends ABORTED within 0.5 s (the ARM case: 1.5 s, once PX4 has answered
+    # the arm and the disarm), nothing took off, PX4 is disarmed and --configure's
+    # parameters are back
+    answer = next(tr for tr in s["transitions"] if tr[0] >= pressed)
+    assert answer[0] - pressed < (1.5 if marker == "phase arm" else 0.5), answer[0] - pressed
+    if marker == "phase arm" and s["result"] == "done":
+        # the press came after the arm's answer, in the lift-off (the thrust ramp from
+        # the ground): the lift-off stops and the autopilot lands
+        assert phases[-3:] == ["takeoff", "land", "done"], s["transitions"]
+        assert answer[2] == "operator stop during lift-off", answer
+    else:
+        assert s["result"] == "aborted", s["transitions"]
+        assert answer[2].startswith("operator stop"), answer
+        assert "takeoff" not in phases
+    if marker != "phase arm":
+        assert "arm" not in phases
+    assert not _gcs(px4).armed()
+    assert s.get("params_restored", True), s.get("params_restore_errors")
+
+
 def test_ground_station_through_px4_pauses_continues_and_lands(px4, tmp_path):
     # GIVEN the 0.5 g circle (7 m/s) on real PX4, in TRACK, and a ground station on PX4's
     #       GCS link (not connected to the companion: PX4 forwards what is addressed to
