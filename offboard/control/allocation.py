@@ -57,15 +57,24 @@ class Allocation:
 
 
 class Allocator:
-    """``(f, tau) -> rotor speeds`` through ``G1^-1`` with priority desaturation."""
+    """``(f, tau) -> rotor speeds`` through ``G1^-1`` with priority desaturation.
 
-    __slots__ = ("geom", "_a4", "_c4", "_t_min", "_t_max", "_ct", "max_thrust_shift")
+    Written out per rotor in floats (it runs every inner tick, 1 kHz): rotor ``i``'s
+    thrust is ``base + rp_i + yaw_i`` with the roll/pitch part
+    ``rp = (-px + py, px - py, px + py, -px - py)`` and the yaw part
+    ``(pz, pz, -pz, -pz)``, ``px = tau_x / 4a``, ``py = tau_y / 4a``, ``pz = tau_z / 4c_r``.
+    """
+
+    __slots__ = ("geom", "_a4", "_c4", "_a", "_c", "_t_min", "_t_max", "_ct",
+                 "max_thrust_shift")
 
     def __init__(self, geom: RotorGeometry, max_thrust_shift: float = 0.5) -> None:
         self.geom = geom
         a = geom.arm_length_m * math.sqrt(2.0) / 2.0
-        self._a4 = 1.0 / (4.0 * a)
-        self._c4 = 1.0 / (4.0 * geom.torque_ratio_m)
+        self._a4 = 1.0 / (4.0 * a)  # 1 / 4a (1/m): torque about x or y -> rotor thrust
+        self._c4 = 1.0 / (4.0 * geom.torque_ratio_m)  # 1 / 4c_r (1/m): yaw torque -> thrust
+        self._a = 0.25 / self._a4  # a (m): rotor thrusts -> roll/pitch torque, (7)
+        self._c = 0.25 / self._c4  # c_r (m): rotor thrusts -> yaw torque, (7)
         self._ct = geom.thrust_coeff_n_s2_rad2
         self._t_min = self._ct * geom.rotor_speed_min_rad_s**2
         self._t_max = self._ct * geom.rotor_speed_max_rad_s**2
@@ -83,18 +92,20 @@ class Allocator:
             base, saturated = t_min, True
         elif base > t_max:
             base, saturated = t_max, True
-        px = torque_n_m[0] * self._a4
-        py = torque_n_m[1] * self._a4
+        a4 = self._a4
+        px = torque_n_m[0] * a4
+        py = torque_n_m[1] * a4
         pz = torque_n_m[2] * self._c4
         rp = (-px + py, px - py, px + py, -px - py)
+        sqrt = math.sqrt
+        ct = self._ct
         if not saturated:
             # Feasible as demanded (the common case): G1^-1 exactly, yaw included.
             full = (base + rp[0] + pz, base + rp[1] + pz, base + rp[2] - pz, base + rp[3] - pz)
             if min(full) >= t_min and max(full) <= t_max:
-                ct = self._ct
                 return Allocation(
-                    (math.sqrt(full[0] / ct), math.sqrt(full[1] / ct), math.sqrt(full[2] / ct),
-                     math.sqrt(full[3] / ct)),
+                    (sqrt(full[0] / ct), sqrt(full[1] / ct), sqrt(full[2] / ct),
+                     sqrt(full[3] / ct)),
                     thrust_n, torque_n_m, False)
         # Roll/pitch: shift the collective to fit, within the allowed shift.
         hi = max(rp)
@@ -110,35 +121,34 @@ class Allocator:
                 base += min(under, t_max - (base + hi), span)
             k_rp = _fit_scale(base, rp, t_min, t_max)
             rp = (rp[0] * k_rp, rp[1] * k_rp, rp[2] * k_rp, rp[3] * k_rp)
-        thrusts = [base + rp[0], base + rp[1], base + rp[2], base + rp[3]]
-        yaw = (pz, pz, -pz, -pz)
-        k_y = _fit_scale_offsets(thrusts, yaw, t_min, t_max)
+        t1, t2, t3, t4 = base + rp[0], base + rp[1], base + rp[2], base + rp[3]
+        # Yaw gets what is left: one scale on (pz, pz, -pz, -pz).
+        k_y = _fit_scale_offsets((t1, t2, t3, t4), (pz, pz, -pz, -pz), t_min, t_max)
         if k_y < 1.0:
             saturated = True
-        ct = self._ct
-        speeds = []
-        total = 0.0
-        for i in range(4):
-            t = thrusts[i] + k_y * yaw[i]
-            t = t_min if t < t_min else (t_max if t > t_max else t)
-            thrusts[i] = t
-            total += t
-            speeds.append(math.sqrt(t / ct))
-        t1, t2, t3, t4 = thrusts
-        a = 0.25 / self._a4
-        c = 0.25 / self._c4
+        t1, t2, t3, t4 = t1 + k_y * pz, t2 + k_y * pz, t3 + k_y * -pz, t4 + k_y * -pz
+        # Each rotor within its limits.
+        t1 = t_min if t1 < t_min else (t_max if t1 > t_max else t1)
+        t2 = t_min if t2 < t_min else (t_max if t2 > t_max else t2)
+        t3 = t_min if t3 < t_min else (t_max if t3 > t_max else t3)
+        t4 = t_min if t4 < t_min else (t_max if t4 > t_max else t4)
+        a, c = self._a, self._c
         torque = (a * (-t1 + t2 + t3 - t4), a * (t1 - t2 + t3 - t4), c * (t1 + t2 - t3 - t4))
-        return Allocation((speeds[0], speeds[1], speeds[2], speeds[3]), total, torque, saturated)
+        return Allocation((sqrt(t1 / ct), sqrt(t2 / ct), sqrt(t3 / ct), sqrt(t4 / ct)),
+                          t1 + t2 + t3 + t4, torque, saturated)
 
 
 def _fit_scale(base: float, delta: tuple[float, ...], lo: float, hi: float) -> float:
     """Largest ``k`` in [0, 1] with ``lo <= base + k delta_i <= hi`` for all i."""
-    return _fit_scale_offsets([base] * len(delta), delta, lo, hi)
+    return _fit_scale_offsets((base,) * len(delta), delta, lo, hi)
 
 
-def _fit_scale_offsets(base: list[float], delta: tuple[float, ...], lo: float, hi: float) -> float:
+def _fit_scale_offsets(base: tuple[float, ...], delta: tuple[float, ...], lo: float,
+                       hi: float) -> float:
+    """Largest ``k`` in [0, 1] with ``lo <= base_i + k delta_i <= hi`` for all i (``base``
+    and ``delta`` of equal length)."""
     k = 1.0
-    for b, dl in zip(base, delta, strict=True):
+    for b, dl in zip(base, delta, strict=False):  # strict=True costs 0.2 us a call
         if dl > 0.0:
             room = hi - b
             if room < k * dl:

@@ -130,6 +130,39 @@ class Aneso3:
             The uncertainty estimate ``z2`` after the update.
         """
         _, n, h, a_s, b_s, a_d, b_d = self._step_constants(dt_s)
+        if n > 1:
+            return self._update_substeps(y, u, n, h, a_s, b_s, a_d, b_d)
+        # One Euler step of (10) per axis, written out: n = 1 whenever w0 dt <= 0.5, as at
+        # both loops' own rates (defaults: 15 rad/s at 250 Hz (24), 60 rad/s at 1 kHz (31)).
+        k1, b, hk2 = self.k1, self.b, h * self.k2
+        z1, z2, s, d = self.z1, self.z2, self.s, self.d
+        y0, y1, y2 = y
+        e0, e1, e2 = y0 - z1[0], y1 - z1[1], y2 - z1[2]
+        if self.gains.adaptive:
+            s0, s1, s2 = s
+            d0, d1, d2 = d
+            phi0, ae0 = _correction(e0, s0, d0)
+            phi1, ae1 = _correction(e1, s1, d1)
+            phi2, ae2 = _correction(e2, s2, d2)
+            s[0], s[1], s[2] = a_s * s0 + b_s * ae0, a_s * s1 + b_s * ae1, a_s * s2 + b_s * ae2
+            d[0], d[1], d[2] = a_d * d0 + b_d * ae0, a_d * d1 + b_d * ae1, a_d * d2 + b_d * ae2
+        else:
+            phi0, phi1, phi2 = e0, e1, e2
+        w0, w1, w2 = z2
+        z1[0] += h * (u[0] + b * w0 + k1 * phi0)
+        z1[1] += h * (u[1] + b * w1 + k1 * phi1)
+        z1[2] += h * (u[2] + b * w2 + k1 * phi2)
+        w0, w1, w2 = w0 + hk2 * phi0, w1 + hk2 * phi1, w2 + hk2 * phi2
+        z2[0], z2[1], z2[2] = w0, w1, w2
+        y_prev = self._y_prev
+        y_prev[0], y_prev[1], y_prev[2] = y0, y1, y2
+        return (w0, w1, w2)
+
+    def _update_substeps(
+        self, y: Vec3, u: Vec3, n: int, h: float, a_s: float, b_s: float, a_d: float,
+        b_d: float,
+    ) -> Vec3:
+        """``update`` over ``n > 1`` Euler sub-steps of ``h`` (after a long ``dt``)."""
         k1, k2, b = self.k1, self.k2, self.b
         z1, z2, s, d = self.z1, self.z2, self.s, self.d
         adaptive = self.gains.adaptive
@@ -144,14 +177,7 @@ class Aneso3:
             for j in range(1, n + 1):
                 e = (y0 + j * dy if j < n else yi) - z1i
                 if adaptive:
-                    ae = e if e >= 0.0 else -e
-                    phi = ae - di  # dz_d: the part of |e| beyond the dead-zone
-                    if phi <= 0.0:
-                        phi = 0.0
-                    elif phi > si:  # sat_s
-                        phi = si
-                    if e < 0.0:
-                        phi = -phi
+                    phi, ae = _correction(e, si, di)
                     si = a_s * si + b_s * ae
                     di = a_d * di + b_d * ae
                 else:
@@ -160,3 +186,15 @@ class Aneso3:
                 z2i += hk2 * phi
             z1[i], z2[i], s[i], d[i] = z1i, z2i, si, di
         return (z2[0], z2[1], z2[2])
+
+
+def _correction(e: float, s: float, d: float) -> tuple[float, float]:
+    """ANESO's correction ``sat_s(dz_d(e))`` of (10) for an error ``e = y - z1`` at the
+    saturation level ``s`` and dead-zone level ``d``; returned with ``|e|``."""
+    ae = e if e >= 0.0 else -e
+    phi = ae - d  # dz_d: the part of |e| beyond the dead-zone
+    if phi <= 0.0:
+        phi = 0.0
+    elif phi > s:  # sat_s
+        phi = s
+    return (-phi if e < 0.0 else phi), ae

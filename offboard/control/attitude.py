@@ -205,6 +205,10 @@ def _shaped(error_q: float, k: float, kw: float, accel_max: float) -> float:
     return sqrt_controller(2.0 * error_q, 0.5 * k / kw, lim)
 
 
+_UNSHAPED = (math.inf, math.inf, math.inf)
+"""``max_accel_rad_s2`` of an autopilot that passes rate setpoints unshaped."""
+
+
 def rate_setpoint(q: Quat, q_d: Quat, w_r: Vec3, gains: AttitudeGains) -> Vec3:
     """Body-rate setpoint ``w_cmd`` (rad/s, current body frame) of the factored law (35).
 
@@ -236,7 +240,7 @@ def rate_setpoint(q: Quat, q_d: Quat, w_r: Vec3, gains: AttitudeGains) -> Vec3:
     lim = gains.max_rate_rad_s
     kt = gains.k_qt_rad_s2
     am = gains.max_accel_rad_s2
-    if am[0] == math.inf and am[1] == math.inf and am[2] == math.inf:
+    if am == _UNSHAPED:
         fx, fy, fz = kt * ex / kw[0], kt * ey / kw[1], gains.k_qy_rad_s2 * eyaw / kw[2]
     else:
         fx, fy = _shaped(ex, kt, kw[0], am[0]), _shaped(ey, kt, kw[1], am[1])

@@ -35,7 +35,7 @@ from offboard.types import ZERO3, Vec3
 class ObserverRateLoop:
     """Rate loop with ANESO (or linear ESO) compensation, eqs (31) and (36)."""
 
-    __slots__ = ("inertia", "k_w", "observer", "motor_tau_s", "_tau", "_tau_model")
+    __slots__ = ("inertia", "k_w", "observer", "motor_tau_s", "_tau", "_tau_model", "_lag")
 
     def __init__(
         self, inertia_kg_m2: Vec3, k_w_per_s: Vec3, observer: ObserverGains,
@@ -47,6 +47,7 @@ class ObserverRateLoop:
         self.motor_tau_s = motor_time_constant_s
         self._tau = ZERO3
         self._tau_model = ZERO3
+        self._lag = (math.nan, math.nan, 0.0)  # (dt_s, tau_s, 1 - exp(-dt_s / tau_s)) last used
 
     def reset(self, body_rates_rad_s: Vec3 = ZERO3) -> None:
         self.observer.reset(body_rates_rad_s)
@@ -70,9 +71,13 @@ class ObserverRateLoop:
     def update(self, gyro_rad_s: Vec3, rate_cmd_rad_s: Vec3, dt_s: float) -> Vec3:
         jx, jy, jz = self.inertia
         tau = self._tau
-        if self.motor_tau_s > 0.0:
+        motor_tau_s = self.motor_tau_s
+        if motor_tau_s > 0.0:
             # Known motor lag: the torque the rotors have reached, first order.
-            a = 1.0 - math.exp(-dt_s / self.motor_tau_s)
+            lag_dt_s, lag_tau_s, a = self._lag
+            if lag_dt_s != dt_s or lag_tau_s != motor_tau_s:  # dt is constant: exp once
+                a = 1.0 - math.exp(-dt_s / motor_tau_s)
+                self._lag = (dt_s, motor_tau_s, a)
             tm = self._tau_model
             tau = (tm[0] + a * (tau[0] - tm[0]), tm[1] + a * (tau[1] - tm[1]),
                    tm[2] + a * (tau[2] - tm[2]))

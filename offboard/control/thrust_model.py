@@ -16,7 +16,7 @@ observer (24) estimates as part of ``d_f``.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 G_M_S2 = 9.80665
 
@@ -26,21 +26,20 @@ class ThrustModel:
     """Attributes:
     mass_kg: vehicle mass (kg).
     hover_thrust: normalized (linear) thrust that hovers, in (0, 1).
+    max_thrust_n: thrust at ``u = 1`` (N), ``m g / u_h``: derived, computed once (it is
+        read three times per control tick).
     """
 
     mass_kg: float
     hover_thrust: float
+    max_thrust_n: float = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         if not 0.0 < self.hover_thrust < 1.0:
             raise ValueError(f"hover_thrust = {self.hover_thrust} is out of range (0 .. 1)")
         if self.mass_kg <= 0.0:
             raise ValueError(f"mass_kg = {self.mass_kg} must be positive")
-
-    @property
-    def max_thrust_n(self) -> float:
-        """Thrust at ``u = 1`` (N): ``m g / u_h``."""
-        return self.mass_kg * G_M_S2 / self.hover_thrust
+        object.__setattr__(self, "max_thrust_n", self.mass_kg * G_M_S2 / self.hover_thrust)
 
     def to_newtons(self, u: float) -> float:
         """Collective thrust (N) for a normalized command ``u`` (clamped to 0..1)."""
