@@ -167,6 +167,36 @@ def test_two_g_circle_refused_before_arming(sitl, tmp_path):
     assert not any(p == "arm" for _, p, _ in s["transitions"])
 
 
+def test_two_g_circle_without_a_drag_is_flown_slower_with_the_drag_measured(sitl, tmp_path):
+    # GIVEN the 2 g circle (R 10.2 m, 14.3 m/s) with the quad's 3 kg in [airframe] but no
+    #       drag, as a user who never measured it would give it (held out: as landed
+    #       before the guard and this check, thrust saturated in 72 % of the track and the
+    #       vehicle hit the ground at 4.1 m/s)
+    text = (PROFILES / "circle_2g.toml").read_text()
+    profile = tmp_path / "circle_2g_no_drag.toml"
+    profile.write_text("".join(line for line in text.splitlines(keepends=True)
+                               if not line.startswith(("linear_drag_n_s_m",
+                                                       "drag_coefficient_n_s2_m2"))))
+    log: list[str] = []
+    args = FlyArgs(sitl.url, str(profile), log_dir=str(tmp_path / "logs"), configure=True,
+                   restore_params=True)
+    s = _run(fly(args, log=log.append), FLIGHT_TIMEOUT_S)
+    _report("2 g circle, no drag given", s)
+    print(f"drag {s.get('drag')}, track x {s.get('track_speed_factor')}")
+    # THEN CHECKS assumed a conservative drag, the take-off transfer measured SITL's drag
+    #      (0.849 v + 0.0768 v^2 N: 5.5 N at 4.6 m/s), the track was flown slower along
+    #      the same circle (measured Dec 21: 1.12 x, 12.8 m/s), and it landed softly
+    assert any("feasibility: assumed drag" in line for line in log)
+    assert s["result"] == "done", (s.get("error"), s["transitions"][-3:])
+    assert "measured drag" in s["drag"], s["drag"]
+    detail = s["drag"].split("(")[1]
+    drag_n, speed = float(detail.split(" N at ")[0]), float(detail.split(" at ")[1].split()[0])
+    assert 0.7 < drag_n / (0.849 * speed + 0.0768 * speed**2) < 1.3, s["drag"]
+    assert 1.05 < s["track_speed_factor"] < 1.4, s["track_speed_factor"]
+    assert s["rmse_m"]["x"] <= 0.15 and s["rmse_m"]["y"] <= 0.15
+    _no_hard_ground_contact(sitl, s)
+
+
 def test_pilot_mode_change_yields(sitl, tmp_path):
     # GIVEN a flight in TRACK
     async def scenario():

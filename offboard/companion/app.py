@@ -200,6 +200,7 @@ async def fly(args: FlyArgs, log=print) -> dict[str, Any]:
                           envelope=profile.envelope,
                           drag_coefficient_n_s2_m2=airframe.drag_coefficient_n_s2_m2,
                           linear_drag_n_s_m=airframe.linear_drag_n_s_m,
+                          drag_given=airframe.drag_given,
                           connect_timeout_s=args.startup_timeout_s,
                           startup_timeout_s=args.startup_timeout_s, dry_run=args.dry_run,
                           velocity_crossover_rad_s=(
@@ -249,6 +250,9 @@ async def fly(args: FlyArgs, log=print) -> dict[str, Any]:
                                                     profile.score.response_hold_s))
             summary.update(manager.stats.summary(1.0 / args.rate_hz))
             summary["requested_rate_hz"] = args.rate_hz
+            if manager.drag_used is not None:
+                summary["drag"] = manager.drag_used.describe()
+                summary["track_speed_factor"] = manager.track_speed_factor
             changes = manager.inner_loop.changes if manager.inner_loop is not None else ()
             summary["params_to_change" if args.dry_run else "params_changed"] = [
                 {"name": c.name, "old": c.old, "new": c.new} for c in changes]

@@ -56,6 +56,7 @@ from typing import Any
 import numpy as np
 
 from offboard import metrics
+from offboard.companion.drag import DragModel, TransferDrag, assumed_drag_n_s2_m2
 from offboard.companion.envelope import EnvelopeGuard
 from offboard.companion.ground import Refused
 from offboard.companion.inner_loop import InnerLoop, InnerLoopError, prepare_inner_loop
@@ -70,7 +71,9 @@ from offboard.control.thrust_model import ThrustModel
 from offboard.control.velocity_blend import DEFAULT_VELOCITY_CROSSOVER_RAD_S, ConsistentVelocity
 from offboard.mavlink.dialect import Flavor, Mode
 from offboard.trajectory import Hover, Limits, Trajectory, check_feasibility
+from offboard.trajectory.feasibility import G_M_S2
 from offboard.trajectory.retime import Retimed
+from offboard.trajectory.slowed import Slowed, ThrustEnvelope
 from offboard.trajectory.transfer import Brake, Chain, Transfer
 from offboard.types import VehicleState
 
@@ -201,6 +204,12 @@ class FlightOptions:
     limits: Limits | None = None  # checked on the whole trajectory before flight
     drag_coefficient_n_s2_m2: float = 0.0  # the airframe's, for the feasibility check
     linear_drag_n_s_m: float = 0.0  # likewise
+    drag_given: bool = True
+    """False: the airframe gave no drag; the check assumes a conservative one until the
+    take-off transfer has measured it (``offboard.companion.drag``)."""
+    max_slow_down: float = 2.0
+    """The track may be flown up to this many times slower to fit the thrust the drag
+    leaves (same path); beyond, it is refused."""
     thrust_headroom: float = 0.9
     """Fraction of the maximum thrust the feasibility check lets the trajectory use: the
     rest is the mixer's room for attitude control (both autopilots give attitude priority
@@ -290,6 +299,11 @@ class FlightManager:
         self._envelope_trip: str | None = None  # why the guard ended the legs
         self._interruptible = False  # the sequence waits where a stop may cancel it
         self._cancelled_by: str | None = None  # why run()'s task was cancelled (ours)
+        self._thrust_env: ThrustEnvelope | None = None  # the track's, for re-checks
+        self._drag: DragModel | None = None  # given or assumed (CHECKS)
+        self._transfer_drag: TransferDrag | None = None  # measured in the take-off
+        self.drag_used: DragModel | None = None  # what the track was checked against
+        self.track_speed_factor = 1.0  # > 1: the track flown that many times slower
         session.on_state = self._on_state
 
     # -- phases ----------------------------------------------------------------------------
@@ -504,6 +518,10 @@ class FlightManager:
                     Transfer(climb, start.position_m, speed, accel, start.yaw_rad)]
             transfer_s = legs[1].duration_s
         legs.append(Hover(start.position_m, 1.0, start.yaw_rad))
+        if transfer_s > 0.0:  # its cruise measures the drag (the climb and hover do not)
+            peak = max(math.hypot(*legs[1].sample(legs[1].duration_s * i / 50).velocity_m_s[:2])
+                       for i in range(51))
+            self._transfer_drag = TransferDrag(max(2.0, 0.7 * peak))
         self.log(f"take-off: climb {legs[0].duration_s:.2f} s, transfer "
                  f"{transfer_s:.2f} s to the start {away_m:.1f} m away, hover 1 s")
         takeoff = Chain(legs)
@@ -511,6 +529,13 @@ class FlightManager:
         for phase, ref in ((Phase.TAKEOFF, takeoff), (Phase.TRACK, self.trajectory),
                            (Phase.HOVER, Hover(end.position_m, self.opt.hover_s,
                                                end.yaw_rad))):
+            if phase is Phase.TRACK:
+                ref, decided = self._track_to_fly()
+                self._transfer_drag = None  # measured: no more samples
+                if ref is None:
+                    return await self._refuse_track(decided)
+                if decided:
+                    self.log(f"feasibility: {decided}")
             self._fly(phase, ref)
             self._envelope.reset()
             self._guarding = True
@@ -699,12 +724,71 @@ class FlightManager:
             if problems:
                 raise FlightError(Phase.CHECKS, "trajectory not feasible: "
                                   + "; ".join(problems))
+            self._plan_track_speed()
         if o.geofence is not None:
             breach = o.geofence.check_trajectory(self.trajectory)
             if breach is not None:
                 raise FlightError(Phase.CHECKS, f"trajectory leaves the geofence at "
                                   f"t = {breach.t_s:.2f} s: {breach.reason}")
         self.controller = self.make_controller(self.thrust_model, self.inner_loop)
+
+    # -- the track's speed against the drag: given, assumed, measured -------------------
+
+    def _plan_track_speed(self) -> None:
+        """CHECKS: the drag the track is checked against until the transfer measures it
+        (given, or conservative when none was given), and what it means for the track."""
+        o = self.opt
+        self._thrust_env = ThrustEnvelope(self.trajectory)
+        if o.drag_given:
+            self._drag = DragModel(o.linear_drag_n_s_m, o.drag_coefficient_n_s2_m2, "given")
+            return  # the check above passed with it: full speed
+        self._drag = DragModel(0.0, assumed_drag_n_s2_m2(self.mass_kg), "assumed",
+                               f"none given: conservative for a {self.mass_kg:g} kg "
+                               "multirotor")
+        k = self._slow_down(self._drag)
+        fits = ("the track fits at full speed" if k == 1.0 else
+                f"the track would be flown {k:.2f} x slower" if k is not None else
+                f"the track would not fit even {o.max_slow_down:g} x slower")
+        self.log(f"feasibility: {self._drag.describe()}: {fits}; re-checked with the drag "
+                 "measured in the take-off transfer")
+
+    def _slow_down(self, drag: DragModel) -> float | None:
+        """The least slow-down at which the track's thrust fits with ``drag``, or None."""
+        m = self.mass_kg
+        available = self.opt.thrust_headroom * self.thrust_model.max_thrust_n / (m * G_M_S2)
+        return self._thrust_env.least_slow_down(
+            available, drag.quadratic_n_s2_m2 / m, drag.linear_n_s_m / m,
+            self.opt.max_slow_down)
+
+    def _track_to_fly(self) -> tuple[Trajectory | None, str]:
+        """Before TRACK: the track re-checked with the drag measured in the take-off
+        transfer (else the given or assumed one): itself, slowed, or None (refused), and
+        what was decided."""
+        if self._thrust_env is None:  # no [limits]: nothing checked
+            return self.trajectory, ""
+        given = self._drag if self._drag.source == "given" else None
+        measured = self._transfer_drag.model(given) if self._transfer_drag else None
+        drag = measured or self._drag
+        k = self._slow_down(drag)
+        self.drag_used = drag
+        if k is None:
+            ratio, _ = self._thrust_env.peak_ratio(self.opt.max_slow_down,
+                                                   drag.quadratic_n_s2_m2 / self.mass_kg,
+                                                   drag.linear_n_s_m / self.mass_kg)
+            return None, (f"with the {drag.describe()} it needs a thrust-to-weight of "
+                          f"{ratio:.2f} even {self.opt.max_slow_down:g} x slower")
+        self.track_speed_factor = k
+        if k > 1.0:
+            return Slowed(self.trajectory, k), (f"track {k:.2f} x slower (same path) to fit "
+                                                f"the thrust with the {drag.describe()}")
+        return self.trajectory, f"track at full speed with the {drag.describe()}"
+
+    async def _refuse_track(self, why: str) -> Phase:
+        """The track does not fit the thrust: no track; the autopilot lands from here."""
+        self._stop_streaming()
+        self._enter(Phase.ABORTED, f"track refused: {why}; the autopilot's LAND")
+        await self._safe_hold(land=True, hold=False)
+        return self.phase
 
     async def _wait_ready(self) -> None:
         """Until the estimator is ready (``readiness.estimator_waits``), reporting what is
@@ -977,6 +1061,8 @@ class FlightManager:
                     f"controller update failed: {type(exc).__name__}: {exc}"))
                 return
             rates, thrust, d_f = sp.body_rates_rad_s, sp.thrust_normalized, sp.disturbance_force_n
+            if self._transfer_drag is not None and self.phase is Phase.TAKEOFF:
+                self._transfer_drag.add(flown.velocity_m_s, d_f)
             if self._guarding and self._envelope_trip is None:
                 self._envelope_trip = self._envelope.update(t, ref.position_m,
                                                             ref.velocity_m_s, flown, thrust)

@@ -9,7 +9,10 @@ which the observers have to absorb, as on a real aircraft.
 ``[airframe]``
     ``mass_kg``                   [kg] take-off mass, 0.05 .. 100 (required)
     ``drag_coefficient_n_s2_m2``  [N s^2/m^2] quadratic drag, |F| = c |v|^2, 0 .. 10,
-                                  default 0 (unknown: the feasibility check assumes none)
+                                  default 0. With neither drag key given the drag is
+                                  unknown: the feasibility check assumes a conservative one
+                                  and the take-off transfer measures it
+                                  (``offboard.companion.drag``); 0 given means none
     ``linear_drag_n_s_m``         [N s/m] linear drag, F = -k v, 0 .. 20, default 0 (PX4's
                                   SIH models its drag so: SIH_KDV, 1 N s/m by default)
 """
@@ -44,12 +47,16 @@ class Airframe:
     """Linear drag [N s/m]: drag force ``k |v|``, as PX4's SIH models it."""
     source: str = ""
     """Where it came from (a file, ``--mass-kg``), for messages and the summary."""
+    drag_given: bool = False
+    """Whether either drag key was given (0 given: no drag; absent: unknown)."""
 
 
 def airframe_from_table(table: Mapping[str, Any], file: str, where: str = "airframe"
                         ) -> Airframe:
     """An :class:`Airframe` from an ``[airframe]`` table; ConfigError naming the key."""
-    return Airframe(**read_table(table, AIRFRAME_FIELDS, where, file), source=file)
+    given = "drag_coefficient_n_s2_m2" in table or "linear_drag_n_s_m" in table
+    return Airframe(**read_table(table, AIRFRAME_FIELDS, where, file), source=file,
+                    drag_given=given)
 
 
 def load_airframe(path: str | Path) -> Airframe:
