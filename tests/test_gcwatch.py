@@ -1,14 +1,13 @@
 """The flight's garbage-collection watch (offboard/companion/gcwatch.py) and tick
-statistics (offboard/companion/flight.py, LoopStats)."""
+statistics (offboard/companion/flight.py, LoopStats); a flight's summary carries both
+(tests/test_offboard_flight.py, test_full_flight)."""
 
 from __future__ import annotations
 
 import gc
 
-from offboard.companion.app import fly
 from offboard.companion.flight import LoopStats
 from offboard.companion.gcwatch import GcWatch
-from tests.plant_process import Plant, _run
 
 
 class Clock:
@@ -34,22 +33,6 @@ def test_every_collection_is_timed_and_full_ones_counted():
     assert s["gc_collections"] >= 2
     assert s["gc_full_collections"] >= 1
     assert s["gc_pause_max_ms"] == 4.0
-
-
-def test_a_flight_summary_reports_its_collections_and_tick_intervals(tmp_path):
-    plant = Plant("px4", tmp_path)
-    try:
-        s = _run(fly(plant.args(), log=plant.log))
-    finally:
-        plant.stop()
-    assert s["result"] == "done", s
-    print(f"collections {s['gc_collections']} (full {s['gc_full_collections']}), "
-          f"longest {s['gc_pause_max_ms']:.1f} ms")
-    assert s["gc_collections"] > 0
-    assert 0.0 < s["gc_pause_max_ms"] < 1000.0
-    ti = s["tick_interval_ms"]
-    assert 0.0 < ti["p50"] <= ti["p99"] <= ti["max"]
-    assert 0 <= s["late_ticks"] < s["updates"]
 
 
 def test_tick_intervals_and_late_ticks_from_the_send_times():

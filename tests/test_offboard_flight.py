@@ -60,6 +60,11 @@ def test_full_flight(plant):
                                                     "track", "hover", "land", "done"]
     assert max(s["rmse_m"].values()) < 0.1
     assert s["setpoint_rate_hz"] > 150.0
+    # ... and says how the loop kept time: tick intervals, late ticks, garbage collections
+    ti = s["tick_interval_ms"]
+    assert 0.0 < ti["p50"] <= ti["p99"] <= ti["max"]
+    assert 0 <= s["late_ticks"] < s["updates"]
+    assert s["gc_collections"] > 0 and 0.0 < s["gc_pause_max_ms"] < 1000.0
     # ArduPilot's EKF (2 s here, tests/plant_process.py) was waited for and reported;
     # with --configure the setpoint timeout was shortened and listed
     assert plant.flavor == "px4" or plant.saw("waiting for the autopilot: LOCAL_POSITION_NED")
