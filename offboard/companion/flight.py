@@ -1,44 +1,29 @@
-"""Flight manager: the companion's state machine, control loop and watchdog.
+"""Flight manager: the companion's flight sequence and its watchdog.
 
-Phases, each transition logged (``FlightManager.transitions``):
+The manager is three parts, one module each:
 
-    CONNECT -> CHECKS -> PRIME -> ARM -> OFFBOARD -> TAKEOFF -> TRACK -> HOVER -> LAND -> DONE
+- the sequence (here): connect, checks, prime, arm, take-off, track, hover, land, each
+  step one of :data:`offboard.companion.phases.TRANSITIONS` (the phases, the table, the
+  terminal phases and the errors that end a flight are in ``offboard.companion.phases``),
+  each transition logged (``FlightManager.transitions``); the guard task that owns the
+  watchdog from PRIME to the end (stale telemetry, a stalled loop, someone else's mode
+  change), whatever the sequence awaits; the envelope guard in our legs; the track's
+  feasibility against the drag given, assumed or measured in the take-off transfer;
+- the operator's and the ground station's commands (``offboard.companion.operator``:
+  Ctrl-C once, twice, three times; pause, continue, land, return);
+- the per-tick law and its statistics (``offboard.companion.tick``: one controller update
+  per new sample, in the receive path).
 
-(``CHECKS -> CHECKED`` for a dry run, ``offboard check``; on ArduPilot GUIDED is set in PRIME,
-before ARM: ``ARM -> TAKEOFF``; every allowed step is in :data:`TRANSITIONS`)
-and the exits ``FAILSAFE`` (stale telemetry, a stalled loop or a geofence breach: stop
+The exits: ``FAILSAFE`` (stale telemetry, a stalled loop or a geofence breach: stop
 streaming, command the autopilot's hold, then land if configured), ``YIELDED`` (someone
-else changed the mode: stop streaming at once, do nothing else), ``FAILED`` (a check
-or command refused; nothing was armed, or the vehicle is handed to the autopilot's hold)
-and ``ABORTED`` (the operator stopped before lift-off: disarmed if it was armed).
-
-A terminal phase (``ENDED``) is final: ``_enter`` out of one raises :class:`FlightEnded`,
-which stops the sequence where it is (a failsafe or yield from the guard task ends the
-flight while the sequence awaits something), and no command is sent after it.
-
-The operator's stop (:meth:`FlightManager.request_land`, the first Ctrl-C) is answered in
-every phase: waiting for the autopilot (CONNECT, CHECKS) the wait is cancelled and the
-flight ends ABORTED at once (not while parameters are written: right after); from PRIME
-on within one 10 ms poll: before arming the flight ends ABORTED; armed on the
-ground it disarms; during lift-off the autopilot lands; in a take-off leg, the track or
-the final hover the current leg ends and the vehicle brakes to rest from where it is
-(:class:`~offboard.trajectory.transfer.Brake`), hovers there and lands. The second Ctrl-C
-(:meth:`FlightManager.request_hold`) hands over to the autopilot's hold at once, its
-answer awaited; the third (:meth:`FlightManager.abandon`) exits at once. A ground
-station's commands (``offboard.companion.ground``) call :meth:`~FlightManager.pause`,
-:meth:`~FlightManager.resume`, :meth:`~FlightManager.ground_land` (the operator's stop) and
-:meth:`~FlightManager.ground_return` (brake, back above the launch point, land); every leg
-is played through :class:`~offboard.trajectory.retime.Retimed` so that a pause slows the
-reference along its own path and a continue re-times it from there.
-
-A guard task owns the watchdog from PRIME to the end (stale telemetry, stalled loop,
-someone else's mode change), whatever the main sequence is awaiting.
-
-Control loop: each new pose/attitude sample (``VehicleSession.on_state``, called in the
-receive path) triggers one controller update, capped at ``rate_hz``; ``dt`` comes from
-the samples' own timestamps, clamped like PX4's position controller clamps it. Setpoints
-are only ever sent from a fresh update: nothing re-sends an old one. On the ground (PRIME,
-ARM) the law is "idle": zero rates, zero thrust, the controller held in reset.
+else changed the mode: stop streaming at once, do nothing else), ``FAILED`` (a check or
+command refused; nothing was armed, or the vehicle is handed to the autopilot's hold) and
+``ABORTED`` (the operator stopped before lift-off: disarmed if it was armed; the envelope
+guard; a track refused). A terminal phase (``ENDED``) is final: ``_enter`` out of one
+raises :class:`FlightEnded`, which stops the sequence where it is (a failsafe or yield
+from the guard task ends the flight while the sequence awaits something), and no command
+is sent after it. Every leg is played through :class:`~offboard.trajectory.retime.Retimed`
+so that a pause slows the reference along its own path and a continue re-times it.
 """
 
 from __future__ import annotations
@@ -48,25 +33,30 @@ import contextlib
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
-from enum import StrEnum
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
-import numpy as np
-
-from offboard import metrics
 from offboard.companion.drag import DragModel, TransferDrag, assumed_drag_n_s2_m2
 from offboard.companion.envelope import EnvelopeGuard
-from offboard.companion.ground import Refused
 from offboard.companion.inner_loop import InnerLoop, InnerLoopError, prepare_inner_loop
+from offboard.companion.operator import OperatorCommands
+from offboard.companion.phases import (  # noqa: F401 - the flight's API, here as before
+    ENDED,
+    FLYING,
+    PRE_ARM,
+    TRANSITIONS,
+    FlightEnded,
+    FlightError,
+    Phase,
+    unexpected_steps,
+)
 from offboard.companion.readiness import PX4_READY_STATES, estimator_waits, px4_needs_our_stream
+from offboard.companion.tick import TRACE_COLUMNS, ControlTick, LoopStats  # noqa: F401
 from offboard.companion.trace import TraceWriter
 from offboard.companion.vehicle import CommandError, ParamError, VehicleSession, texts_since
 from offboard.config.geofence import Geofence
 from offboard.config.profile import Envelope
 from offboard.control.cascade import PositionController
-from offboard.control.rotation import q_body_z
 from offboard.control.thrust_model import ThrustModel
 from offboard.control.velocity_blend import DEFAULT_VELOCITY_CROSSOVER_RAD_S, ConsistentVelocity
 from offboard.mavlink.dialect import Flavor, Mode
@@ -75,7 +65,6 @@ from offboard.trajectory.feasibility import G_M_S2
 from offboard.trajectory.retime import Retimed
 from offboard.trajectory.slowed import Slowed, ThrustEnvelope
 from offboard.trajectory.transfer import Brake, Chain, Transfer
-from offboard.types import VehicleState
 
 MSG_LOCAL_POSITION_NED = 32
 MSG_ATTITUDE_QUATERNION = 31
@@ -88,92 +77,10 @@ MSG_ESTIMATOR_STATUS = 230  # PX4
 HEALTH_RATE_HZ = 2.0
 
 
-class Phase(StrEnum):
-    CONNECT = "connect"
-    CHECKS = "checks"
-    PRIME = "prime"
-    ARM = "arm"
-    OFFBOARD = "offboard"
-    TAKEOFF = "takeoff"
-    TRACK = "track"
-    HOVER = "hover"
-    LAND = "land"
-    DONE = "done"
-    FAILSAFE = "failsafe"
-    YIELDED = "yielded"
-    FAILED = "failed"
-    ABORTED = "aborted"
-    CHECKED = "checked"  # a dry run (`offboard check`) that passed every pre-arm check
-
-
-ENDED = (Phase.DONE, Phase.FAILSAFE, Phase.YIELDED, Phase.FAILED, Phase.ABORTED,
-         Phase.CHECKED)
-"""Terminal phases: once in one, nothing leaves it (``FlightManager._enter``)."""
-_EXITS = frozenset({Phase.FAILSAFE, Phase.ABORTED, Phase.FAILED})
-TRANSITIONS: dict[Phase, frozenset[Phase]] = {
-    # from: every phase it may go to. FAILSAFE: the guard (stale telemetry, a stalled loop,
-    # a geofence breach), the second and third Ctrl-C. ABORTED: the operator's stop (before
-    # lift-off: no flight; in flight: only the envelope guard ends in ABORTED). FAILED: a
-    # refused command or check. YIELDED: someone else's mode change while flying.
-    Phase.CONNECT: frozenset({Phase.CHECKS, Phase.ABORTED, Phase.FAILSAFE}),
-    Phase.CHECKS: frozenset({Phase.PRIME, Phase.CHECKED}) | _EXITS,
-    Phase.PRIME: frozenset({Phase.ARM}) | _EXITS,  # (ArduPilot: GUIDED is set in PRIME)
-    Phase.ARM: frozenset({Phase.OFFBOARD, Phase.TAKEOFF}) | _EXITS,  # (PX4, ArduPilot)
-    Phase.OFFBOARD: frozenset({Phase.TAKEOFF}) | _EXITS,
-    Phase.TAKEOFF: frozenset({Phase.TRACK, Phase.HOVER, Phase.LAND, Phase.YIELDED}) | _EXITS,
-    Phase.TRACK: frozenset({Phase.HOVER, Phase.YIELDED}) | _EXITS,
-    Phase.HOVER: frozenset({Phase.HOVER, Phase.LAND, Phase.YIELDED}) | _EXITS,  # a 2nd stop
-    Phase.LAND: frozenset({Phase.DONE, Phase.FAILED, Phase.FAILSAFE}),
-    **{end: frozenset() for end in (Phase.DONE, Phase.FAILSAFE, Phase.YIELDED, Phase.FAILED,
-                                     Phase.ABORTED, Phase.CHECKED)},
-}
-"""The sequence's transitions: ``_enter`` allows nothing else. A step forward that the table
-does not list ends the flight instead (FAILED: streaming stops, the autopilot's hold if
-armed, FlightEnded); an exit (FAILSAFE, ABORTED, FAILED, YIELDED) is never blocked: one
-the table does not list is logged as unexpected and taken."""
-
-
-def unexpected_steps(transitions) -> list[tuple[str, str]]:
-    """The steps of a flight's ``transitions`` ((t, phase, why) from CONNECT on, as the
-    summary has them) that :data:`TRANSITIONS` does not have."""
-    bad = []
-    prev = Phase.CONNECT
-    for _, name, _ in transitions:
-        phase = Phase(name)
-        if phase not in TRANSITIONS[prev]:
-            bad.append((prev.value, phase.value))
-        prev = phase
-    return bad
-
-
-PRE_ARM = (Phase.CONNECT, Phase.CHECKS)
-"""Nothing armed, nothing streamed for the flight: the operator's stop ends the wait."""
-FLYING = (Phase.OFFBOARD, Phase.TAKEOFF, Phase.TRACK, Phase.HOVER)
 TRANSFER_MIN_M = 0.1
 """Take-off: a start this near (m) to the point above the lift-off is the climb's end; no
 transfer leg (it would hover 1 s in place before the hover)."""
-TRACE_COLUMNS = (
-    "t_s", "autopilot_t_s", "phase",
-    "ref_x_m", "ref_y_m", "ref_z_m", "ref_vx_m_s", "ref_vy_m_s", "ref_vz_m_s",
-    "ref_ax_m_s2", "ref_ay_m_s2", "ref_az_m_s2",
-    "x_m", "y_m", "z_m", "vx_m_s", "vy_m_s", "vz_m_s", "ax_m_s2", "ay_m_s2", "az_m_s2",
-    "qw", "qx", "qy", "qz",
-    "d_fx_n", "d_fy_n", "d_fz_n", "rate_x_rad_s", "rate_y_rad_s", "rate_z_rad_s", "thrust",
-)
 
-
-class FlightEnded(Exception):
-    """The flight reached a terminal phase while the sequence went on (a failsafe, a yield
-    or the operator from another task): the sequence stops where it is, and nothing in it
-    arms, switches mode or streams again."""
-
-
-class FlightError(RuntimeError):
-    """A flight that could not start or had to stop; ``phase`` says where."""
-
-    def __init__(self, phase: Phase, message: str) -> None:
-        super().__init__(f"{phase.value}: {message}")
-        self.phase = phase
 
 
 @dataclass
@@ -223,33 +130,7 @@ class FlightOptions:
     live autopilot, no parameter is written (``configure`` reports what it would set)."""
 
 
-@dataclass
-class LoopStats:
-    updates: int = 0
-    skipped_rate_cap: int = 0
-    latency_us: list[float] = field(default_factory=list)
-    send_times_s: list[float] = field(default_factory=list)
-
-    def summary(self, period_s: float | None = None) -> dict[str, Any]:
-        """Updates, setpoint rate, end-to-end latency (datagram received -> setpoint sent)
-        and, with the loop's ``period_s``, the intervals between setpoints sent (local
-        clock, ms: p50, p99, max) and the late ticks: intervals above 2 periods."""
-        lat = np.asarray(self.latency_us) if self.latency_us else np.zeros(1)
-        st = np.asarray(self.send_times_s)
-        rate = float((len(st) - 1) / (st[-1] - st[0])) if len(st) > 2 else 0.0
-        out = {"updates": self.updates, "setpoint_rate_hz": rate,
-               "e2e_latency_us": {"p50": float(np.percentile(lat, 50)),
-                                  "p99": float(np.percentile(lat, 99))}}
-        if period_s is not None:
-            gaps = np.diff(st) if len(st) > 1 else np.zeros(1)
-            out["tick_interval_ms"] = {"p50": float(np.percentile(gaps, 50)) * 1e3,
-                                       "p99": float(np.percentile(gaps, 99)) * 1e3,
-                                       "max": float(gaps.max()) * 1e3}
-            out["late_ticks"] = int(np.count_nonzero(gaps > 2.0 * period_s))
-        return out
-
-
-class FlightManager:
+class FlightManager(OperatorCommands, ControlTick):
     def __init__(
         self,
         session: VehicleSession,
@@ -329,94 +210,6 @@ class FlightManager:
         t = self.clock()
         self.transitions.append((t, phase, why))
         self.log(f"[{t:10.3f}] phase {phase.value}{': ' + why if why else ''}")
-
-    def request_land(self) -> None:
-        """First Ctrl-C: stop the current leg, hover where the vehicle is, land (see the
-        module docstring for each phase). Waiting for the autopilot (CONNECT, CHECKS), the
-        wait is cancelled: the flight ends ABORTED at once."""
-        self._land_requested = True
-        if self.phase in PRE_ARM:
-            self._cancel_sequence(f"operator stop in {self.phase.value}")
-
-    def request_hold(self) -> None:
-        """Second Ctrl-C: stop streaming and hand over to the autopilot's hold now. The
-        hold command runs as one of the flight's own tasks, which :meth:`run` waits for:
-        the flight ends (FAILSAFE) at once, and the command must not die with it. Before
-        anything is armed there is no hold: the operator's stop."""
-        if self.phase in PRE_ARM:
-            self.request_land()
-            return
-        self._spawn(self._failsafe("operator asked for hold", land=False))
-
-    def abandon(self) -> None:
-        """Third Ctrl-C: stop at once, waiting for nothing (not a command's answer either);
-        what was commanded stays commanded."""
-        self.abandoned = True
-        self._land_requested = True
-        self._stop_streaming()
-        for task in list(self._tasks):
-            task.cancel()
-        if self._guard_task is not None:
-            self._guard_task.cancel()
-        if self._in_sequence:  # (after it, run() only waits for the tasks just cancelled)
-            self._cancel_sequence("operator exit", anywhere=True)
-
-    def _cancel_sequence(self, why: str, anywhere: bool = False) -> None:
-        """Cancel run()'s task where it waits: only in an interruptible wait (never in the
-        middle of writing parameters or of a command that arms) unless ``anywhere``."""
-        task = self._seq_task
-        if task is not None and not task.done() and (self._interruptible or anywhere) \
-                and self._cancelled_by is None:
-            self._cancelled_by = why
-            task.cancel()
-
-    # -- ground-station commands (offboard.companion.ground): what happens, or Refused ------
-
-    def _in_leg(self) -> bool:
-        """Flying one of our references (after lift-off, before LAND)."""
-        return self.phase in (Phase.TAKEOFF, Phase.TRACK, Phase.HOVER) \
-            and self._ref is not None and self._liftoff_t0 is None
-
-    def pause(self) -> str:
-        """MAV_CMD_DO_PAUSE_CONTINUE 0: slow the reference to a stop along its path."""
-        if not self._in_leg():
-            raise Refused(f"pause: not flying a trajectory (phase {self.phase.value})")
-        if self._ref.paused:
-            return "already paused"
-        t = self._ramp_time()
-        stop_s = self._ref.pause(t)
-        where = self._ref.base.sample(self._ref.tau(t + stop_s)).position_m
-        self.log(f"[{self.clock():10.3f}] pause: stopping along the path in {stop_s:.1f} s")
-        return ("paused: stopping in {:.1f} s at {:.1f} {:.1f} {:.1f} m".format(stop_s, *where))
-
-    def resume(self) -> str:
-        """MAV_CMD_DO_PAUSE_CONTINUE 1: the reference picks up speed from where it is."""
-        if not self._in_leg():
-            raise Refused(f"continue: not flying a trajectory (phase {self.phase.value})")
-        if not self._ref.paused:
-            return "not paused: going on"
-        ramp_s = self._ref.resume(self._ramp_time())
-        self.log(f"[{self.clock():10.3f}] continue: back to speed in {ramp_s:.1f} s")
-        return f"continuing: back to speed in {ramp_s:.1f} s"
-
-    def ground_land(self) -> str:
-        """MAV_CMD_NAV_LAND: as the operator's stop (:meth:`request_land`)."""
-        if self.phase in ENDED or self.phase is Phase.LAND:
-            raise Refused(f"land: flight already {self.phase.value}")
-        self.request_land()
-        if self._in_leg():
-            return "landing: braking to rest where the vehicle is, hover, land"
-        if self._liftoff_t0 is not None:
-            return "landing: lift-off stopped, the autopilot lands"
-        return "stopped before take-off: no flight"
-
-    def ground_return(self) -> str:
-        """MAV_CMD_NAV_RETURN_TO_LAUNCH: brake, return above the launch point, land there."""
-        if not self._in_leg():
-            return self.ground_land() + " (not airborne on a trajectory: no return leg)"
-        self._return_requested = True
-        self.request_land()
-        return "returning: braking, then to the launch point at this height, land there"
 
     async def run(self) -> Phase:
         """Fly; return the final phase (DONE on success)."""
@@ -1007,113 +800,6 @@ class FlightManager:
                 return
             await asyncio.sleep(0.05)
         raise FlightError(Phase.LAND, f"still armed {self.opt.land_timeout_s:.0f} s after LAND")
-
-    # -- the control loop, in the receive path ------------------------------------------------
-
-    def _on_state(self, state: VehicleState, rx_s: float) -> None:
-        if not self._streaming:
-            return
-        # Rate cap as a token bucket on the samples' own time stamps (jitter-free): credit
-        # accrues at rate_hz, at most 2 updates' worth, so telemetry faster than rate_hz
-        # is thinned to rate_hz on average, and telemetry at rate_hz with an uneven
-        # spacing (ArduPilot's 400 Hz scheduler sends 250 Hz as 2, 3, 5 ms gaps) is kept.
-        period = 1.0 / self.opt.rate_hz
-        t = state.vehicle_time_s  # the loop's dt and the reference run on the vehicle's clock
-        last = self._last_tick_t
-        if last is not None and t <= last:
-            return  # not a new sample
-        self._last_tick_t = t
-        self._credit = min(2.0, self._credit + (period if last is None else t - last)
-                           * self.opt.rate_hz)
-        if self._credit < 0.999:
-            self.stats.skipped_rate_cap += 1
-            return
-        self._credit -= 1.0
-        gap = period if self._last_sample_t is None else t - self._last_sample_t
-        dt = min(max(gap, 0.5 * period), 0.05)  # PX4 mc_pos_control clamps dt likewise
-        self._last_sample_t = t
-        # The controller flies a velocity consistent with the position (velocity_blend);
-        # the trace keeps what the autopilot reported.
-        flown = self._velocity.apply(state, gap)
-        s = self.session
-        if self.phase in (Phase.PRIME, Phase.ARM) or self._ref is None:
-            rates, thrust, ref, d_f = (0.0, 0.0, 0.0), 0.0, None, None
-            if self._liftoff_t0 is not None:  # lift-off: level, ramped thrust
-                thrust = self._liftoff_thrust()
-        else:
-            # The reference at the sample's own time (the autopilot's stamp), not at its
-            # arrival: telemetry that arrives unevenly late (ArduCopter SITL: 0-9 ms,
-            # median 3 ms above the least) would otherwise read as a tracking error of
-            # speed x lateness; and on the vehicle's clock, which is its physics' clock
-            # (a SITL world slowed by a loaded host gets the trajectory at its own pace).
-            ref = self._ref.sample(t - self._ref_t0)
-            fence = self.opt.geofence
-            breach = None if fence is None else fence.violation(state.position_m)
-            if breach is not None:
-                self._streaming = False
-                self._spawn(self._failsafe(f"geofence: {breach}"))
-                return
-            try:
-                sp = self.controller.update(flown, ref, dt)
-            except Exception as exc:  # any controller fault ends streaming
-                self._streaming = False
-                self._spawn(self._failsafe(
-                    f"controller update failed: {type(exc).__name__}: {exc}"))
-                return
-            rates, thrust, d_f = sp.body_rates_rad_s, sp.thrust_normalized, sp.disturbance_force_n
-            if self._transfer_drag is not None and self.phase is Phase.TAKEOFF:
-                self._transfer_drag.add(flown.velocity_m_s, d_f)
-            if self._guarding and self._envelope_trip is None:
-                self._envelope_trip = self._envelope.update(t, ref.position_m,
-                                                            ref.velocity_m_s, flown, thrust)
-            if not all(map(math.isfinite, (*rates, thrust))):  # never sent: the autopilot holds
-                self._streaming = False
-                self._spawn(self._failsafe(
-                    f"non-finite setpoint (rates {rates}, thrust {thrust}) from state "
-                    f"{state.position_m}, {state.velocity_m_s}"))
-                return
-        if self.inner_loop is not None and thrust > 0.0:  # undo ArduPilot's angle boost
-            thrust = self.inner_loop.thrust_to_send(thrust, q_body_z(state.attitude_q)[2])
-        s.send_rates_thrust(int(state.t_s * 1e3), rates, thrust)
-        sent = self.clock()
-        self._last_send_s = sent
-        if self.phase is Phase.CHECKS:
-            return  # the idle stream for PX4's checks: not part of the flight's figures
-        st = self.stats
-        st.updates += 1
-        st.send_times_s.append(sent)
-        st.latency_us.append((sent - rx_s) * 1e6)
-        if ref is not None:
-            if self.phase is Phase.TRACK:
-                self._track_rows.append((ref.t_s, ref.position_m, state.position_m))
-            if self.trace is not None:
-                d = d_f or (math.nan, math.nan, math.nan)
-                self.trace.write((state.t_s, t, self.phase.value, *ref.position_m,
-                                  *ref.velocity_m_s, *ref.acceleration_m_s2, *state.position_m,
-                                  *state.velocity_m_s,
-                                  *state.acceleration_m_s2, *state.attitude_q, *d, *rates, thrust))
-
-    def _spawn(self, coro) -> None:
-        """Run ``coro`` from the receive path, keeping a reference until it is done."""
-        task = asyncio.get_running_loop().create_task(coro)
-        self._tasks.add(task)
-        task.add_done_callback(self._tasks.discard)
-
-    # -- summary ------------------------------------------------------------------------------
-
-    def tracking_summary(self, tolerance_m: float, hold_s: float) -> dict:
-        """MD, RMSE and response time over the TRACK phase (companion's estimate)."""
-        if len(self._track_rows) < 2:
-            return {}
-        t = np.array([r[0] for r in self._track_rows])
-        ref = np.array([r[1] for r in self._track_rows])
-        pos = np.array([r[2] for r in self._track_rows])
-        sc = metrics.tracking_score(t, ref, pos, tolerance_m, hold_s)
-        return {"md_m": dict(zip("xyz", sc.md_m, strict=True)),
-                "rmse_m": dict(zip("xyz", sc.rmse_m, strict=True)),
-                "response_time_s": {"x": sc.response_time_s[0], "y": sc.response_time_s[1]},
-                "max_error_m": float(np.max(np.linalg.norm(pos - ref, axis=1)))}
-
 
 def trace_path(log_dir: str | Path, stamp: str) -> tuple[Path, Path]:
     d = Path(log_dir)
