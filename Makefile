@@ -23,14 +23,15 @@ test: $(STAMP)
 # one boot (~42 s) and a few short flights, under 15 minutes.
 ARDUPILOT_SITL ?= $(abspath ../shared/ardupilot-sitl/arducopter-sitl)
 test-ardupilot: $(STAMP)
-	ARDUPILOT_SITL=$(ARDUPILOT_SITL) $(VENV)/bin/pytest -q -s -m ardupilot_sitl \
+	ARDUPILOT_SITL=$(ARDUPILOT_SITL) $(VENV)/bin/pytest -q -s --durations=12 -m ardupilot_sitl \
 		tests/test_ardupilot_sitl.py
 
 # Real PX4 SITL with SIH physics (../shared/px4-sitl/, or PX4_SITL=path): real time, one
 # boot (~25 s) and a few short flights, under 15 minutes.
 PX4_SITL ?= $(abspath ../shared/px4-sitl/px4-sitl)
 test-px4: $(STAMP)
-	PX4_SITL=$(PX4_SITL) $(VENV)/bin/pytest -q -s -m px4_sitl tests/test_px4_sitl.py
+	PX4_SITL=$(PX4_SITL) $(VENV)/bin/pytest -q -s --durations=12 -m px4_sitl \
+		tests/test_px4_sitl.py
 
 demo: $(STAMP)
 	$(VENV)/bin/offboard demo --profile mission_profiles/aggressive_circle.toml --json out/demo.json

@@ -272,7 +272,8 @@ def test_ctrl_c_before_lift_off_ends_the_flight_disarmed(sitl, tmp_path, marker,
     # THEN the flight ends ABORTED within 0.5 s (the ARM case: 1.5 s, once ArduPilot has
     # answered the arm and the disarm), nothing took off, ArduPilot is disarmed and
     # --configure's parameters are back
-    answer = next(tr for tr in s["transitions"] if tr[0] >= pressed)
+    answer = next((tr for tr in s["transitions"] if tr[0] >= pressed), None)
+    assert answer is not None, (s["result"], s.get("error"), s["transitions"], pressed)
     assert answer[0] - pressed < (1.5 if marker == "phase arm" else 0.5), answer[0] - pressed
     if marker == "phase arm" and s["result"] == "done":
         # the press came after the arm's answer, in the lift-off (the thrust ramp from
