@@ -120,6 +120,24 @@ max_tilt_deg = 70.0
 """
 
 
+def test_without_an_observer_the_assumed_drag_stands(tmp_path):
+    # GIVEN the PID cascade, which has no disturbance observer, on that circle at 0.5 g
+    #       (6.26 m/s: at 1 g the unknown 0.9 g of drag takes it beyond the envelope
+    #       guard's 3 m)
+    plant = Plant("px4", tmp_path, ("--vehicle", "px4_sih_quadx"))
+    plant.profile.write_text(FAST_CIRCLE_NO_DRAG.replace("speed_m_s = 8.86", "speed_m_s = 6.26"))
+    try:
+        s = _run(fly(plant.args(controller="pid"), log=plant.log), timeout_s=120.0)
+    finally:
+        plant.stop()
+    # THEN nothing is measured in the transfer (and nothing fails in the receive path for
+    #      it: a PID tick carries no d_f), the track is checked with the assumed drag, and
+    #      flown at full speed as that allows
+    assert s["result"] == "done", s["transitions"][-3:]
+    assert s["drag"].startswith("assumed drag"), s["drag"]
+    assert s["track_speed_factor"] == 1.0
+
+
 def test_a_drag_nobody_gave_is_measured_in_the_transfer_and_the_track_slowed_to_fit(tmp_path):
     # GIVEN the plant's model of PX4 SIH's quad (1 kg, 20 N, linear drag 1 N s/m:
     #       sitl_plant/vehicles/px4_sih_quadx.toml) and a 1 g circle whose profile gives the

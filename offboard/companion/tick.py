@@ -114,7 +114,8 @@ class ControlTick:
                     f"controller update failed: {type(exc).__name__}: {exc}"))
                 return
             rates, thrust, d_f = sp.body_rates_rad_s, sp.thrust_normalized, sp.disturbance_force_n
-            if self._transfer_drag is not None and self.phase is Phase.TAKEOFF:
+            if self._transfer_drag is not None and d_f is not None \
+                    and self.phase is Phase.TAKEOFF:  # (the PID has no observer: no d_f)
                 self._transfer_drag.add(flown.velocity_m_s, d_f)
             if self._guarding and self._envelope_trip is None:
                 self._envelope_trip = self._envelope.update(t, ref.position_m,
