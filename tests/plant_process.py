@@ -113,6 +113,11 @@ def horizontal_rmse_m(rmse: dict) -> float:
     return math.sqrt((rmse["x"] ** 2 + rmse["y"] ** 2) / 2.0)
 
 
+ROUNDED_S = 0.001
+"""A flight summary's transition times are rounded to 1 ms: an answer within that of the
+press (the signal handler can run at once) is stamped before it."""
+
+
 def _run(coro, timeout_s: float = 90.0):
     """Run a flight (or a scenario returning its summary); a summary whose transitions
     step outside the sequence's table fails here, whatever the test looks at."""

@@ -33,7 +33,7 @@ from offboard.companion.app import FlyArgs, fly, free_tcp_port, free_udp_port
 from offboard.companion.flight import unexpected_steps
 from offboard.mission.upload import upload_file
 from tests.ardupilot_sitl import ArduPilotSitl, ground_hits, hit_speed_m_s
-from tests.plant_process import _run, horizontal_rmse_m
+from tests.plant_process import ROUNDED_S, _run, horizontal_rmse_m
 
 pytestmark = pytest.mark.ardupilot_sitl
 
@@ -243,7 +243,7 @@ def test_ctrl_c_brakes_hovers_and_lands(sitl, tmp_path, marker, after_s):
     # hovers, and ArduPilot lands it: DONE, no hard ground contact
     assert s["result"] == "done", s["transitions"]
     assert phases[-3:] == ["hover", "land", "done"]
-    stop = next((t, p, w) for t, p, w in s["transitions"] if t >= pressed)
+    stop = next((t, p, w) for t, p, w in s["transitions"] if t >= pressed - ROUNDED_S)
     assert stop[2].startswith("operator stop: braking from"), stop
     before = [p for t, p, _ in s["transitions"] if t < pressed][-1]
     assert before == {"phase track": "track", "phase hover": "hover"}.get(marker, "takeoff")
@@ -272,7 +272,7 @@ def test_ctrl_c_before_lift_off_ends_the_flight_disarmed(sitl, tmp_path, marker,
     # THEN the flight ends ABORTED within 0.5 s (the ARM case: 1.5 s, once ArduPilot has
     # answered the arm and the disarm), nothing took off, ArduPilot is disarmed and
     # --configure's parameters are back
-    answer = next((tr for tr in s["transitions"] if tr[0] >= pressed), None)
+    answer = next((tr for tr in s["transitions"] if tr[0] >= pressed - ROUNDED_S), None)
     assert answer is not None, (s["result"], s.get("error"), s["transitions"], pressed)
     assert answer[0] - pressed < (1.5 if marker == "phase arm" else 0.5), answer[0] - pressed
     if marker == "phase arm" and s["result"] == "done":

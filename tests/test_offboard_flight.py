@@ -18,7 +18,7 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
 from offboard.companion.app import fly, free_udp_port
-from tests.plant_process import PROFILE, Plant, _run, _when
+from tests.plant_process import PROFILE, ROUNDED_S, Plant, _run, _when
 
 
 @pytest.fixture(params=["px4", "ardupilot"])
@@ -219,7 +219,7 @@ def test_ctrl_c_answers_in_every_phase(tmp_path, flavor, case):
     assert phases[-len(tail):] == tail, s["transitions"]
     assert s["result"] == tail[-1]
     # and it answered within 0.5 s: the first transition after the press
-    answer = min(t for t, _, _ in s["transitions"] if t >= pressed)
+    answer = min(t for t, _, _ in s["transitions"] if t >= pressed - ROUNDED_S)
     assert answer - pressed < 0.5, (answer - pressed, s["transitions"])
     if case == "prime":
         assert "arm" not in phases

@@ -32,7 +32,7 @@ import pytest
 from offboard.companion.app import FlyArgs, fly, free_udp_port
 from offboard.companion.flight import unexpected_steps
 from offboard.mission.upload import upload_file
-from tests.plant_process import _run, horizontal_rmse_m
+from tests.plant_process import ROUNDED_S, _run, horizontal_rmse_m
 from tests.px4_sitl import (
     MAV_MODE_FLAG_SAFETY_ARMED,
     MAV_STATE_CRITICAL,
@@ -385,7 +385,7 @@ def test_ctrl_c_brakes_hovers_and_lands(px4, tmp_path, marker, after_s):
     # hovers, and PX4 lands it
     assert s["result"] == "done", s["transitions"]
     assert phases[-3:] == ["hover", "land", "done"]
-    stop = next((t, p, w) for t, p, w in s["transitions"] if t >= pressed)
+    stop = next((t, p, w) for t, p, w in s["transitions"] if t >= pressed - ROUNDED_S)
     assert stop[2].startswith("operator stop: braking from"), stop
     assert stop[0] - pressed < 0.5, stop[0] - pressed
     _landed_softly(s)
@@ -412,7 +412,7 @@ def test_ctrl_c_before_lift_off_ends_the_flight_disarmed(px4, tmp_path, marker, 
     # THEN the flight ends ABORTED within 0.5 s (the ARM case: 1.5 s, once PX4 has answered
     # the arm and the disarm), nothing took off, PX4 is disarmed and --configure's
     # parameters are back
-    answer = next((tr for tr in s["transitions"] if tr[0] >= pressed), None)
+    answer = next((tr for tr in s["transitions"] if tr[0] >= pressed - ROUNDED_S), None)
     assert answer is not None, (s["result"], s.get("error"), s["transitions"], pressed)
     assert answer[0] - pressed < (1.5 if marker == "phase arm" else 0.5), answer[0] - pressed
     if marker == "phase arm" and s["result"] == "done":
