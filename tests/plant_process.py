@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import math
+import os
 import signal
 import subprocess
 import sys
@@ -116,6 +117,38 @@ def horizontal_rmse_m(rmse: dict) -> float:
 ROUNDED_S = 0.001
 """A flight summary's transition times are rounded to 1 ms: an answer within that of the
 press (the signal handler can run at once) is stamped before it."""
+
+
+async def press_ctrl_c(task: asyncio.Task) -> tuple[float, dict]:
+    """The operator's Ctrl-C once (SIGINT to this process) now: when it was pressed
+    (monotonic s) and the flight's summary."""
+    os.kill(os.getpid(), signal.SIGINT)
+    pressed = time.monotonic()
+    return pressed, await task
+
+
+def check_stopped_before_lift_off(s: dict, pressed: float, after_arm: bool) -> list[str]:
+    """A Ctrl-C before lift-off: the flight ended ABORTED within 0.5 s of the press (just
+    after the ARM command: 1.5 s, the arm's and the disarm's round trips), nothing took
+    off, and nothing was armed unless the press came after ARM; pressed in the lift-off
+    that can follow the arm at once (ArduPilot), the lift-off stopped and the autopilot
+    landed. Returns the phases flown."""
+    assert not unexpected_steps(s["transitions"]), s["transitions"]
+    phases = [p for _, p, _ in s["transitions"]]
+    answer = next((tr for tr in s["transitions"] if tr[0] >= pressed - ROUNDED_S), None)
+    assert answer is not None, (s["result"], s.get("error"), s["transitions"], pressed)
+    assert answer[0] - pressed < (1.5 if after_arm else 0.5), answer[0] - pressed
+    if after_arm and s["result"] == "done":
+        assert phases[-3:] == ["takeoff", "land", "done"], s["transitions"]
+        assert answer[2] == "operator stop during lift-off", answer
+    else:
+        assert s["result"] == "aborted", s["transitions"]
+        assert answer[2].startswith("operator stop"), answer
+        assert "takeoff" not in phases
+    if not after_arm:
+        assert "arm" not in phases
+    assert s.get("params_restored", True), s.get("params_restore_errors")
+    return phases
 
 
 def _run(coro, timeout_s: float = 90.0):

@@ -17,8 +17,6 @@ import asyncio
 import csv
 import json
 import math
-import os
-import signal
 import socket
 import subprocess
 import sys
@@ -33,7 +31,13 @@ from offboard.companion.app import FlyArgs, fly, free_tcp_port, free_udp_port
 from offboard.companion.flight import unexpected_steps
 from offboard.mission.upload import upload_file
 from tests.ardupilot_sitl import ArduPilotSitl, ground_hits, hit_speed_m_s
-from tests.plant_process import ROUNDED_S, _run, horizontal_rmse_m
+from tests.plant_process import (
+    ROUNDED_S,
+    _run,
+    check_stopped_before_lift_off,
+    horizontal_rmse_m,
+    press_ctrl_c,
+)
 
 pytestmark = pytest.mark.ardupilot_sitl
 
@@ -232,9 +236,7 @@ def test_ctrl_c_brakes_hovers_and_lands(sitl, tmp_path, marker, after_s):
     async def scenario():
         task = await _in_track(sitl, tmp_path, after_s, marker)
         # WHEN the operator presses Ctrl-C once
-        os.kill(os.getpid(), signal.SIGINT)
-        pressed = time.monotonic()
-        return pressed, await task
+        return await press_ctrl_c(task)
 
     pressed, s = asyncio.run(asyncio.wait_for(scenario(), FLIGHT_TIMEOUT_S))
     assert not unexpected_steps(s["transitions"]), s["transitions"]
@@ -260,35 +262,15 @@ def test_ctrl_c_before_lift_off_ends_the_flight_disarmed(sitl, tmp_path, marker,
     #       read and written), in PRIME (idle setpoints, disarmed) or just after the ARM
     #       command (GUIDED set in PRIME, before arming)
     async def scenario():
-        task = await _in_track(sitl, tmp_path, after_s, marker)
         # WHEN the operator presses Ctrl-C once
-        os.kill(os.getpid(), signal.SIGINT)
-        pressed = time.monotonic()
-        return pressed, await task
+        return await press_ctrl_c(await _in_track(sitl, tmp_path, after_s, marker))
 
     pressed, s = asyncio.run(asyncio.wait_for(scenario(), FLIGHT_TIMEOUT_S))
-    assert not unexpected_steps(s["transitions"]), s["transitions"]
-    phases = [p for _, p, _ in s["transitions"]]
-    # THEN the flight ends ABORTED within 0.5 s (the ARM case: 1.5 s, once ArduPilot has
-    # answered the arm and the disarm), nothing took off, ArduPilot is disarmed and
-    # --configure's parameters are back
-    answer = next((tr for tr in s["transitions"] if tr[0] >= pressed - ROUNDED_S), None)
-    assert answer is not None, (s["result"], s.get("error"), s["transitions"], pressed)
-    assert answer[0] - pressed < (1.5 if marker == "phase arm" else 0.5), answer[0] - pressed
-    if marker == "phase arm" and s["result"] == "done":
-        # the press came after the arm's answer, in the lift-off (the thrust ramp from
-        # the ground): the lift-off stops and the autopilot lands
-        assert phases[-3:] == ["takeoff", "land", "done"], s["transitions"]
-        assert answer[2] == "operator stop during lift-off", answer
-    else:
-        assert s["result"] == "aborted", s["transitions"]
-        assert answer[2].startswith("operator stop"), answer
-        assert "takeoff" not in phases
-    if marker != "phase arm":
-        assert "arm" not in phases
+    # THEN the flight ends ABORTED within 0.5 s (1.5 s after ARM), nothing took off, the
+    # autopilot is disarmed and --configure's parameters are back
+    check_stopped_before_lift_off(s, pressed, after_arm=marker == "phase arm")
     with _gcs(sitl.gcs_port) as m:
         assert not _armed(m)
-    assert s.get("params_restored", True), s.get("params_restore_errors")
 
 
 def test_ground_station_through_ardupilot_pauses_continues_and_returns(sitl, tmp_path):

@@ -20,8 +20,6 @@ import asyncio
 import csv
 import json
 import math
-import os
-import signal
 import subprocess
 import sys
 import time
@@ -32,7 +30,13 @@ import pytest
 from offboard.companion.app import FlyArgs, fly, free_udp_port
 from offboard.companion.flight import unexpected_steps
 from offboard.mission.upload import upload_file
-from tests.plant_process import ROUNDED_S, _run, horizontal_rmse_m
+from tests.plant_process import (
+    ROUNDED_S,
+    _run,
+    check_stopped_before_lift_off,
+    horizontal_rmse_m,
+    press_ctrl_c,
+)
 from tests.px4_sitl import (
     MAV_MODE_FLAG_SAFETY_ARMED,
     MAV_STATE_CRITICAL,
@@ -374,9 +378,7 @@ def test_ctrl_c_brakes_hovers_and_lands(px4, tmp_path, marker, after_s):
     async def scenario():
         task = await _in_phase(px4, tmp_path, after_s, marker)
         # WHEN the operator presses Ctrl-C once
-        os.kill(os.getpid(), signal.SIGINT)
-        pressed = time.monotonic()
-        return pressed, await task
+        return await press_ctrl_c(task)
 
     pressed, s = asyncio.run(asyncio.wait_for(scenario(), FLIGHT_TIMEOUT_S))
     assert not unexpected_steps(s["transitions"]), s["transitions"]
@@ -400,34 +402,14 @@ def test_ctrl_c_before_lift_off_ends_the_flight_disarmed(px4, tmp_path, marker, 
     #       reading and writing its parameters), in PRIME (streaming idle setpoints,
     #       disarmed) or just after the ARM command
     async def scenario():
-        task = await _in_phase(px4, tmp_path, after_s, marker)
         # WHEN the operator presses Ctrl-C once
-        os.kill(os.getpid(), signal.SIGINT)
-        pressed = time.monotonic()
-        return pressed, await task
+        return await press_ctrl_c(await _in_phase(px4, tmp_path, after_s, marker))
 
     pressed, s = asyncio.run(asyncio.wait_for(scenario(), FLIGHT_TIMEOUT_S))
-    assert not unexpected_steps(s["transitions"]), s["transitions"]
-    phases = [p for _, p, _ in s["transitions"]]
-    # THEN the flight ends ABORTED within 0.5 s (the ARM case: 1.5 s, once PX4 has answered
-    # the arm and the disarm), nothing took off, PX4 is disarmed and --configure's
-    # parameters are back
-    answer = next((tr for tr in s["transitions"] if tr[0] >= pressed - ROUNDED_S), None)
-    assert answer is not None, (s["result"], s.get("error"), s["transitions"], pressed)
-    assert answer[0] - pressed < (1.5 if marker == "phase arm" else 0.5), answer[0] - pressed
-    if marker == "phase arm" and s["result"] == "done":
-        # the press came after the arm's answer, in the lift-off (the thrust ramp from
-        # the ground): the lift-off stops and the autopilot lands
-        assert phases[-3:] == ["takeoff", "land", "done"], s["transitions"]
-        assert answer[2] == "operator stop during lift-off", answer
-    else:
-        assert s["result"] == "aborted", s["transitions"]
-        assert answer[2].startswith("operator stop"), answer
-        assert "takeoff" not in phases
-    if marker != "phase arm":
-        assert "arm" not in phases
+    # THEN the flight ends ABORTED within 0.5 s (1.5 s after ARM), nothing took off, the
+    # autopilot is disarmed and --configure's parameters are back
+    check_stopped_before_lift_off(s, pressed, after_arm=marker == "phase arm")
     assert not _gcs(px4).armed()
-    assert s.get("params_restored", True), s.get("params_restore_errors")
 
 
 def test_ground_station_through_px4_pauses_continues_and_lands(px4, tmp_path):
