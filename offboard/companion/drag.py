@@ -22,6 +22,7 @@ import math
 import statistics
 from dataclasses import dataclass
 
+from offboard.control.translational import Drag
 from offboard.types import Vec3
 
 ASSUMED_DRAG_N_S2_M2_PER_KG23 = 0.07
@@ -35,16 +36,16 @@ def assumed_drag_n_s2_m2(mass_kg: float) -> float:
     return ASSUMED_DRAG_N_S2_M2_PER_KG23 * mass_kg ** (2.0 / 3.0)
 
 
-@dataclass(frozen=True)
-class DragModel:
-    """``D(v) = (linear_n_s_m + quadratic_n_s2_m2 |v|) |v|`` [N] and where it came from."""
+@dataclass(frozen=True, slots=True)
+class DragModel(Drag):
+    """The observers' drag model (``translational.Drag``: ``|D| = (k + c |v|) |v|``) and
+    where it came from, for the feasibility check and the flight's summary."""
 
-    linear_n_s_m: float = 0.0
-    quadratic_n_s2_m2: float = 0.0
     source: str = "given"  # given / assumed / measured
     detail: str = ""
 
-    def force_n(self, speed_m_s: float) -> float:
+    def magnitude_n(self, speed_m_s: float) -> float:
+        """``|D|`` [N] at ``speed_m_s``."""
         return (self.linear_n_s_m + self.quadratic_n_s2_m2 * speed_m_s) * speed_m_s
 
     def describe(self) -> str:
@@ -83,9 +84,9 @@ class TransferDrag:
         v = statistics.median(self.speed_m_s)
         d = statistics.median(self.drag_n)
         seen = f"{d:.2f} N at {v:.1f} m/s, median of {len(self)} samples"
-        if given is not None and given.force_n(v) > 0.0:
+        if given is not None and given.magnitude_n(v) > 0.0:
             scale = max(0.0, statistics.median(
-                dn / given.force_n(s) for s, dn in zip(self.speed_m_s, self.drag_n,
+                dn / given.magnitude_n(s) for s, dn in zip(self.speed_m_s, self.drag_n,
                                                         strict=True)))
             return DragModel(given.linear_n_s_m * scale, given.quadratic_n_s2_m2 * scale,
                              "measured", f"{seen}: {scale:.2f} x the {given.source} model")
