@@ -117,6 +117,8 @@ def horizontal_rmse_m(rmse: dict) -> float:
 ROUNDED_S = 0.001
 """A flight summary's transition times are rounded to 1 ms: an answer within that of the
 press (the signal handler can run at once) is stamped before it."""
+UNDER_WAY_S = 0.02
+"""A step the sequence had already begun when Ctrl-C came lands within this of the press."""
 
 
 async def press_ctrl_c(task: asyncio.Task) -> tuple[float, dict]:
@@ -135,15 +137,22 @@ def check_stopped_before_lift_off(s: dict, pressed: float, after_arm: bool) -> l
     landed. Returns the phases flown."""
     assert not unexpected_steps(s["transitions"]), s["transitions"]
     phases = [p for _, p, _ in s["transitions"]]
-    answer = next((tr for tr in s["transitions"] if tr[0] >= pressed - ROUNDED_S), None)
+    after = [tr for tr in s["transitions"] if tr[0] >= pressed - ROUNDED_S]
+    answer = next((tr for tr in after if tr[2].startswith("operator stop")), None)
     assert answer is not None, (s["result"], s.get("error"), s["transitions"], pressed)
+    # a step already under way when the signal came may land first (asyncio runs the
+    # signal's callback after the tasks that are ready in that loop pass: PX4's ARM ACK,
+    # then OFFBOARD, stamped 0.3 ms after the press); nothing after that
+    under_way = after[:after.index(answer)]
+    assert len(under_way) <= 1 and all(t - pressed < UNDER_WAY_S for t, _, _ in under_way), \
+        (under_way, pressed)
     assert answer[0] - pressed < (1.5 if after_arm else 0.5), answer[0] - pressed
     if after_arm and s["result"] == "done":
         assert phases[-3:] == ["takeoff", "land", "done"], s["transitions"]
         assert answer[2] == "operator stop during lift-off", answer
     else:
         assert s["result"] == "aborted", s["transitions"]
-        assert answer[2].startswith("operator stop"), answer
+        assert answer[1] == "aborted", answer
         assert "takeoff" not in phases
     if not after_arm:
         assert "arm" not in phases

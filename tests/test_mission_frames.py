@@ -64,6 +64,29 @@ def test_vehicle_frame_from_the_autopilots_messages():
     assert vehicle_frame(st) == LocalFrame(ORIGIN, HOME)
 
 
+def test_on_the_ground_home_is_where_the_vehicle_takes_off():
+    # GIVEN PX4's HOME_POSITION 2 m above and 20 m east of the origin, and the vehicle on the
+    # ground, disarmed, 11.12 m north and 7.55 m east of the origin, 0.3 m below it
+    st = AutopilotStatus(origin=(ORIGIN.lat_deg, ORIGIN.lon_deg, ORIGIN.alt_amsl_m),
+                         home=(HOME.lat_deg, HOME.lon_deg, HOME.alt_amsl_m), landed_state=1)
+    # WHEN a plan's relative-altitude waypoint is placed
+    frame = vehicle_frame(st, (11.12, 7.55, 0.3))
+    path = to_ned(ITEMS, frame=frame)
+    # THEN it is 10 m above where the vehicle stands (the autopilot sets home there when it
+    # arms), and the path starts there: 0.0001 deg north is 11.12 m, 0.0001 deg east 7.55 m
+    assert frame.home.lat_deg == pytest.approx(47.397842, abs=1e-7)
+    assert frame.home.lon_deg == pytest.approx(8.545694, abs=1e-7)
+    assert frame.home.alt_amsl_m == pytest.approx(487.7, abs=1e-9)
+    start = path.waypoints[0]
+    assert (start.north_m, start.east_m, start.down_m) == pytest.approx((11.12, 7.55, 0.3),
+                                                                        abs=0.01)
+    w = path.waypoints[2]
+    assert w.down_m == pytest.approx(0.3 - 10.0, abs=1e-6)
+    # ... and once armed (or flying) home is HOME_POSITION again
+    st.armed = True
+    assert vehicle_frame(st, (11.12, 7.55, 0.3)) == LocalFrame(ORIGIN, HOME)
+
+
 def test_upload_before_the_origin_is_known_is_refused_saying_so():
     limits = Limits(max_speed_m_s=10.0, max_accel_m_s2=5.0, max_tilt_deg=45.0)
     check = FlightCheck(limits, frame=lambda: None)

@@ -318,6 +318,12 @@ async def _open_vehicle_link(url: str, timeout_s: float, log, **kwargs):
             await asyncio.sleep(1.0)
 
 
+def _position_ned_m(session) -> tuple[float, float, float] | None:
+    """The vehicle's local NED position now (m), None before its first pose."""
+    state = session.intake.state()
+    return None if state is None else tuple(float(c) for c in state.position_m)
+
+
 def _mission_server(args: FlyArgs, profile: Profile, signing: SigningConfig | None, link,
                     gcs_link, session):
     """The mission server (on the ground-station link ``gcs_link``, else on the vehicle
@@ -326,7 +332,7 @@ def _mission_server(args: FlyArgs, profile: Profile, signing: SigningConfig | No
     from offboard.mission.server import FlightCheck, MissionServer, MissionServerConfig
 
     check = FlightCheck(profile.limits, profile.geofence, args.default_speed_m_s,
-                        frame=lambda: vehicle_frame(session.status))
+                        frame=lambda: vehicle_frame(session.status, _position_ned_m(session)))
     config = MissionServerConfig(system_id=args.system_id,
                                  allowed_systems=frozenset(args.gcs_systems),
                                  require_signed=signing is not None,

@@ -66,14 +66,27 @@ MSG_GPS_GLOBAL_ORIGIN = 49
 MSG_HOME_POSITION = 242
 
 
-def vehicle_frame(status: AutopilotStatus):
+def vehicle_frame(status: AutopilotStatus, position_ned_m=None):
     """The vehicle's :class:`~offboard.mission.plan_import.LocalFrame` from its reported
-    origin and home (home = origin until HOME_POSITION arrives), None without an origin."""
-    from offboard.mission.plan_import import GeoPoint, LocalFrame
+    origin, None without an origin.
+
+    Home (what relative altitudes are above) is where the vehicle will take off: on the
+    ground and disarmed, its own position now (``position_ned_m``, local NED from the
+    origin), since both autopilots set home where they arm (PX4 commander's
+    ``HomePosition::setHomePosition`` on arming, ArduPilot's ``set_home_to_current_location``);
+    else HOME_POSITION (home = origin until it arrives). PX4's HOME_POSITION is not that
+    spot while it sits: for 120 s after each take-off commander moves home's altitude when
+    GPS and baro disagree by 1 m (``HomePosition::update``), and on SIH, whose GPS altitude
+    is noisy, it jumped 1.4 m either way every 2 s on the ground (measured): a plan placed
+    on it flew its relative altitudes 1.4 m off the take-off point."""
+    from offboard.mission.plan_import import GeoPoint, LocalFrame, ned_to_geodetic
 
     if status.origin is None:
         return None
     origin = GeoPoint(*status.origin)
+    if (position_ned_m is not None and not status.armed
+            and status.landed_state == MAV_LANDED_STATE_ON_GROUND):
+        return LocalFrame(origin, ned_to_geodetic(*position_ned_m, origin))
     return LocalFrame(origin, GeoPoint(*status.home) if status.home else origin)
 
 

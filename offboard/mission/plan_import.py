@@ -172,7 +172,8 @@ class GeoPoint:
 class LocalFrame:
     """The vehicle's own frame for global coordinates: its LOCAL_POSITION_NED is relative
     to ``origin`` (the estimator's GPS_GLOBAL_ORIGIN, AMSL altitude), and relative
-    altitudes (MAV_FRAME_GLOBAL_RELATIVE_ALT) are above ``home`` (HOME_POSITION)."""
+    altitudes (MAV_FRAME_GLOBAL_RELATIVE_ALT) are above ``home``: where the vehicle takes
+    off (``offboard.companion.vehicle.vehicle_frame``)."""
 
     origin: GeoPoint
     home: GeoPoint
@@ -225,6 +226,19 @@ def geodetic_to_ned(lat_deg: float, lon_deg: float, alt_amsl_m: float,
     north = math.radians(lat_deg - origin.lat_deg) * r_meridian
     east = math.radians(dlon) * r_prime_vertical * math.cos(lat0)
     return north, east, origin.alt_amsl_m - alt_amsl_m
+
+
+def ned_to_geodetic(north_m: float, east_m: float, down_m: float,
+                    origin: GeoPoint) -> GeoPoint:
+    """The point at NED (m) from ``origin``: the exact inverse of :func:`geodetic_to_ned`."""
+    lat0 = math.radians(origin.lat_deg)
+    s = math.sin(lat0)
+    w = math.sqrt(1.0 - WGS84_E2 * s * s)
+    r_meridian = WGS84_A_M * (1.0 - WGS84_E2) / w**3
+    r_prime_vertical = WGS84_A_M / w
+    lat = origin.lat_deg + math.degrees(north_m / r_meridian)
+    lon = origin.lon_deg + math.degrees(east_m / (r_prime_vertical * math.cos(lat0)))
+    return GeoPoint(lat, (lon + 180.0) % 360.0 - 180.0, origin.alt_amsl_m - down_m)
 
 
 def to_ned(items: Sequence[MissionItem], home: GeoPoint | None = None,
