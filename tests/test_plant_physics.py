@@ -646,6 +646,35 @@ def test_a_wandering_velocity_bias_has_its_std_and_grows_with_speed():
     assert max(map(abs, rest)) == 0.0
 
 
+def test_a_wandering_velocity_bias_outlasts_the_speed_that_drove_it():
+    # GIVEN the same noise-free estimate, flown 100 s at 7 m/s and then stopped
+    from types import SimpleNamespace
+
+    cfg = SensorConfig(position_noise_m=0.0, velocity_noise_m_s=0.0, attitude_noise_rad=0.0,
+                       gyro_noise_rad_s=0.0, accel_noise_m_s2=0.0,
+                       velocity_bias_walk_m_s=0.17, velocity_bias_tau_s=2.5,
+                       velocity_bias_full_speed_m_s=3.0)
+    truth = SimpleNamespace(t_s=0.0, position_m=(0.0, 0.0, 0.0), velocity_m_s=(7.0, 0.0, 0.0),
+                            attitude_q=(1.0, 0.0, 0.0, 0.0), body_rates_rad_s=(0.0, 0.0, 0.0),
+                            specific_force_body_m_s2=(0.0, 0.0, -G))
+    sensors = Sensors(cfg, seed=5, plant_dt_s=0.04)
+    errors = []
+    for i in range(2500 + 100):
+        truth.t_s = i * 0.04
+        if i == 2500:
+            truth.velocity_m_s = (0.0, 0.0, 0.0)
+        sensors.record(truth)
+        errors.append([m - t for m, t in zip(sensors.measure().velocity_m_s, truth.velocity_m_s)])
+    # WHEN it hovers: THEN what it held at the stop decays as exp(-t / 2.5 s), nothing new
+    # added (EKF2 after the take-off transfer and the track's brake, measured: 0.2-0.65 m/s
+    # kept into the hover for 0.7-4 s); 4 s later exp(-1.6) = 0.2019 of it
+    at_stop = errors[2499]
+    assert max(map(abs, at_stop)) > 0.01
+    for k in (1, 25, 100):
+        want = [b * math.exp(-k * 0.04 / 2.5) for b in at_stop]
+        assert errors[2499 + k] == pytest.approx(want, abs=1e-12)
+
+
 def test_telemetry_delay_ages_what_is_reported_not_what_the_autopilot_flies_on():
     from offboard.config.controller import load_controller_config
     from sitl_plant.autopilot import make_autopilot

@@ -374,7 +374,8 @@ SENSOR_FIELDS = (*(
     Field("velocity_bias_tau_s", float, 2.5, 0.01, 100.0, "s",
           doc="... with this correlation time"),
     Field("velocity_bias_full_speed_m_s", float, 0.0, 0.0, 50.0, "m/s",
-          doc="... scaled by horizontal speed / this up to 1 (0: full at any speed)"),
+          doc="... driven by horizontal speed / this up to 1 (0: full at any speed), "
+              "decaying over tau when slow"),
 )
 LIMIT_FIELDS = (
     Field("max_speed_m_s", float, 15.0, 0.1, 50.0, "m/s", doc="peak speed"),

@@ -38,10 +38,12 @@ class SensorConfig:
     velocity_rotation_rad: float = 0.0
     velocity_bias_m_s: Vec3 = ZERO3
     # ... and plus a bias that wanders (a first-order Gauss-Markov process per axis, this
-    # stationary std and correlation time), in proportion to the horizontal speed up to
-    # velocity_bias_full_speed_m_s (0: at any speed): PX4 SITL's EKF2 output on a circle
-    # reads a velocity 0.1-0.3 m/s off its position's rate, correlated over 1-4 s, while
-    # at rest and in a hover its velocity is smooth to 3.4e-3 m/s (measured).
+    # stationary std and correlation time), driven in proportion to the horizontal speed up
+    # to velocity_bias_full_speed_m_s (0: at any speed) and decaying over its correlation
+    # time when slow: PX4 SITL's EKF2 output on a circle reads a velocity 0.1-0.3 m/s off
+    # its position's rate, correlated over 1-4 s, keeps 0.2-0.65 m/s of it into the hover
+    # after a manoeuvre, and at rest before flight its velocity is smooth to 3.4e-3 m/s
+    # (measured).
     velocity_bias_walk_m_s: float = 0.0
     velocity_bias_tau_s: float = 2.5
     velocity_bias_full_speed_m_s: float = 0.0

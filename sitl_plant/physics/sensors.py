@@ -9,8 +9,8 @@ its position (``velocity_scale_error``, ``velocity_rotation_rad``, ``velocity_bi
 reports ``(1 + s) R(psi) v + b`` for the horizontal velocity ``v`` (vertical: ``v_z +
 b_z``) before the noise, and ``b`` may wander (``velocity_bias_walk_m_s``: a first-order
 Gauss-Markov process per axis with that stationary std and ``velocity_bias_tau_s``,
-scaled by the horizontal speed up to ``velocity_bias_full_speed_m_s`` (full strength
-from there; 0: always), advanced at each new sample time, from its own random stream
+driven in proportion to the horizontal speed up to ``velocity_bias_full_speed_m_s``
+(full strength from there; 0: always) and decaying over ``tau`` when slow, advanced at each new sample time, from its own random stream
 ``[seed, 2]``, so the other draws are the same with or without it).
 """
 
@@ -151,10 +151,10 @@ class Sensors:
         c, s = self._v_gain
         bx, by, bz = self._v_bias
         if self._walk_rng is not None:
-            w = self._wander(t_s)
             full = self.config.velocity_bias_full_speed_m_s
             k = 1.0 if full <= 0.0 else min(1.0, math.hypot(vx, vy) / full)
-            bx, by, bz = bx + k * w[0], by + k * w[1], bz + k * w[2]
+            w = self._wander(t_s, k)
+            bx, by, bz = bx + w[0], by + w[1], bz + w[2]
         return Measurement(
             t_s=t_s,
             position_m=(px + e[0], py + e[1], pz + e[2]),
@@ -166,26 +166,30 @@ class Sensors:
             outlier=self._outliers.pop(),
         )
 
-    def _wander(self, t_s: float) -> list[float]:
-        """The wandering bias at sample time ``t_s`` at full strength: a first-order
-        Gauss-Markov process, ``b <- phi b + sigma sqrt(1 - phi^2) n``, ``phi = exp(-dt /
-        tau)`` over the time since the last new sample time. PX4 SITL's EKF2 wanders so in
-        flight down to its 8 ms samples: the velocity's difference from the position's rate
-        on three 0.5 g circles has the structure function of this process with 0.17 m/s and
-        2.5 s (0.030 / 0.035 / 0.050 / 0.079 / 0.13 m/s at 40 / 100 / 200 / 500 / 1000 ms
-        apart, the process 0.022 / 0.034 / 0.047 / 0.077 / 0.11)."""
+    def _wander(self, t_s: float, drive: float) -> list[float]:
+        """The wandering bias at sample time ``t_s``: a first-order Gauss-Markov process
+        driven in proportion to ``drive`` (the speed's fraction of full strength), ``b <-
+        phi b + drive sigma sqrt(1 - phi^2) n``, ``phi = exp(-dt / tau)`` over the time since
+        the last new sample time, from 0. At a steady speed its std is ``drive sigma``;
+        after a deceleration what it holds decays over ``tau`` rather than vanishing.
+
+        PX4 SITL's EKF2 wanders so in flight down to its 8 ms samples: the velocity's
+        difference from the position's rate on three 0.5 g circles has the structure
+        function of this process with 0.17 m/s and 2.5 s (0.030 / 0.035 / 0.050 / 0.079 /
+        0.13 m/s at 40 / 100 / 200 / 500 / 1000 ms apart, the process 0.022 / 0.034 / 0.047
+        / 0.077 / 0.11); and in the hovers after a manoeuvre it keeps what it had: 0.2-0.65
+        m/s off the position's rate after the take-off transfer and after the track's brake,
+        decaying over 0.7-4 s (four 0.5 g flights, Dec 21), where scaling the bias by the
+        speed of the moment put it at zero in every hover."""
         w = self._walk
-        if self._walk_t is None or t_s > self._walk_t:
-            cfg = self.config
-            sigma = cfg.velocity_bias_walk_m_s
+        if self._walk_t is None:
+            self._walk_t = t_s
+        elif t_s > self._walk_t:
             n = self._walk_rng.standard_normal(3)
-            if self._walk_t is None:
-                w[:] = (sigma * n).tolist()  # start from the stationary distribution
-            else:
-                phi = math.exp(-(t_s - self._walk_t) / cfg.velocity_bias_tau_s)
-                k = sigma * math.sqrt(1.0 - phi * phi)
-                w[0], w[1], w[2] = (phi * w[0] + k * n[0], phi * w[1] + k * n[1],
-                                    phi * w[2] + k * n[2])
+            phi = math.exp(-(t_s - self._walk_t) / self.config.velocity_bias_tau_s)
+            k = drive * self.config.velocity_bias_walk_m_s * math.sqrt(1.0 - phi * phi)
+            w[0], w[1], w[2] = (phi * w[0] + k * n[0], phi * w[1] + k * n[1],
+                                phi * w[2] + k * n[2])
             self._walk_t = t_s
         return w
 
