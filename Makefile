@@ -17,7 +17,7 @@ lint: $(STAMP)
 
 test: $(STAMP)
 	$(VENV)/bin/ruff check .
-	$(VENV)/bin/pytest -q --durations=10
+	$(VENV)/bin/pytest -q -n 2 --durations=10
 
 # Real ArduCopter SITL (../shared/ardupilot-sitl/, or ARDUPILOT_SITL=path): real time,
 # one boot (~42 s) and a few short flights, under 15 minutes.
