@@ -664,7 +664,8 @@ def test_a_wandering_velocity_bias_outlasts_the_speed_that_drove_it():
         if i == 2500:
             truth.velocity_m_s = (0.0, 0.0, 0.0)
         sensors.record(truth)
-        errors.append([m - t for m, t in zip(sensors.measure().velocity_m_s, truth.velocity_m_s)])
+        measured = sensors.measure().velocity_m_s
+        errors.append([m - t for m, t in zip(measured, truth.velocity_m_s, strict=True)])
     # WHEN it hovers: THEN what it held at the stop decays as exp(-t / 2.5 s), nothing new
     # added (EKF2 after the take-off transfer and the track's brake, measured: 0.2-0.65 m/s
     # kept into the hover for 0.7-4 s); 4 s later exp(-1.6) = 0.2019 of it

@@ -10,8 +10,9 @@ reports ``(1 + s) R(psi) v + b`` for the horizontal velocity ``v`` (vertical: ``
 b_z``) before the noise, and ``b`` may wander (``velocity_bias_walk_m_s``: a first-order
 Gauss-Markov process per axis with that stationary std and ``velocity_bias_tau_s``,
 driven in proportion to the horizontal speed up to ``velocity_bias_full_speed_m_s``
-(full strength from there; 0: always) and decaying over ``tau`` when slow, advanced at each new sample time, from its own random stream
-``[seed, 2]``, so the other draws are the same with or without it).
+(full strength from there; 0: always) and decaying over ``tau`` when slow, advanced at
+each new sample time, from its own random stream ``[seed, 2]``, so the other draws are
+the same with or without it).
 """
 
 from __future__ import annotations
