@@ -52,6 +52,8 @@ def run(coro, timeout_s: float = 10.0):
     ("tcpin://127.0.0.1:5760", Scheme.TCPIN, ("127.0.0.1", 5760)),
     ("serial:///dev/ttyAMA0:921600", Scheme.SERIAL, ("/dev/ttyAMA0", 921600)),
     ("serial:///dev/ttyUSB0", Scheme.SERIAL, ("/dev/ttyUSB0", 57600)),
+    ("inprocin://plant-1", Scheme.INPROCIN, ("plant-1", 0)),
+    ("inproc://plant-1", Scheme.INPROC, ("plant-1", 0)),
 ])
 def test_parse_url_schemes(url, scheme, where):
     u = parse_url(url)
@@ -68,6 +70,8 @@ def test_parse_url_schemes(url, scheme, where):
     ("tcp://127.0.0.1:70000", "out of range"),
     ("serial://:57600", "missing serial device"),
     ("serial:///dev/ttyS0:fast", "not a number"),
+    ("inproc://", "NAME"),
+    ("inproc://a b", "NAME"),
 ])
 def test_parse_url_errors_name_the_url(url, why):
     with pytest.raises(LinkUrlError) as info:
@@ -234,6 +238,33 @@ def test_tcpin_serves_several_clients_and_tcp_client_sees_close():
         finally:
             for link in (server, c1, c2):
                 link.close()
+
+    run(scenario())
+
+
+def test_inproc_pairs_two_links_in_one_process_like_a_tcp_connection():
+    async def scenario():
+        # nobody listens yet: refused, naming the URL
+        with pytest.raises(ConnectionError, match="inproc://pair"):
+            await open_link("inproc://pair")
+        server = await open_link("inprocin://pair", system_id=1, component_id=1)
+        client = await open_link("inproc://pair", system_id=200)
+        try:
+            client.send(_cmd(7))
+            got = await server.recv(WAIT_S)
+            assert got.msg.command == 7 and got.msg.get_srcSystem() == 200
+            server.send(_cmd(9), got.peer)
+            assert (await client.recv(WAIT_S)).msg.command == 9
+            assert client.counters.msgs_rx == 1 and server.counters.msgs_rx == 1
+            # the listener closes: the client's link closes, and the name is free again
+            server.close()
+            with pytest.raises(LinkClosedError):
+                await client.recv(WAIT_S)
+            again = await open_link("inprocin://pair")
+            again.close()
+        finally:
+            server.close()
+            client.close()
 
     run(scenario())
 

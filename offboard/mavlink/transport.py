@@ -465,6 +465,61 @@ class SerialLink(Link):
             self._transport.close()
 
 
+class InprocLink(Link):
+    """Two links in one process, paired by name: ``inprocin://NAME`` listens (one peer per
+    link that connects), ``inproc://NAME`` connects (its one peer, fixed). A write is
+    handed to the other end on the event loop (``call_soon``: in order, never within the
+    writer's call), as a datagram; no socket, so it runs on any event loop, a virtual-time
+    one included. Connecting to a name nobody listens on is refused, as a TCP port is."""
+
+    _listening: dict[str, InprocLink] = {}
+
+    def __init__(self, url: str, name: str, listen: bool, **kwargs: Any) -> None:
+        super().__init__(url, **kwargs)
+        self.name = name
+        self.listen = listen
+        self._other: dict[Peer, tuple[InprocLink, Peer]] = {}
+
+    async def start(self) -> None:
+        cls = type(self)
+        if self.listen:
+            if self.name in cls._listening:
+                raise OSError(f"{self.url}: name in use")
+            cls._listening[self.name] = self
+            return
+        server = cls._listening.get(self.name)
+        if server is None:
+            raise ConnectionRefusedError(f"{self.url}: nobody listens on {self.name!r}")
+        mine = self._new_peer(("inproc", self.name), fixed=True)
+        theirs = server._new_peer(("inproc", f"{self.name}#{id(self):x}"))
+        self._other[mine] = (server, theirs)
+        server._other[theirs] = (self, mine)
+
+    def _write(self, peer: Peer, data: bytes) -> bool:
+        pair = self._other.get(peer)
+        if pair is None or not peer.connected:
+            return False
+        link, their_peer = pair
+        peer.counters.bytes_tx += len(data)
+        asyncio.get_running_loop().call_soon(link._arrive, their_peer, data)
+        return True
+
+    def _arrive(self, peer: Peer, data: bytes) -> None:
+        if not self._closed and peer.connected:
+            self._deliver(peer, data, True)
+
+    def _close_transport(self) -> None:
+        if self.listen and type(self)._listening.get(self.name) is self:
+            del type(self)._listening[self.name]
+        for mine, (link, theirs) in list(self._other.items()):
+            link._other.pop(theirs, None)
+            link._drop_peer(theirs)
+            self._drop_peer(mine)
+            if self.listen:
+                link.close()  # the connected end sees the close, as a TCP client does
+        self._other.clear()
+
+
 async def _resolve(loop: asyncio.AbstractEventLoop, url: str, address: Address) -> Address:
     """A numeric IPv4 address, so that replies match the peer they came from."""
     try:
@@ -487,6 +542,8 @@ def make_link(url: str | LinkUrl, **kwargs: Any) -> Link:
         return TcpClientLink(text, u.address, **kwargs)
     if u.scheme is Scheme.TCPIN:
         return TcpServerLink(text, u.address, **kwargs)
+    if u.scheme in (Scheme.INPROCIN, Scheme.INPROC):
+        return InprocLink(text, u.host, u.scheme is Scheme.INPROCIN, **kwargs)
     return SerialLink(text, u.device, u.baud, **kwargs)
 
 

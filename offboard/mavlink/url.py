@@ -3,7 +3,9 @@
 ``udpin://HOST:PORT`` listen (replies go to whoever sent), ``udpout://HOST:PORT`` send
 to, ``tcp://HOST:PORT`` connect, ``tcpin://HOST:PORT`` serve several clients,
 ``serial:///dev/ttyX:BAUD`` a serial port. ``udp://`` is MAVSDK's legacy spelling of
-``udpin://``. Every error names the URL.
+``udpin://``. ``inprocin://NAME`` / ``inproc://NAME`` pair two links in one process (the
+bundled plant and the companion run together: tests on virtual time), no socket. Every
+error names the URL.
 """
 
 from __future__ import annotations
@@ -18,11 +20,14 @@ class Scheme(StrEnum):
     TCP = "tcp"
     TCPIN = "tcpin"
     SERIAL = "serial"
+    INPROCIN = "inprocin"
+    INPROC = "inproc"
 
 
 _ALIASES = {"udp": Scheme.UDPIN}
 DEFAULT_BAUD = 57600  # MAVSDK's and MAVProxy's default serial rate
 _SERVERS = (Scheme.UDPIN, Scheme.TCPIN)  # port 0 (ephemeral) only makes sense here
+_INPROC = (Scheme.INPROCIN, Scheme.INPROC)
 
 
 class LinkUrlError(ValueError):
@@ -42,6 +47,8 @@ class LinkUrl:
         return self.host, self.port
 
     def __str__(self) -> str:
+        if self.scheme in _INPROC:
+            return f"{self.scheme.value}://{self.host}"
         if self.scheme is Scheme.SERIAL:
             return f"serial://{self.device}:{self.baud}"
         return f"{self.scheme.value}://{self.host}:{self.port}"
@@ -72,6 +79,12 @@ def parse_url(url: str) -> LinkUrl:
         if not 50 <= baud <= 20_000_000:
             raise LinkUrlError(f"{url!r}: baud rate {baud} out of range (50 .. 20000000)")
         return LinkUrl(scheme, device=device, baud=baud)
+    if scheme in _INPROC:
+        name = rest.rstrip("/")
+        if not name or not all(c.isalnum() or c in "_.-" for c in name):
+            raise LinkUrlError(f"{url!r}: expected {scheme.value}://NAME (letters, digits, "
+                               "'_', '.', '-')")
+        return LinkUrl(scheme, host=name)
     host, sep, port_text = rest.rstrip("/").rpartition(":")
     if not sep or not host:
         raise LinkUrlError(f"{url!r}: expected {scheme.value}://HOST:PORT")
