@@ -216,3 +216,26 @@ def test_after_a_terminal_phase_the_sequence_never_arms_or_switches_mode():
     assert ap.count("COMMAND_LONG") == 0
     assert manager.phase is Phase.FAILSAFE
     assert [p for _, p, _ in manager.transitions] == [Phase.CHECKS, Phase.PRIME, Phase.FAILSAFE]
+
+
+def test_a_cancel_in_the_pass_that_brings_the_answer_is_not_lost():
+    # GIVEN a wait for a message, and the message arriving in the same loop pass as the
+    #       cancellation of the waiting task (the operator's Ctrl-C ending the wait)
+    session = VehicleSession(lambda msg: 0)
+    heartbeat = mavlink.MAVLink_heartbeat_message(2, 12, 0, 0, 3, 3)
+
+    async def scenario():
+        task = asyncio.create_task(session.wait_for(
+            lambda m: m.get_type() == "HEARTBEAT", 5.0))
+        await asyncio.sleep(0)  # the task waits
+        session.handle(heartbeat)  # the answer resolves its future ...
+        task.cancel()  # ... and the task is cancelled before it runs again
+        try:
+            await task
+        except asyncio.CancelledError:
+            return "cancelled"
+        return "answered"
+
+    # THEN the task ends cancelled (Python 3.11's asyncio.wait_for returned the message
+    # and dropped the cancellation: a Ctrl-C in CHECKS waited 2.2 s for the checks to end)
+    assert asyncio.run(scenario()) == "cancelled"

@@ -139,7 +139,7 @@ class FlightManager(OperatorCommands, ControlTick):
         mass_kg: float,
         options: FlightOptions | None = None,
         trace: TraceWriter | None = None,
-        clock: Callable[[], float] = time.monotonic,
+        clock: Callable[[], float] | None = None,  # default: time.monotonic
         log: Callable[[str], None] = print,
     ) -> None:
         self.session = session
@@ -148,7 +148,7 @@ class FlightManager(OperatorCommands, ControlTick):
         self.mass_kg = mass_kg
         self.opt = options or FlightOptions()
         self.trace = trace
-        self.clock = clock
+        self.clock = clock if clock is not None else time.monotonic
         self.log = log
         self.phase = Phase.CONNECT
         self.transitions: list[tuple[float, Phase, str]] = []
@@ -348,8 +348,8 @@ class FlightManager(OperatorCommands, ControlTick):
         self._stop_streaming()
         self._enter(Phase.LAND, why)
         await self._cmd(Phase.LAND, self.session.set_mode(Mode.LAND))
-        await self._wait_landed()
-        self._enter(Phase.DONE)
+        if await self._wait_landed():
+            self._enter(Phase.DONE)
         return self.phase
 
     async def _abort(self, where: str) -> Phase:
@@ -460,13 +460,17 @@ class FlightManager(OperatorCommands, ControlTick):
                     await self._fail(Phase.OFFBOARD, exc)
                 self.log(f"offboard refused ({exc}); streaming {wait_s:.1f} s more, "
                          f"try {attempt + 1}/{tries}")
-                await asyncio.sleep(wait_s)
+                if not await self._watched_sleep(wait_s):
+                    return  # (the operator's stop or the guard: the caller ends the flight)
         await self._expect_mode(Mode.OFFBOARD)
 
     async def _expect_mode(self, mode: Mode, timeout_s: float = 3.0) -> None:
-        """Until a HEARTBEAT shows ``mode`` (the ACK can come before the next heartbeat)."""
+        """Until a HEARTBEAT shows ``mode`` (the ACK can come before the next heartbeat),
+        or the operator stops or the flight ends (the caller ends it)."""
         deadline = self.clock() + timeout_s
         while self.session.status.mode is not mode:
+            if self._land_requested or self.phase in ENDED:
+                return
             if self.clock() > deadline:
                 self._streaming = False
                 self._enter(Phase.FAILED, f"mode {mode.value} accepted but not shown")
@@ -793,11 +797,15 @@ class FlightManager(OperatorCommands, ControlTick):
         except CommandError as exc:
             self.log(f"hold/land command failed: {exc}")
 
-    async def _wait_landed(self) -> None:
+    async def _wait_landed(self) -> bool:
+        """Until the autopilot disarms (True), or the flight has ended meanwhile (False: the
+        operator's second Ctrl-C handed it to the autopilot's hold)."""
         deadline = self.clock() + self.opt.land_timeout_s
         while self.clock() < deadline:
             if not self.session.status.armed:
-                return
+                return True
+            if self.phase in ENDED:
+                return False
             await asyncio.sleep(0.05)
         raise FlightError(Phase.LAND, f"still armed {self.opt.land_timeout_s:.0f} s after LAND")
 

@@ -253,8 +253,8 @@ class MavsdkSession:
                                        daemon=True)
         self._guard.start()
         try:
-            await asyncio.wait_for(self._mode_seen.wait(),
-                                   max(0.1, deadline - time.monotonic()))
+            async with asyncio.timeout(max(0.1, deadline - time.monotonic())):
+                await self._mode_seen.wait()  # (not wait_for: see VehicleSession.wait_for)
         except TimeoutError:
             raise TimeoutError("MAVSDK found the autopilot but no flight mode arrived") from None
         return self.status
@@ -345,8 +345,8 @@ class MavsdkSession:
     async def _blocking(self, fn, *args):
         """A blocking MAVSDK call in the executor, bounded by ``command_timeout_s``."""
         loop = asyncio.get_running_loop()
-        return await asyncio.wait_for(loop.run_in_executor(None, fn, *args),
-                                      self.command_timeout_s)
+        async with asyncio.timeout(self.command_timeout_s):  # (see VehicleSession.wait_for)
+            return await loop.run_in_executor(None, fn, *args)
 
     async def _command(self, command: int, fn, *args) -> None:
         from mavsdk.exceptions import MavsdkError

@@ -158,7 +158,7 @@ class VehicleSession:
         self,
         send_msg: Callable[[object], int],
         tlog: TlogWriter | None = None,
-        clock: Callable[[], float] = time.monotonic,
+        clock: Callable[[], float] | None = None,  # default: time.monotonic
         own_ids: tuple[int, int] | None = None,
     ) -> None:
         """``own_ids``: our (system, component) as the link sends them; a COMMAND_ACK
@@ -168,7 +168,7 @@ class VehicleSession:
         self._command_locks: dict[int, asyncio.Lock] = {}
         self.mav = mavlink.MAVLink(None, 0, 0)  # message constructors; the link packs
         self.tlog = tlog
-        self.clock = clock
+        self.clock = clock if clock is not None else time.monotonic
         self.intake = TelemetryIntake()
         self.status = AutopilotStatus()
         self.on_state: Callable[[VehicleState, float], None] | None = None
@@ -242,7 +242,11 @@ class VehicleSession:
         entry = (pred, fut)
         self._waiters.append(entry)
         try:
-            return await asyncio.wait_for(fut, timeout_s)
+            # asyncio.timeout, not wait_for: Python 3.11's wait_for returns the result of a
+            # future that completes in the loop pass in which its task is cancelled, and the
+            # cancellation (the operator's Ctrl-C ending a wait) is lost
+            async with asyncio.timeout(timeout_s):
+                return await fut
         finally:
             self._waiters.remove(entry)
 
