@@ -121,11 +121,11 @@ max_tilt_deg = 70.0
 
 
 def test_without_an_observer_the_assumed_drag_stands(tmp_path):
-    # GIVEN the PID cascade, which has no disturbance observer, on that circle at 0.5 g
-    #       (6.26 m/s: at 1 g the unknown 0.9 g of drag takes it beyond the envelope
-    #       guard's 3 m)
+    # GIVEN the PID cascade, which has no disturbance observer, on that circle at 0.25 g
+    #       (4.43 m/s: the drag it does not know, 4.4 N on 1 kg, lags it 0.68 m at most; at 0.5 g
+    #       a loaded run reached the envelope guard's 3 m, at 1 g every run does)
     plant = Plant("px4", tmp_path, ("--vehicle", "px4_sih_quadx"))
-    plant.profile.write_text(FAST_CIRCLE_NO_DRAG.replace("speed_m_s = 8.86", "speed_m_s = 6.26"))
+    plant.profile.write_text(FAST_CIRCLE_NO_DRAG.replace("speed_m_s = 8.86", "speed_m_s = 4.43"))
     try:
         s = _run(fly(plant.args(controller="pid"), log=plant.log), timeout_s=120.0)
     finally:
