@@ -475,3 +475,24 @@ def test_defaults_are_copied_not_shared():
     first = read_table({}, fields, "", "f.toml")
     first["table"]["x"] = 1
     assert read_table({}, fields, "", "f.toml") == {"table": {}}
+
+
+def test_a_profile_is_found_by_its_shipped_name_and_an_unknown_name_lists_them(tmp_path,
+                                                                              monkeypatch):
+    # GIVEN a working directory that is not the checkout
+    monkeypatch.chdir(tmp_path)
+    # WHEN profiles are named as users name them
+    # THEN the shipped ones load (a name, a name in a folder, the checkout-relative path)
+    assert profile_module.load_profile("hover").name == "hover"
+    assert profile_module.load_profile("px4_sitl/circle_05g").name == "px4_sitl_circle_05g"
+    assert profile_module.load_profile("mission_profiles/step.toml").name == "step"
+    # ... a file in the working directory wins over a shipped one of that name
+    (tmp_path / "hover.toml").write_text(
+        '[profile]\nname = "mine"\n[trajectory]\ntype = "hover"\n'
+        'position_m = [0.0, 0.0, -2.0]\nduration_s = 1.0\n')
+    assert profile_module.load_profile("hover.toml").name == "mine"
+    # ... and an unknown name is refused, naming it and listing the shipped ones
+    with pytest.raises(ConfigError) as info:
+        profile_module.load_profile("hoover")
+    assert "hoover" in str(info.value) and "hover, " in str(info.value)
+    assert "campaigns" not in str(info.value)

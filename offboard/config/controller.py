@@ -1,4 +1,4 @@
-"""Load and validate controller gains (``offboard/defaults/controller.toml``) into
+"""Load and validate controller gains (``offboard/config/defaults/controller.toml``) into
 ``offboard.control.cascade.ControllerConfig``.
 
 Overrides (a mission profile's ``[controller]`` table, or a user's file) use the same

@@ -474,7 +474,7 @@ def _schema() -> tuple[Table, ...]:
         Table("`[controller]`", (),
               "Free-form: controller gains over the defaults, passed to the controller's "
               "own loader (`offboard.config.controller`, "
-              "`offboard/defaults/controller.toml`), which validates them."),
+              "`offboard/config/defaults/controller.toml`), which validates them."),
         Table("`[score]`", SCORE_FIELDS, "How `offboard evaluate` scores a run."),
     ]
     return tuple(tables)
@@ -497,9 +497,13 @@ def load_profile(path: str | Path, overrides: Mapping[str, Any] | None = None) -
     (dotted key -> value, e.g. ``{"sensors.position_noise_m": 0.04}``, as a campaign
     sets them) applied to the file's tables before validation.
 
-    Raises ConfigError naming the file and the dotted key on any problem.
+    ``path`` may name a shipped profile instead (``hover``, ``px4_sitl/circle_05g``:
+    ``offboard.config.shipped``). Raises ConfigError naming the file and the dotted key on
+    any problem.
     """
-    path = Path(path)
+    from offboard.config.shipped import resolve_profile
+
+    path = resolve_profile(path)
     file = str(path)
     raw = load_toml(path)
     for key, value in (overrides or {}).items():

@@ -32,7 +32,7 @@ CONTROLLERS = ("pid", "tc_eso", "proposed")
 
 @dataclass(frozen=True, slots=True)
 class ControllerConfig:
-    """Every gain of every controller (``offboard/defaults/controller.toml``)."""
+    """Every gain of every controller (``offboard/config/defaults/controller.toml``)."""
 
     tracking: TrackingGains
     attitude: AttitudeGains

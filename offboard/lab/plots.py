@@ -20,7 +20,12 @@ AXES = ("x (north)", "y (east)", "z (down)")
 
 
 def _pyplot():
-    import matplotlib
+    """matplotlib's pyplot (headless), or ImportError saying which extra installs it."""
+    try:
+        import matplotlib
+    except ImportError:
+        raise ImportError("the plots need matplotlib, which the companion's install leaves "
+                          "out: pip install 'aneso-offboard[lab]'") from None
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt

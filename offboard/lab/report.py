@@ -89,11 +89,11 @@ def _regime_map(table, path: Path, figure: str = "ss_rmse_xy_m") -> Path | None:
     if not cells:
         return None
     fixed = ", ".join(f"{k} = {regimes[0][0][k]}" for k in names if k not in keys)
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     import numpy as np
+
+    from offboard.lab.plots import _pyplot
+
+    plt = _pyplot()
 
     xs = sorted({k[0] for k in cells})
     ys = sorted({k[1] for k in cells})
