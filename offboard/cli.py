@@ -17,6 +17,17 @@ from offboard.control.cascade import CONTROLLERS
 from offboard.control.velocity_blend import DEFAULT_VELOCITY_CROSSOVER_RAD_S
 
 
+def _connection(text: str) -> str:
+    """A connection in any form MAVSDK, pymavlink or MAVProxy takes, as our canonical URL
+    (``offboard.mavlink.url``); a bad one is a one-line error naming it."""
+    from offboard.mavlink.url import LinkUrlError, parse_url
+
+    try:
+        return str(parse_url(text))
+    except LinkUrlError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
 def _seeds(text: str) -> list[int]:
     """``3`` -> seeds 0, 1, 2; ``4,7`` -> seeds 4 and 7."""
     try:
@@ -57,9 +68,11 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--plots", metavar="DIR", help="write the figures (PNG) here (first seed)")
 
     common = argparse.ArgumentParser(add_help=False)  # fly and check: the vehicle, the plan
-    common.add_argument("--connect", default="udpin://0.0.0.0:14540",
+    common.add_argument("--connect", default="udpin://0.0.0.0:14540", type=_connection,
                         help="udpin://HOST:PORT, udpout://HOST:PORT, tcp://HOST:PORT, "
-                        "serial:///dev/ttyAMA0:921600 (default PX4's offboard port)")
+                        "serial:///dev/ttyAMA0:921600, or as MAVSDK, pymavlink and MAVProxy "
+                        "write them (udpin://:14540, udpin:0.0.0.0:14540, /dev/ttyAMA0,921600)"
+                        " (default: %(default)s, PX4's offboard port)")
     common.add_argument("--profile", default="mission_profiles/aggressive_circle.toml")
     common.add_argument("--controller", choices=CONTROLLERS, default="proposed")
     common.add_argument("--gains", metavar="FILE", help="controller TOML over the default "
@@ -111,7 +124,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "protocol, component 191) and fly it on MAV_CMD_MISSION_START")
     fl.add_argument("--start-on-upload", action="store_true",
                     help="with --await-upload: fly the mission as soon as it is accepted")
-    fl.add_argument("--gcs-connect", metavar="URL",
+    fl.add_argument("--gcs-connect", metavar="URL", type=_connection,
                     help="serve ground stations on this link (e.g. udpin://0.0.0.0:14551) "
                     "instead of the vehicle link: uploads, and pause/continue, land and "
                     "return-to-launch commands addressed to the companion (component 191)")
@@ -127,7 +140,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="print the profile schema, rendered from its Field tables")
 
     up = sub.add_parser("upload", help="upload a .plan or .waypoints mission to the companion")
-    up.add_argument("--connect", required=True,
+    up.add_argument("--connect", required=True, type=_connection,
                     help="how to reach the companion, e.g. udpout://10.0.0.2:14551")
     up.add_argument("file", help="QGroundControl .plan or QGC WPL 110 .waypoints")
     up.add_argument("--target-system", type=int, default=1)
@@ -275,9 +288,11 @@ def _finish_flight(summary: dict, json_out: str | None, success: str = "done") -
         write_summary(summary, json_out)
         print(f"wrote {json_out}")
     if summary.get("result") != success:
-        print(f"offboard: flight ended in {summary.get('result')}: "
-              f"{summary.get('error', summary.get('transitions', [[0, '', '']])[-1][2])}",
-              file=sys.stderr)
+        why = summary.get("error")
+        if why is None:  # (the last step's reason; a flight may end before its first step)
+            steps = summary.get("transitions") or [(0.0, "", "no step taken")]
+            why = steps[-1][2]
+        print(f"offboard: flight ended in {summary.get('result')}: {why}", file=sys.stderr)
         return 1
     return 0
 

@@ -52,6 +52,16 @@ def run(coro, timeout_s: float = 10.0):
     ("tcpin://127.0.0.1:5760", Scheme.TCPIN, ("127.0.0.1", 5760)),
     ("serial:///dev/ttyAMA0:921600", Scheme.SERIAL, ("/dev/ttyAMA0", 921600)),
     ("serial:///dev/ttyUSB0", Scheme.SERIAL, ("/dev/ttyUSB0", 57600)),
+    # the other tools' spellings, as they mean them
+    ("udpin://:14540", Scheme.UDPIN, ("0.0.0.0", 14540)),  # MAVSDK: every address
+    ("tcpout://192.168.1.5:5760", Scheme.TCP, ("192.168.1.5", 5760)),  # MAVSDK
+    ("udpin:127.0.0.1:14540", Scheme.UDPIN, ("127.0.0.1", 14540)),  # pymavlink
+    ("udp:0.0.0.0:14550", Scheme.UDPIN, ("0.0.0.0", 14550)),  # pymavlink/MAVProxy: listen
+    ("udpout:10.0.0.1:14550", Scheme.UDPOUT, ("10.0.0.1", 14550)),
+    ("tcp:127.0.0.1:5760", Scheme.TCP, ("127.0.0.1", 5760)),
+    ("tcpin:0.0.0.0:5760", Scheme.TCPIN, ("0.0.0.0", 5760)),
+    ("/dev/ttyAMA0,921600", Scheme.SERIAL, ("/dev/ttyAMA0", 921600)),  # MAVProxy
+    ("/dev/ttyACM0", Scheme.SERIAL, ("/dev/ttyACM0", 57600)),  # pymavlink: a device path
     ("inprocin://plant-1", Scheme.INPROCIN, ("plant-1", 0)),
     ("inproc://plant-1", Scheme.INPROC, ("plant-1", 0)),
 ])
@@ -70,6 +80,10 @@ def test_parse_url_schemes(url, scheme, where):
     ("tcp://127.0.0.1:70000", "out of range"),
     ("serial://:57600", "missing serial device"),
     ("serial:///dev/ttyS0:fast", "not a number"),
+    ("udpout://:14550", "needs the HOST"),
+    ("tcpx:127.0.0.1:1", "SCHEME://"),
+    ("/dev/ttyAMA0,fast", "not a number"),
+    ("", "expected a connection"),
     ("inproc://", "NAME"),
     ("inproc://a b", "NAME"),
 ])

@@ -496,3 +496,25 @@ def test_a_profile_is_found_by_its_shipped_name_and_an_unknown_name_lists_them(t
         profile_module.load_profile("hoover")
     assert "hoover" in str(info.value) and "hover, " in str(info.value)
     assert "campaigns" not in str(info.value)
+
+
+def test_fly_with_nobody_answering_or_a_bad_connection_ends_in_one_line(tmp_path, capsys):
+    # GIVEN no autopilot on the port (the flight controller not powered, or on another
+    #       port: the commonest first-day mistake), or a connection no tool would take
+    from offboard.cli import main
+    from offboard.companion.app import free_udp_port
+
+    # WHEN `offboard check` runs
+    code = main(["check", "--connect", f"udpin:127.0.0.1:{free_udp_port()}", "--profile",
+                 "hover", "--startup-timeout-s", "0.5", "--log-dir", str(tmp_path)])
+    # THEN it says so in one line and exits 1 (no traceback)
+    err = capsys.readouterr().err
+    assert code == 1
+    assert err.strip().splitlines()[-1] == \
+        "offboard: flight ended in failed: connect: no autopilot HEARTBEAT within 0.5 s"
+    # ... and a connection that is wrong is refused before anything opens, naming it (2)
+    with pytest.raises(SystemExit) as info:
+        main(["check", "--connect", "udpout://:14550", "--profile", "hover"])
+    assert info.value.code == 2
+    assert "argument --connect: 'udpout://:14550': udpout needs the HOST to send to" \
+        in capsys.readouterr().err

@@ -248,13 +248,13 @@ class FlightManager(OperatorCommands, ControlTick):
         try:
             st = await s.wait_heartbeat(min(2.0, self.opt.connect_timeout_s))
         except TimeoutError:
-            self.log(f"waiting up to {self.opt.connect_timeout_s:.0f} s for the autopilot's "
+            self.log(f"waiting up to {self.opt.connect_timeout_s:g} s for the autopilot's "
                      "HEARTBEAT")
         try:
             st = await s.wait_heartbeat(self.opt.connect_timeout_s)
         except TimeoutError:
             raise FlightError(Phase.CONNECT, "no autopilot HEARTBEAT within "
-                              f"{self.opt.connect_timeout_s:.0f} s") from None
+                              f"{self.opt.connect_timeout_s:g} s") from None
         self._enter(Phase.CHECKS, f"{st.flavor.value} system {st.system_id}, mode "
                     f"{st.mode.value if st.mode else st.custom_mode}")
         try:
