@@ -296,3 +296,20 @@ def test_states_carry_the_autopilots_clock_for_dt_and_the_reference():
     assert intake.vehicle_now_s(now + 0.5) - intake.vehicle_now_s(now) == pytest.approx(
         0.4, abs=1e-3)
     assert intake.clock.to_local(intake.clock.to_remote(now)) == pytest.approx(now, abs=1e-9)
+
+
+def test_two_flights_in_one_second_never_share_a_log(tmp_path, monkeypatch):
+    # GIVEN a clock stuck on one second (two runs within it, or a Pi without a clock that
+    #       restarts at the same time)
+    import offboard.companion.app as app
+
+    monkeypatch.setattr(app.time, "strftime", lambda fmt: "20260101-000000")
+    # WHEN three flights open their logs
+    logs = [app._new_tlog(tmp_path) for _ in range(3)]
+    # THEN each has its own new files, numbered, and none was appended to another's
+    assert [stamp for _, stamp in logs] == ["20260101-000000", "20260101-000000-2",
+                                            "20260101-000000-3"]
+    for tlog, _ in logs:
+        tlog.close()
+    with pytest.raises(FileExistsError):
+        TlogWriter(tmp_path / "flight-20260101-000000.tlog", exclusive=True)

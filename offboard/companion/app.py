@@ -108,9 +108,8 @@ async def fly(args: FlyArgs, log=print) -> dict[str, Any]:
     cfg = profile_controller_config(profile, args.gains)
     airframe = companion_airframe(args, profile)
     mass = airframe.mass_kg
-    stamp = time.strftime("%Y%m%d-%H%M%S")
     log_dir = Path(args.log_dir)
-    tlog = TlogWriter(log_dir / f"flight-{stamp}.tlog")
+    tlog, stamp = _new_tlog(log_dir)
     trace = TraceWriter(log_dir / f"flight-{stamp}.csv", TRACE_COLUMNS)
     signing = None
     if args.signing_key:
@@ -283,6 +282,22 @@ async def fly(args: FlyArgs, log=print) -> dict[str, Any]:
         trace_task.cancel()
         trace.close()  # writes every row still pending
     return summary
+
+
+def _new_tlog(log_dir: Path) -> tuple[TlogWriter, str]:
+    """A new ``flight-STAMP.tlog`` (local time to the second; ``-2``, ``-3`` ... when a
+    flight of that second, or a clockless Pi's restart, already has it) and its STAMP:
+    created exclusively, so two flights never share a log."""
+    base = time.strftime("%Y%m%d-%H%M%S")
+    for n in range(1, 10_000):
+        stamp = base if n == 1 else f"{base}-{n}"
+        if (log_dir / f"flight-{stamp}.csv").exists():
+            continue
+        try:
+            return TlogWriter(log_dir / f"flight-{stamp}.tlog", exclusive=True), stamp
+        except FileExistsError:
+            continue
+    raise FlightError(Phase.CONNECT, f"{log_dir}: 10000 flight logs of {base} already")
 
 
 def airframe_drag(airframe: Airframe) -> Drag:

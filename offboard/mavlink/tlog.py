@@ -21,10 +21,12 @@ _TLOG_TS = struct.Struct(">Q")
 class TlogWriter:
     """Append raw MAVLink packets with their wall-clock receive/send time."""
 
-    def __init__(self, path: str | Path, flush_s: float = 0.5) -> None:
+    def __init__(self, path: str | Path, flush_s: float = 0.5, exclusive: bool = False) -> None:
+        """``exclusive``: a new file, FileExistsError if ``path`` exists (a flight's log
+        never continues another's); else appended to."""
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._f: IO[bytes] | None = open(self.path, "ab")
+        self._f: IO[bytes] | None = open(self.path, "xb" if exclusive else "ab")
         self._flush_s = flush_s
         self._last_flush = time.monotonic()
         self.records = 0
