@@ -8,7 +8,7 @@ MAVLink frames. A thin script between the two (:class:`Script`) records what the
 received and does one thing to it when the flight enters the wait under test:
 
 - ``ctrl_c`` / ``ctrl_c_twice``: SIGINT to this process (twice: 0.3 s apart), as the
-  operator's Ctrl-C;
+  operator's Ctrl-C; ``sigterm``: a service manager's stop (systemd), the autopilot's hold;
 - ``gcs_land`` / ``gcs_pause``: a ground station's MAV_CMD_NAV_LAND, or DO_PAUSE_CONTINUE
   pause and 0.5 s later continue, to the companion (system 1 component 191) through the
   autopilot's routing;
@@ -23,7 +23,7 @@ Invariants (issue 16, item 6): the result is the terminal phase the sequence rea
 once the flight has ended nothing is armed, no mode is asked for and nothing is streamed;
 at its end the vehicle is disarmed, in the autopilot's hold / land / return, or handed to
 the pilot (YIELDED); every step is in the sequence's table; Ctrl-C is answered within
-100 ms; the flight ends (no wait hangs).
+100 ms (SIGTERM too); the flight ends (no wait hangs).
 
 What the walk found, fixed where it was: a Ctrl-C in CHECKS waited 2.2 s for the checks
 to end (Python 3.11's ``asyncio.wait_for`` drops a cancellation that comes in the loop
@@ -74,8 +74,8 @@ WAITS = {
             "land"],
     "ardupilot": ["connect", "checks", "prime", "arm", "takeoff", "track", "hover", "land"],
 }
-EVENTS = ["ctrl_c", "ctrl_c_twice", "gcs_land", "gcs_pause", "telemetry_loss", "refused",
-          "lost", "late_ack", "pilot_mode"]
+EVENTS = ["ctrl_c", "ctrl_c_twice", "sigterm", "gcs_land", "gcs_pause", "telemetry_loss",
+          "refused", "lost", "late_ack", "pilot_mode"]
 
 
 class Script:
@@ -148,6 +148,9 @@ def _inject(event: str, script: Script, presses: list, steps: list, task) -> Non
         presses.append(_ctrl_c(steps))
         # (a second press after the flight's end would hit Python's default handler)
         loop.call_later(0.3, lambda: task.done() or presses.append(_ctrl_c(steps)))
+    elif event == "sigterm":  # a service manager's stop: answered as a second Ctrl-C
+        os.kill(os.getpid(), signal.SIGTERM)
+        presses.append((loop.time(), len(steps)))
     elif event == "gcs_land":
         script.from_ground_station(mavlink.MAV_CMD_NAV_LAND)
     elif event == "gcs_pause":
@@ -215,6 +218,8 @@ def _check(flavor: str, wait: str, event: str, out) -> None:
     assert not late, (late, why)
     streamed = [t for t in script.setpoints if t > ended_s]
     assert not streamed, (f"{len(streamed)} setpoints after the end", why)
+    if event == "sigterm" and wait == "land":  # a service stop leaves the landing alone
+        assert end["mode"] is Mode.LAND, (end, why)
     # the vehicle is disarmed, in the autopilot's hold / land / return, or the pilot's
     assert (not end["armed"] or end["mode"] in HOLDING
             or (s["result"] == "yielded" and end["mode"] is Mode.POSCTL)), (end, why)

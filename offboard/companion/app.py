@@ -229,8 +229,20 @@ async def fly(args: FlyArgs, log=print) -> dict[str, Any]:
                 log("Ctrl-C a third time: exiting now, waiting for no answer")
                 manager.abandon()
 
+        def on_sigterm() -> None:
+            # a service manager's stop (systemd: SIGTERM, SIGKILL 90 s later): the
+            # autopilot's hold now, as the second Ctrl-C (before arming: no flight), then
+            # exit with the logs closed; in the autopilot's own landing it lands on
+            if manager.phase is Phase.LAND:
+                log("SIGTERM: exiting; the autopilot's landing goes on")
+                manager.abandon()
+                return
+            log("SIGTERM: handing over to the autopilot's hold and exiting")
+            manager.request_hold()
+
         with contextlib.suppress(NotImplementedError, RuntimeError):
             loop.add_signal_handler(signal.SIGINT, on_sigint)
+            loop.add_signal_handler(signal.SIGTERM, on_sigterm)
         gc_watch.start()
         phase = await manager.run()
         summary["result"] = phase.value
@@ -240,6 +252,7 @@ async def fly(args: FlyArgs, log=print) -> dict[str, Any]:
     finally:
         with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
             asyncio.get_running_loop().remove_signal_handler(signal.SIGINT)
+            asyncio.get_running_loop().remove_signal_handler(signal.SIGTERM)
         gc_watch.stop()
         summary.update(gc_watch.summary())
         if manager is not None:
