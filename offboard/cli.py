@@ -52,8 +52,18 @@ def _controllers(text: str) -> list[str]:
     return names
 
 
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return f"offboard (aneso-offboard) {version('aneso-offboard')}"
+    except PackageNotFoundError:  # (run from a checkout that was never installed)
+        return "offboard (aneso-offboard, not installed)"
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="offboard", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=_version())
     sub = parser.add_subparsers(dest="command", required=True)
 
     ev = sub.add_parser("evaluate", help="reproduce Table I / Figs. 4-7 in closed-loop simulation")
@@ -73,8 +83,12 @@ def build_parser() -> argparse.ArgumentParser:
                         "serial:///dev/ttyAMA0:921600, or as MAVSDK, pymavlink and MAVProxy "
                         "write them (udpin://:14540, udpin:0.0.0.0:14540, /dev/ttyAMA0,921600)"
                         " (default: %(default)s, PX4's offboard port)")
-    common.add_argument("--profile", default="mission_profiles/aggressive_circle.toml")
-    common.add_argument("--controller", choices=CONTROLLERS, default="proposed")
+    common.add_argument("--profile", default="mission_profiles/aggressive_circle.toml",
+                        help="a mission profile: a TOML file or a shipped profile's name "
+                        "(hover, px4_sitl/circle_05g, ...) (default: %(default)s, the "
+                        "paper's 2 g circle at 14.3 m/s)")
+    common.add_argument("--controller", choices=CONTROLLERS, default="proposed",
+                        help="the position controller (default: %(default)s, ANESO)")
     common.add_argument("--gains", metavar="FILE", help="controller TOML over the default "
                         "gains (e.g. offboard tune's output)")
     common.add_argument("--mass-kg", type=float, help="vehicle mass in kg (overrides "
@@ -85,19 +99,23 @@ def build_parser() -> argparse.ArgumentParser:
     common.add_argument("--airframe", metavar="FILE",
                         help="TOML file with an [airframe] table (mass_kg, "
                         "drag_coefficient_n_s2_m2); default: the profile's [airframe]")
-    common.add_argument("--rate-hz", type=float, default=250.0, help="setpoint rate cap")
+    common.add_argument("--rate-hz", type=float, default=250.0,
+                        help="setpoint rate cap, Hz (default: %(default)g)")
     common.add_argument("--velocity-crossover-rad-s", type=float, metavar="K",
                         help="the velocity flown is the autopilot's above K rad/s and its "
                         "position's rate of change below (its estimator's velocity and "
                         "position disagree); 0 = its velocity as sent (default: the "
                         "profile's [estimator], else "
                         f"{DEFAULT_VELOCITY_CROSSOVER_RAD_S:g})")
-    common.add_argument("--log-dir", default="logs")
+    common.add_argument("--log-dir", default="logs",
+                        help="where the .tlog and the trace go (default: %(default)s)")
     common.add_argument("--configure", action="store_true",
                         help="set the autopilot parameters offboard flight needs (ArduPilot: "
                         "GUID_OPTIONS bit 3, ATC_ANGLE_BOOST 0, ATC_ACCEL_R/P_MAX 0; both: "
                         "the setpoint timeout to 0.3 s); check: only report them")
-    common.add_argument("--system-id", type=int, default=1, help="our MAVLink system id")
+    common.add_argument("--system-id", type=int, default=1,
+                        help="the vehicle's MAVLink system id; ours is the same, component "
+                        "191 (default: %(default)s)")
     common.add_argument("--signing-key", help="MAVLink 2 signing key file (32 bytes or 64 hex)")
     common.add_argument("--json", metavar="OUT", help="write the summary here")
     common.add_argument("--backend", choices=("pymavlink", "mavsdk"), default="pymavlink",

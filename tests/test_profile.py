@@ -518,3 +518,12 @@ def test_fly_with_nobody_answering_or_a_bad_connection_ends_in_one_line(tmp_path
     assert info.value.code == 2
     assert "argument --connect: 'udpout://:14550': udpout needs the HOST to send to" \
         in capsys.readouterr().err
+
+
+def test_offboard_version_names_the_package(capsys):
+    from offboard.cli import main
+
+    with pytest.raises(SystemExit) as info:
+        main(["--version"])
+    assert info.value.code == 0
+    assert capsys.readouterr().out.startswith("offboard (aneso-offboard) 0.")

@@ -43,6 +43,8 @@ def test_the_wheel_installs_lean_and_flies_a_shipped_profile_by_name(tmp_path):
     packages = {p["name"].lower() for p in json.loads(listed.stdout)}
     assert "aneso-offboard" in packages
     assert not packages & {"matplotlib", "pytest", "distributed", "scipy", "optuna"}, packages
+    version = _run([str(bin_dir / "offboard"), "--version"], 60, cwd=tmp_path)
+    assert version.stdout.startswith("offboard (aneso-offboard) 0."), version
     # ... and its `offboard` flies its `sitl-plant` with `--profile hover`, from a directory
     # that is not the checkout
     port = free_udp_port()
