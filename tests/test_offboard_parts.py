@@ -313,3 +313,37 @@ def test_two_flights_in_one_second_never_share_a_log(tmp_path, monkeypatch):
         tlog.close()
     with pytest.raises(FileExistsError):
         TlogWriter(tmp_path / "flight-20260101-000000.tlog", exclusive=True)
+
+
+def test_a_serial_device_that_appears_later_is_waited_for(tmp_path):
+    # GIVEN a flight controller on USB that is not there yet (its device appears 1 s after
+    #       the companion starts: a pseudo-terminal, linked where the URL points)
+    import asyncio
+    import os
+
+    from offboard.companion.app import _open_vehicle_link
+
+    device = tmp_path / "ttyFC"
+    lines: list[str] = []
+
+    async def scenario():
+        master, slave = os.openpty()
+        loop = asyncio.get_running_loop()
+        loop.call_later(1.0, os.symlink, os.ttyname(slave), device)
+        try:
+            # WHEN the companion opens the link
+            link = await _open_vehicle_link(f"serial://{device}:921600", 5.0, lines.append)
+            link.close()
+            return True
+        finally:
+            os.close(master)
+            os.close(slave)
+
+    # THEN it waits, says so, and opens it once there
+    assert asyncio.run(asyncio.wait_for(scenario(), 10.0))
+    assert any("retrying every 1 s" in line for line in lines), lines
+    # ... while a device that exists but cannot be opened is an error at once
+    (tmp_path / "not_a_tty").write_text("")
+    with pytest.raises(ConnectionError):
+        asyncio.run(_open_vehicle_link(f"serial://{tmp_path / 'not_a_tty'}:921600", 5.0,
+                                       lines.append))

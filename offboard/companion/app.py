@@ -45,7 +45,7 @@ from offboard.config.schema import ConfigError
 from offboard.control.cascade import for_inner_loop, make_position_controller
 from offboard.control.thrust_model import ThrustModel
 from offboard.control.translational import NO_DRAG, Drag
-from offboard.mavlink import load_signing_key, open_link
+from offboard.mavlink import load_signing_key, open_link, parse_url
 from offboard.mavlink.codec import SigningConfig
 from offboard.mavlink.tlog import TlogWriter
 
@@ -329,16 +329,24 @@ def controller_factory(name: str, cfg, mass_kg: float, drag: Drag = NO_DRAG):
     return make
 
 
+def _serial_device_missing(url: str) -> bool:
+    """A serial URL whose device does not exist (yet): a stat of one path."""
+    return url.startswith("serial://") and not Path(parse_url(url).device).exists()
+
+
 async def _open_vehicle_link(url: str, timeout_s: float, log, **kwargs):
     """``open_link``; a TCP connection the autopilot refuses (it is not up yet, as
-    ArduPilot SITL before its start) is retried every second until ``timeout_s``."""
+    ArduPilot SITL before its start), or a serial device that is not there yet (a flight
+    controller on USB appears when it boots), is retried every second until
+    ``timeout_s``."""
     deadline = time.monotonic() + timeout_s
     told = False
     while True:
         try:
             return await open_link(url, **kwargs)
         except ConnectionError as exc:
-            if not url.startswith("tcp://") or time.monotonic() > deadline:
+            waiting = url.startswith("tcp://") or _serial_device_missing(url)
+            if not waiting or time.monotonic() > deadline:
                 raise
             if not told:
                 log(f"{exc}; retrying every 1 s for up to {timeout_s:.0f} s")
