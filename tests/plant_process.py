@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import math
 import os
 import signal
@@ -44,6 +45,16 @@ FAST_LANDING = {
 from 2.5 m takes about 3 s, not 6 s (tests/test_px4_sitl.py does likewise on real PX4)."""
 
 
+def autopilot_priority() -> None:
+    """``preexec_fn`` of a plant process: above the tests' own (nice -10) where allowed.
+    The plant stands for the autopilot, which has a processor of its own; with the suite
+    on both cores (-n 2) a plant starved for 100 ms by the other worker's flight stops its
+    telemetry and the companion rightly fails safe (seen once in a fresh-clone run). Not
+    permitted (not root): left as it is."""
+    with contextlib.suppress(PermissionError, OSError):
+        os.nice(-10)
+
+
 class Plant:
     def __init__(self, flavor: str, tmp_path, extra: tuple[str, ...] = ()) -> None:
         self.flavor = flavor
@@ -53,7 +64,7 @@ class Plant:
              f"udpin://127.0.0.1:{self.plant_port}", "--mavlink",
              f"udpout://127.0.0.1:{self.companion_port}",
              *(EKF_DELAY if flavor == "ardupilot" else ()), *FAST_LANDING[flavor], *extra],
-            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, preexec_fn=autopilot_priority)
         time.sleep(0.5)
         assert self.proc.poll() is None, self.proc.stderr.read().decode()
         self.profile = tmp_path / "short_hover.toml"
