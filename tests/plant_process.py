@@ -36,10 +36,13 @@ EKF_DELAY = ("--ekf-delay-s", "2")
 the estimator runs in every ArduPilot end-to-end test."""
 
 
-FAST_LANDING = {
-    "px4": ("--param", "MPC_LAND_SPEED=1.5", "--param", "COM_DISARM_LAND=1"),
-    "ardupilot": ("--param", "LAND_SPEED=150"),
+FAST_LANDING_PARAMS = {
+    "px4": {"MPC_LAND_SPEED": 1.5, "COM_DISARM_LAND": 1.0},
+    "ardupilot": {"LAND_SPEED": 150.0},
 }
+FAST_LANDING = {flavor: tuple(a for name, value in params.items()
+                              for a in ("--param", f"{name}={value:g}"))
+                for flavor, params in FAST_LANDING_PARAMS.items()}
 """Test convenience, not flight behaviour under test: the autopilot's LAND comes down at
 1.5 m/s, not 0.7 / 0.5 m/s (PX4 disarms 1 s after touch-down, not 2 s), so each landing
 from 2.5 m takes about 3 s, not 6 s (tests/test_px4_sitl.py does likewise on real PX4)."""

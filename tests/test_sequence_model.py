@@ -44,6 +44,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from offboard.companion.app import FlyArgs, fly
 from offboard.companion.phases import ENDED, Phase, unexpected_steps
 from offboard.mavlink.dialect import Mode
+from tests.plant_process import FAST_LANDING_PARAMS
 from tests.virtual_time import InprocPlant, run
 
 PROFILE = """
@@ -59,9 +60,6 @@ mass_kg = 1.2
 [sensors]
 outlier_probability = 0.0
 """
-FAST_LANDING = {"px4": {"MPC_LAND_SPEED": 1.5, "COM_DISARM_LAND": 1.0},
-                "ardupilot": {"LAND_SPEED": 150.0}}
-"""As the process tests have it (tests/plant_process.py): each landing takes ~1 s."""
 FLIGHT_LIMIT_S = 120.0  # virtual: a flight that has not ended by then hangs in a wait
 ANSWER_S = 0.1
 HOLDING = (Mode.HOLD, Mode.LAND, Mode.RTL)
@@ -171,7 +169,7 @@ def _inject(event: str, script: Script, presses: list, steps: list, task) -> Non
 async def _case(flavor: str, wait: str, event: str, tmp_path):
     profile = tmp_path / "model_hover.toml"
     profile.write_text(PROFILE)
-    plant = InprocPlant(flavor, name=f"{flavor}-{wait}-{event}", params=FAST_LANDING[flavor])
+    plant = InprocPlant(flavor, name=f"{flavor}-{wait}-{event}", params=FAST_LANDING_PARAMS[flavor])
     script = Script(plant)
     script.install()
     presses: list[tuple[float, int]] = []

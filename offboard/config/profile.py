@@ -38,6 +38,7 @@ from offboard.config.faults import (
 from offboard.config.geofence import GEOFENCE_FIELDS, Geofence, geofence_from_table
 from offboard.config.schema import VEC3, ConfigError, Field, dotted, load_toml, read_table
 from offboard.config.schema_doc import Table, render_markdown
+from offboard.config.shipped import resolve_profile
 from offboard.config.world import GustEvent, SensorConfig, WindConfig
 from offboard.control.velocity_blend import DEFAULT_VELOCITY_CROSSOVER_RAD_S
 from offboard.trajectory import (
@@ -501,8 +502,6 @@ def load_profile(path: str | Path, overrides: Mapping[str, Any] | None = None) -
     ``offboard.config.shipped``). Raises ConfigError naming the file and the dotted key on
     any problem.
     """
-    from offboard.config.shipped import resolve_profile
-
     path = resolve_profile(path)
     file = str(path)
     raw = load_toml(path)

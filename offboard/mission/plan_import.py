@@ -214,30 +214,31 @@ class NedPath:
 
 # -- geometry ------------------------------------------------------------------------------
 
-def geodetic_to_ned(lat_deg: float, lon_deg: float, alt_amsl_m: float,
-                    origin: GeoPoint) -> tuple[float, float, float]:
-    """Flat-earth (local tangent plane) NED of a point relative to ``origin``, m."""
+def _radii_m(origin: GeoPoint) -> tuple[float, float]:
+    """WGS84's meridian radius and the parallel's radius (prime vertical x cos) at the
+    origin's latitude, m: the flat-earth scale of a degree north and east there."""
     lat0 = math.radians(origin.lat_deg)
     s = math.sin(lat0)
     w = math.sqrt(1.0 - WGS84_E2 * s * s)
-    r_meridian = WGS84_A_M * (1.0 - WGS84_E2) / w**3
-    r_prime_vertical = WGS84_A_M / w
+    return WGS84_A_M * (1.0 - WGS84_E2) / w**3, WGS84_A_M / w * math.cos(lat0)
+
+
+def geodetic_to_ned(lat_deg: float, lon_deg: float, alt_amsl_m: float,
+                    origin: GeoPoint) -> tuple[float, float, float]:
+    """Flat-earth (local tangent plane) NED of a point relative to ``origin``, m."""
+    r_meridian, r_parallel = _radii_m(origin)
     dlon = (lon_deg - origin.lon_deg + 180.0) % 360.0 - 180.0  # across the antimeridian
     north = math.radians(lat_deg - origin.lat_deg) * r_meridian
-    east = math.radians(dlon) * r_prime_vertical * math.cos(lat0)
+    east = math.radians(dlon) * r_parallel
     return north, east, origin.alt_amsl_m - alt_amsl_m
 
 
 def ned_to_geodetic(north_m: float, east_m: float, down_m: float,
                     origin: GeoPoint) -> GeoPoint:
     """The point at NED (m) from ``origin``: the exact inverse of :func:`geodetic_to_ned`."""
-    lat0 = math.radians(origin.lat_deg)
-    s = math.sin(lat0)
-    w = math.sqrt(1.0 - WGS84_E2 * s * s)
-    r_meridian = WGS84_A_M * (1.0 - WGS84_E2) / w**3
-    r_prime_vertical = WGS84_A_M / w
+    r_meridian, r_parallel = _radii_m(origin)
     lat = origin.lat_deg + math.degrees(north_m / r_meridian)
-    lon = origin.lon_deg + math.degrees(east_m / (r_prime_vertical * math.cos(lat0)))
+    lon = origin.lon_deg + math.degrees(east_m / r_parallel)
     return GeoPoint(lat, (lon + 180.0) % 360.0 - 180.0, origin.alt_amsl_m - down_m)
 
 
