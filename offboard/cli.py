@@ -42,6 +42,21 @@ def _seeds(text: str) -> list[int]:
     return list(range(n))
 
 
+TELEMETRY_TIMEOUT_RANGE_S = (0.02, 1.0)
+
+
+def _telemetry_timeout(text: str) -> float:
+    """``--telemetry-timeout-s``: seconds, within TELEMETRY_TIMEOUT_RANGE_S."""
+    lo, hi = TELEMETRY_TIMEOUT_RANGE_S
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"takes seconds, got {text!r}") from None
+    if not lo <= value <= hi:
+        raise argparse.ArgumentTypeError(f"{value:g} s is out of range ({lo:g} .. {hi:g} s)")
+    return value
+
+
 def _controllers(text: str) -> list[str]:
     names = [c.strip() for c in text.split(",") if c.strip()]
     bad = [c for c in names if c not in CONTROLLERS]
@@ -96,6 +111,11 @@ def build_parser() -> argparse.ArgumentParser:
     common.add_argument("--startup-timeout-s", type=float, default=180.0, metavar="S",
                         help="how long to wait for the autopilot to boot and its estimator "
                         "to have a position (default 180)")
+    common.add_argument("--telemetry-timeout-s", type=_telemetry_timeout, default=0.1,
+                        metavar="S", help="the watchdog: telemetry (position, attitude) "
+                        "older than this in flight is a failsafe, hold and land; the IMU's "
+                        "limit is twice it (default: %(default)g; a simulator on a shared "
+                        "computer may need more: its clock stalls)")
     common.add_argument("--airframe", metavar="FILE",
                         help="TOML file with an [airframe] table (mass_kg, "
                         "drag_coefficient_n_s2_m2); default: the profile's [airframe]")
@@ -334,7 +354,8 @@ def _cmd_fly(args: argparse.Namespace) -> int:
         args.configure, system_id=args.system_id, signing_key=args.signing_key,
         backend=args.backend, airframe=args.airframe, startup_timeout_s=args.startup_timeout_s,
         dry_run=dry_run, gains=args.gains,
-        velocity_crossover_rad_s=args.velocity_crossover_rad_s, **flying)))
+        velocity_crossover_rad_s=args.velocity_crossover_rad_s,
+        telemetry_timeout_s=args.telemetry_timeout_s, **flying)))
     return _finish_flight(summary, args.json, "checked" if dry_run else "done")
 
 

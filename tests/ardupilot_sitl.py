@@ -19,6 +19,8 @@ from pathlib import Path
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from tests.plant_process import autopilot_priority
+
 SITL_ENV = "ARDUPILOT_SITL"
 TEST_PARAMS = {
     # What the user sets beforehand (issue 9: "only GUID_OPTIONS = 8 set by the user"):
@@ -86,7 +88,7 @@ class ArduPilotSitl:
         self.proc = subprocess.Popen(
             [str(self.binary), "-I", str(self.instance), "--param-file", str(self.param_file)],
             cwd=self.workdir, stdout=self._log, stderr=subprocess.STDOUT,
-            start_new_session=True)
+            start_new_session=True, preexec_fn=autopilot_priority)
         self.started_s = time.monotonic()
         deadline = time.monotonic() + 20.0
         while _port_free(self.port):

@@ -48,12 +48,26 @@ FAST_LANDING = {flavor: tuple(a for name, value in params.items()
 from 2.5 m takes about 3 s, not 6 s (tests/test_px4_sitl.py does likewise on real PX4)."""
 
 
+SITL_TELEMETRY_TIMEOUT_S = 0.25
+"""The companion's watchdog (``--telemetry-timeout-s``) in flights on real PX4 and ArduCopter
+SITL; the default 0.1 s stays for the bundled plant and the vehicle. Both SITLs run a
+lockstep clock that stops when the host does not schedule them: in the tlogs of about 60
+PX4 SITL flights (make test-px4, Dec 2026) the position stream's worst arrival gap while
+the companion streamed was 30-60 ms in most, 66-95 ms in six and 135 ms once (CI,
+test_ground_station_through_px4_pauses_continues_and_lands: the companion failed safe),
+PX4's own clock advancing 8 ms meanwhile (its vehicle stood still); ArduCopter SITL, 15
+flights, worst 75 ms, its clock 5 ms. 0.25 s is 1.85 x the worst, below the 0.3 s
+setpoint timeout --configure gives both autopilots."""
+
+
 def autopilot_priority() -> None:
-    """``preexec_fn`` of a plant process: above the tests' own (nice -10) where allowed.
-    The plant stands for the autopilot, which has a processor of its own; with the suite
-    on both cores (-n 2) a plant starved for 100 ms by the other worker's flight stops its
-    telemetry and the companion rightly fails safe (seen once in a fresh-clone run). Not
-    permitted (not root): left as it is."""
+    """``preexec_fn`` of an autopilot process (the plant, PX4 SITL, ArduCopter SITL): above
+    the tests' own (nice -10) where allowed. It stands for the autopilot, which has a
+    processor of its own; starved for 100 ms by the companion beside it, it stops its
+    telemetry and the companion rightly fails safe (seen in fresh-clone runs: a plant with
+    the suite on both cores, -n 2; PX4 SITL once in make test-px4, its lockstep clock
+    stalled 130 ms in the ground-station pause test). Not permitted (not root): left as it
+    is."""
     with contextlib.suppress(PermissionError, OSError):
         os.nice(-10)
 

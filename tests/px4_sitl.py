@@ -27,6 +27,8 @@ from pathlib import Path
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
+from tests.plant_process import autopilot_priority
+
 SITL_ENV = "PX4_SITL"
 MAV_CMD_DO_SET_MODE = 176
 MAV_CMD_COMPONENT_ARM_DISARM = 400
@@ -109,7 +111,7 @@ class Px4Sitl:
         self.proc = subprocess.Popen(
             [str(self.script), "-i", str(self.instance), "-w", str(work)],
             stdout=self._log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-            start_new_session=True)
+            start_new_session=True, preexec_fn=autopilot_priority)
         self.started_s = time.monotonic()
 
     def alive(self) -> bool:

@@ -33,6 +33,7 @@ from offboard.mission.upload import upload_file
 from tests.ardupilot_sitl import ArduPilotSitl, ground_hits, hit_speed_m_s
 from tests.plant_process import (
     ROUNDED_S,
+    SITL_TELEMETRY_TIMEOUT_S,
     _run,
     check_stopped_before_lift_off,
     horizontal_rmse_m,
@@ -75,7 +76,7 @@ def sitl(sitl_process):
 
 def _fly(sitl: ArduPilotSitl, profile: str, tmp_path: Path, log: list[str], **kw) -> dict:
     args = FlyArgs(sitl.url, str(PROFILES / f"{profile}.toml"), log_dir=str(tmp_path / "logs"),
-                   **kw)
+                   **{"telemetry_timeout_s": SITL_TELEMETRY_TIMEOUT_S, **kw})
     return _run(fly(args, log=log.append), FLIGHT_TIMEOUT_S)  # (checks transitions)
 
 
@@ -86,7 +87,8 @@ async def _in_track(sitl: ArduPilotSitl, tmp_path: Path, after_s: float | Callab
     log: list[str] = []
     task = asyncio.create_task(fly(FlyArgs(
         sitl.url, str(PROFILES / "circle_05g.toml"), log_dir=str(tmp_path / "logs"),
-        configure=True, restore_params=True), log=log.append))
+        configure=True, restore_params=True, telemetry_timeout_s=SITL_TELEMETRY_TIMEOUT_S),
+        log=log.append))
     while not (seen := [line for line in log if marker in line]):
         assert not task.done(), task.result()
         await asyncio.sleep(0.05)
@@ -121,8 +123,8 @@ def test_started_before_boot_flies_the_half_g_circle_on_default_parameters(sitl_
 
     async def scenario():
         task = asyncio.create_task(fly(FlyArgs(
-            sitl_process.url, str(PROFILES / "circle_05g.toml"), log_dir=str(tmp_path / "logs")),
-            log=log.append))
+            sitl_process.url, str(PROFILES / "circle_05g.toml"), log_dir=str(tmp_path / "logs"),
+            telemetry_timeout_s=SITL_TELEMETRY_TIMEOUT_S), log=log.append))
         await asyncio.sleep(2.0)
         sitl_process.start()  # WHEN the autopilot boots
         return await asyncio.wait_for(task, FLIGHT_TIMEOUT_S)
@@ -183,7 +185,7 @@ def test_two_g_circle_without_a_drag_is_flown_slower_with_the_drag_measured(sitl
                                                        "drag_coefficient_n_s2_m2"))))
     log: list[str] = []
     args = FlyArgs(sitl.url, str(profile), log_dir=str(tmp_path / "logs"), configure=True,
-                   restore_params=True)
+                   restore_params=True, telemetry_timeout_s=SITL_TELEMETRY_TIMEOUT_S)
     s = _run(fly(args, log=log.append), FLIGHT_TIMEOUT_S)
     _report("2 g circle, no drag given", s)
     print(f"drag {s.get('drag')}, track x {s.get('track_speed_factor')}")
@@ -380,6 +382,7 @@ def test_uploaded_plan_is_flown_where_it_is_on_the_map(sitl, tmp_path):
         args = FlyArgs(sitl.url, str(PROFILES / "circle_05g.toml"),
                        log_dir=str(tmp_path / "logs"), configure=True, restore_params=True,
                        await_upload=True, start_on_upload=True,
+                       telemetry_timeout_s=SITL_TELEMETRY_TIMEOUT_S,
                        gcs_connect=f"udpin://127.0.0.1:{gcs_port}", upload_timeout_s=60.0)
         task = asyncio.create_task(fly(args, log=log.append))
         while not any("vehicle origin at " in line for line in log):

@@ -151,6 +151,33 @@ def test_telemetry_dropout_triggers_hold_then_land(tmp_path):
     assert plant.saw("autopilot hold commanded") and plant.saw("autopilot land commanded")
 
 
+def test_telemetry_timeout_option_rides_through_a_shorter_dropout(tmp_path):
+    # GIVEN the same hover and a 0.2 s telemetry dropout at t = 12 s (twice the default
+    #       100 ms limit, below the autopilot's 0.3 s setpoint timeout that --configure sets)
+    # WHEN the companion flies with --telemetry-timeout-s 0.3 (a simulator whose clock
+    #       stalls on a shared computer)
+    # THEN no watchdog failsafe: the flight ends DONE, the gap logged nowhere as stale.
+    plant = Plant("px4", tmp_path, ("--fault", "dropout@12+0.2"))
+    plant.profile.write_text(PROFILE.replace("duration_s = 3.0", "duration_s = 8.0"))
+    try:
+        s = _run(fly(plant.args(telemetry_timeout_s=0.3), log=plant.log))
+    finally:
+        plant.stop()
+    assert s["result"] == "done", s["transitions"]
+    assert not any("stale" in why for _t, _phase, why in s["transitions"])
+
+
+def test_telemetry_timeout_option_is_range_checked(capsys):
+    # a watchdog of 0 or of several seconds is refused with the allowed range, exit 2
+    from offboard.cli import main as offboard_main
+    for bad in ("0", "5", "soon"):
+        with pytest.raises(SystemExit) as stop:
+            offboard_main(["fly", "--telemetry-timeout-s", bad])
+        assert stop.value.code == 2
+        err = capsys.readouterr().err
+        assert "--telemetry-timeout-s" in err and ("0.02 .. 1 s" in err or "seconds" in err), err
+
+
 def test_telemetry_gap_during_the_autopilots_landing_does_not_command_hold(px4_plant):
     # GIVEN a flight handed to the autopilot's LAND (the companion streams nothing then)
     # WHEN telemetry stops for 0.4 s (the plant process paused), four times the 100 ms at

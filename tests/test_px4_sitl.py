@@ -32,6 +32,7 @@ from offboard.companion.flight import unexpected_steps
 from offboard.mission.upload import upload_file
 from tests.plant_process import (
     ROUNDED_S,
+    SITL_TELEMETRY_TIMEOUT_S,
     _run,
     check_stopped_before_lift_off,
     horizontal_rmse_m,
@@ -146,7 +147,8 @@ def _wait_for_params(sitl: Px4Sitl, timeout_s: float = 60.0) -> None:
 def _fly(sitl: Px4Sitl, profile: str, tmp_path: Path, log: list[str] | None = None,
          **kw) -> dict:
     args = FlyArgs(sitl.url, str(PROFILES / f"{profile}.toml"), log_dir=str(tmp_path / "logs"),
-                   system_id=sitl.system_id, **kw)
+                   system_id=sitl.system_id, **{"telemetry_timeout_s": SITL_TELEMETRY_TIMEOUT_S,
+                                                **kw})
     log = [] if log is None else log
     return _run(fly(args, log=log.append), FLIGHT_TIMEOUT_S)  # (checks transitions)
 
@@ -158,8 +160,8 @@ async def _in_phase(sitl: Px4Sitl, tmp_path: Path, after_s: float,
     log: list[str] = []
     task = asyncio.create_task(fly(FlyArgs(
         sitl.url, str(PROFILES / "circle_05g.toml"), log_dir=str(tmp_path / "logs"),
-        configure=True, restore_params=True, system_id=sitl.system_id, **kw),
-        log=log.append))
+        configure=True, restore_params=True, system_id=sitl.system_id,
+        **{"telemetry_timeout_s": SITL_TELEMETRY_TIMEOUT_S, **kw}), log=log.append))
     while not any(marker in line for line in log):
         assert not task.done(), task.result()
         await asyncio.sleep(0.05)
@@ -193,8 +195,8 @@ def test_started_before_boot_flies_the_half_g_circle_on_px4_defaults(px4_process
     async def scenario():
         task = asyncio.create_task(fly(FlyArgs(
             px4_process.url, str(PROFILES / "circle_05g.toml"),
-            log_dir=str(tmp_path / "logs"), system_id=px4_process.system_id),
-            log=log.append))
+            log_dir=str(tmp_path / "logs"), system_id=px4_process.system_id,
+            telemetry_timeout_s=SITL_TELEMETRY_TIMEOUT_S), log=log.append))
         await asyncio.sleep(2.0)
         px4_process.start()  # WHEN PX4 boots
         return await asyncio.wait_for(task, FLIGHT_TIMEOUT_S)
@@ -519,6 +521,7 @@ def test_uploaded_plan_is_flown_where_it_is_on_the_map(px4, tmp_path):
         args = FlyArgs(px4.url, str(PROFILES / "circle_05g.toml"),
                        log_dir=str(tmp_path / "logs"), configure=True, restore_params=True,
                        await_upload=True, start_on_upload=True,
+                       telemetry_timeout_s=SITL_TELEMETRY_TIMEOUT_S,
                        gcs_connect=f"udpin://127.0.0.1:{gcs_port}", upload_timeout_s=60.0,
                        system_id=px4.system_id)
         task = asyncio.create_task(fly(args, log=log.append))

@@ -77,6 +77,7 @@ class FlyArgs:
     dry_run: bool = False  # `offboard check`: every pre-arm check, no parameter written, no arming
     gains: str | None = None  # a controller TOML over the default gains (offboard tune's)
     velocity_crossover_rad_s: float | None = None  # None: the profile's [estimator]; 0: off
+    telemetry_timeout_s: float = 0.1  # the watchdog's stale limit (IMU: twice it)
 
 
 def companion_airframe(args: FlyArgs, profile: Profile) -> Airframe:
@@ -202,6 +203,8 @@ async def fly(args: FlyArgs, log=print) -> dict[str, Any]:
                           drag_given=airframe.drag_given,
                           connect_timeout_s=args.startup_timeout_s,
                           startup_timeout_s=args.startup_timeout_s, dry_run=args.dry_run,
+                          stale_s=args.telemetry_timeout_s,
+                          imu_stale_s=2.0 * args.telemetry_timeout_s,
                           velocity_crossover_rad_s=(
                               profile.estimator.velocity_crossover_rad_s
                               if args.velocity_crossover_rad_s is None
