@@ -397,6 +397,95 @@ def test_failing_callback_is_counted_and_keeps_tcp_stream_open():
     run(scenario())
 
 
+def _ap_hb():
+    return mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_QUADROTOR,
+                                             mavlink.MAV_AUTOPILOT_PX4, 0, 0, 0, 3)
+
+
+def test_accept_only_follows_the_autopilot_to_a_new_address_after_it_falls_silent():
+    # GIVEN a udpin link locked to the autopilot (system 1, component 1) at one address,
+    #       with its identity, and three other senders on other ports
+    async def scenario():
+        link = await open_link("udpin://127.0.0.1:0")
+        host, port = link.local_address
+        old, new, spoof, other = [await open_link(f"udpout://{host}:{port}", system_id=sid,
+                                                  component_id=1) for sid in (1, 1, 1, 7)]
+        relocks = []
+        try:
+            old.send(_ap_hb())
+            peer = (await link.recv(WAIT_S)).peer
+            link.accept_only(peer, (1, 1), on_relock=lambda a, b: relocks.append((a, b)))
+            # WHEN another address sends the autopilot's HEARTBEAT while it talks (< 50 ms)
+            old.send(_cmd(1))
+            new.send(_ap_hb())
+            # THEN it is refused
+            assert (await link.recv(WAIT_S)).msg.command == 1
+            with pytest.raises(TimeoutError):
+                await link.recv(0.1)
+            # WHEN the autopilot has been silent 0.1 s and another system's HEARTBEAT, and
+            #      the autopilot's telemetry without a HEARTBEAT, come from other addresses
+            other.send(_ap_hb())
+            spoof.send(_cmd(2))
+            with pytest.raises(TimeoutError):
+                await link.recv(0.1)
+            assert relocks == []
+            # WHEN its HEARTBEAT comes from a new address (a router restarted)
+            new.send(_ap_hb())
+            new.send(_cmd(3))
+            # THEN the lock moves there, once, and its messages are delivered; the old
+            #      address is refused from then on
+            assert (await link.recv(WAIT_S)).msg.get_type() == "HEARTBEAT"
+            assert (await link.recv(WAIT_S)).msg.command == 3
+            assert len(relocks) == 1 and relocks[0][0] is peer
+            assert link.accepted_peer is relocks[0][1]
+            assert link.accepted_peer.address[1] == new.local_address[1]
+            old.send(_cmd(4))
+            new.send(_cmd(5))
+            assert (await link.recv(WAIT_S)).msg.command == 5
+            # the refused candidates were not learnt: sending reaches the two autopilot
+            # addresses only
+            assert link.send(_cmd(6)) == 2
+        finally:
+            for lk in (link, old, new, spoof, other):
+                lk.close()
+
+    run(scenario())
+
+
+def test_a_signing_link_moves_its_lock_only_for_a_signed_heartbeat():
+    # GIVEN a signing udpin link that lets unsigned HEARTBEATs in (as MAVLink allows),
+    #       locked to the autopilot's address with its identity
+    async def scenario():
+        cfg = SigningConfig(KEY, allow_unsigned=lambda msg_id: msg_id == 0)
+        link = await open_link("udpin://127.0.0.1:0", signing=cfg)
+        host, port = link.local_address
+        first = await open_link(f"udpout://{host}:{port}", system_id=1, component_id=1,
+                                signing=SigningConfig(KEY))
+        plain = await open_link(f"udpout://{host}:{port}", system_id=1, component_id=1)
+        signed = await open_link(f"udpout://{host}:{port}", system_id=1, component_id=1,
+                                 signing=SigningConfig(KEY, link_id=2))
+        try:
+            first.send(_ap_hb())
+            peer = (await link.recv(WAIT_S)).peer
+            link.accept_only(peer, (1, 1))
+            await asyncio.sleep(0.1)
+            # WHEN an unsigned HEARTBEAT of the autopilot's ids comes from another address
+            plain.send(_ap_hb())
+            # THEN the lock stays
+            with pytest.raises(TimeoutError):
+                await link.recv(0.1)
+            assert link.accepted_peer is peer
+            # WHEN a signed one does THEN it moves
+            signed.send(_ap_hb())
+            assert (await link.recv(WAIT_S)).msg.get_signed()
+            assert link.accepted_peer is not peer
+        finally:
+            for lk in (link, first, plain, signed):
+                lk.close()
+
+    run(scenario())
+
+
 def test_accept_only_drops_every_other_source_before_decoding_and_counts_it():
     # GIVEN a udpin link that has heard from two senders, then accepts only the first
     async def scenario():

@@ -151,6 +151,89 @@ def test_telemetry_dropout_triggers_hold_then_land(tmp_path):
     assert plant.saw("autopilot hold commanded") and plant.saw("autopilot land commanded")
 
 
+class _Router(asyncio.DatagramProtocol):
+    """A UDP router between the plant and the companion, as mavlink-router or MAVProxy
+    is: the plant sends to its fixed port; it forwards to the companion from a socket of
+    its own, whose port is new after a restart; the companion's answers go to the plant."""
+
+    def __init__(self, port: int, companion_port: int) -> None:
+        self.port, self.companion = port, ("127.0.0.1", companion_port)
+        self.plant_side = self.out = None
+        self.plant_address = None
+        self.out_ports: list[int] = []
+
+    async def start(self) -> None:
+        loop = asyncio.get_running_loop()
+        self.plant_side, _ = await loop.create_datagram_endpoint(
+            lambda: _Forward(self._from_plant), local_addr=("127.0.0.1", self.port))
+        await self._open_out()
+
+    async def _open_out(self) -> None:
+        self.out, _ = await asyncio.get_running_loop().create_datagram_endpoint(
+            lambda: _Forward(self._from_companion), local_addr=("127.0.0.1", 0))
+        self.out_ports.append(self.out.get_extra_info("sockname")[1])
+
+    async def restart(self, gap_s: float) -> None:
+        out, self.out = self.out, None
+        out.close()
+        await asyncio.sleep(gap_s)
+        await self._open_out()
+
+    def _from_plant(self, data: bytes, address) -> None:
+        self.plant_address = address
+        if self.out is not None:
+            self.out.sendto(data, self.companion)
+
+    def _from_companion(self, data: bytes, address) -> None:
+        if self.plant_address is not None:
+            self.plant_side.sendto(data, self.plant_address)
+
+    def close(self) -> None:
+        for t in (self.plant_side, self.out):
+            if t is not None:
+                t.close()
+
+
+class _Forward(asyncio.DatagramProtocol):
+    def __init__(self, handler) -> None:
+        self.datagram_received = lambda data, address: handler(data, address)
+
+
+def test_a_router_restart_in_flight_keeps_the_vehicle_link(tmp_path):
+    # GIVEN the plant behind a UDP router (the plant sends to the router's fixed port, the
+    #       router forwards from a port of its own), the companion locked to the autopilot
+    plant = Plant("px4", tmp_path)
+    plant.profile.write_text(PROFILE.replace("duration_s = 3.0", "duration_s = 8.0"))
+    companion_port = free_udp_port()
+    router = _Router(plant.companion_port, companion_port)
+
+    async def scenario():
+        await router.start()
+        try:
+            task = asyncio.create_task(fly(dataclasses.replace(
+                plant.args(), connect=f"udpin://127.0.0.1:{companion_port}"), log=plant.log))
+            await _when(plant, "phase track", task=task)
+            # WHEN the router restarts in the track: 0.3 s without traffic, then it
+            #      forwards from a new port
+            await router.restart(0.3)
+            return await task
+        finally:
+            router.close()
+
+    try:
+        s = _run(scenario())
+    finally:
+        plant.stop()
+    # THEN the gap is a telemetry failsafe as any is (longer than the 100 ms watchdog),
+    #      but the link follows the autopilot to the router's new port (its HEARTBEAT
+    #      there): the hold and the land reach the autopilot and are acknowledged
+    assert len(router.out_ports) == 2 and router.out_ports[0] != router.out_ports[1]
+    assert s["result"] == "failsafe", s["transitions"]
+    assert "telemetry stale" in s["transitions"][-1][2]
+    assert plant.saw(f"now talks from ('127.0.0.1', {router.out_ports[1]})"), plant.lines
+    assert plant.saw("autopilot hold commanded") and plant.saw("autopilot land commanded")
+
+
 def test_telemetry_timeout_option_rides_through_a_shorter_dropout(tmp_path):
     # GIVEN the same hover and a 0.2 s telemetry dropout at t = 12 s (twice the default
     #       100 ms limit, below the autopilot's 0.3 s setpoint timeout that --configure sets)

@@ -147,8 +147,12 @@ async def fly(args: FlyArgs, log=print) -> dict[str, Any]:
                 # stamped when the datagram arrived, before decoding (the e2e latency)
                 session.handle(msg, peer.last_rx_monotonic_s)
                 if link.accepted_peer is None and session.status.flavor is not None:
-                    # this message identified the autopilot: from now on only its address
-                    link.accept_only(peer)
+                    # this message identified the autopilot: from now on only its address,
+                    # or the address it talks from after a router between us restarts
+                    identity = (msg.get_srcSystem(), msg.get_srcComponent())
+                    link.accept_only(peer, identity, on_relock=lambda old, new: log(
+                        f"vehicle link: the autopilot {identity[0]}/{identity[1]} now talks "
+                        f"from {new.address} (was {old.address}: a router restarted?)"))
                     log(f"vehicle link: accepting only the autopilot at {peer.address} "
                         "(everything else is dropped and counted)")
 

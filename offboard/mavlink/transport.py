@@ -17,7 +17,15 @@ Malformed input never raises out of the transport: it is counted.
 ``link.accept_only(peer)`` closes the link to everyone else: once the companion has
 identified its autopilot, data from any other source (a flood, a spoofed telemetry
 stream) is dropped before it is decoded and counted in ``counters.rejected_rx``, so it
-costs one address comparison per datagram and cannot starve the real telemetry.
+costs one address comparison per datagram and cannot starve the real telemetry. Given the
+autopilot's ``identity`` (system, component), the lock follows the autopilot, not its
+address: once the accepted peer has been silent for ``RELOCK_SILENCE_S``, a datagram from
+another address is decoded, and if it holds that identity's HEARTBEAT (signed, when the
+link signs) the link accepts only the new address from then on (``on_relock``): a
+mavlink-router or MAVProxy restart sends from a new port. While the autopilot talks, any
+other source still costs one comparison; what is decoded and refused is counted as
+rejected, nothing of it is delivered. Without signing, a sender that knows the ids can
+take the link once the autopilot falls silent, as it can on any unsigned MAVLink link.
 """
 
 from __future__ import annotations
@@ -40,6 +48,10 @@ PeerHandler = Callable[["Peer"], None]
 DEFAULT_SYSTEM_ID = 255  # a ground station / companion until told otherwise
 DEFAULT_COMPONENT_ID = 191  # MAV_COMP_ID_ONBOARD_COMPUTER
 MAX_WRITE_BUFFER_B = 1 << 20  # a stream peer that does not read loses messages, not memory
+RELOCK_SILENCE_S = 0.05
+"""The accepted peer silent this long (s; an autopilot streams at 100-250 Hz) before
+another address may take its place (``Link.accept_only``)."""
+MSG_ID_HEARTBEAT = 0
 MAX_UDP_PEERS = 32  # udpin: the least recently heard learnt peer is forgotten beyond this
 CONNECT_TIMEOUT_S = 5.0
 MAX_DATAGRAM_B = 65535
@@ -109,6 +121,8 @@ class Link:
         self._retired = LinkCounters()  # counters of peers that are gone
         self._rejected = LinkCounters()  # what came from sources that are not accepted
         self._only: Peer | None = None  # accept_only(): the one peer heard from
+        self._identity: tuple[int, int] | None = None  # accept_only(): whose it is
+        self._on_relock: Callable[[Peer, Peer], None] | None = None
         self._queue: asyncio.Queue[Received | None] = asyncio.Queue()
         self._queue_size = queue_size
         self._closed = False
@@ -149,10 +163,33 @@ class Link:
         one callback."""
         return 0
 
-    def accept_only(self, peer: Peer) -> None:
+    def accept_only(self, peer: Peer, identity: tuple[int, int] | None = None,
+                    on_relock: Callable[[Peer, Peer], None] | None = None) -> None:
         """From now on, drop (and count) everything that does not come from ``peer``;
-        sending to other peers is unaffected."""
+        sending to other peers is unaffected. ``identity``: the (system, component) whose
+        HEARTBEAT from another address moves the lock there after ``RELOCK_SILENCE_S`` of
+        silence (``on_relock(old, new)`` is called then); None: the address is fixed."""
         self._only = peer
+        self._identity = identity
+        self._on_relock = on_relock
+
+    def _may_relock(self, now_s: float) -> bool:
+        only = self._only
+        return (self._identity is not None and only is not None
+                and now_s - (only.last_rx_monotonic_s or 0.0) >= RELOCK_SILENCE_S)
+
+    def _holds_identity(self, msgs: list) -> bool:
+        """A HEARTBEAT of the accepted identity among ``msgs``, signed if the link signs
+        (one that lets unsigned HEARTBEATs in must not let them move the lock)."""
+        return any(m.get_msgId() == MSG_ID_HEARTBEAT
+                   and (m.get_srcSystem(), m.get_srcComponent()) == self._identity
+                   and (self.signing is None or m.get_signed())
+                   for m in msgs)
+
+    def _relock(self, peer: Peer) -> None:
+        old, self._only = self._only, peer
+        if self._on_relock is not None and old is not None:
+            self._call(self._on_relock, old, peer)
 
     @property
     def accepted_peer(self) -> Peer | None:
@@ -198,11 +235,23 @@ class Link:
             self._call(self.on_peer_lost, peer)
 
     def _deliver(self, peer: Peer, data: bytes, datagram: bool) -> None:
+        now_s = time.monotonic()  # arrival, before decoding
         if self._only is not None and peer is not self._only:
-            self._reject(len(data))
-            return
-        peer.last_rx_monotonic_s = time.monotonic()  # arrival, before decoding
-        for msg in peer.codec.feed(data, datagram):
+            if not self._may_relock(now_s):
+                self._reject(len(data))
+                return
+            msgs = peer.codec.feed(data, datagram)  # (a stream: its parser state matters)
+            if not self._holds_identity(msgs):
+                self._rejected.rejected_rx += 1  # its bytes are in the peer's counters
+                return
+            self._relock(peer)
+        else:
+            msgs = peer.codec.feed(data, datagram)
+        self._hand_on(peer, msgs, now_s)
+
+    def _hand_on(self, peer: Peer, msgs: list, arrival_s: float) -> None:
+        peer.last_rx_monotonic_s = arrival_s
+        for msg in msgs:
             if self.on_message is not None:
                 if not self._call(self.on_message, msg, peer):
                     peer.counters.handler_errors += 1
@@ -337,8 +386,28 @@ class UdpLink(Link):
     def _datagram(self, data: bytes, address: Address) -> None:
         only = self._only
         if only is not None and address != only.address:  # before any peer is learnt
-            self._reject(len(data))
+            now_s = time.monotonic()
+            if not self._may_relock(now_s):
+                self._reject(len(data))
+                return
+            # the autopilot silent: is this it, from a new address? Decoded aside (a
+            # datagram is whole), nothing learnt or counted but the rejection unless it is
+            codec = FrameCodec(self.system_id, self.component_id, self.signing)
+            msgs = codec.feed(data, datagram=True)
+            if not self._holds_identity(msgs):
+                self._reject(len(data))
+                return
+            peer = self._learn(address)
+            self._retired.add(peer.codec.counters)
+            peer.codec = codec  # its signing state (the timestamps seen) goes on from here
+            self._relock(peer)
+            self._hand_on(peer, msgs, now_s)
             return
+        self._deliver(self._learn(address), data, datagram=True)
+
+    def _learn(self, address: Address) -> Peer:
+        """The peer at ``address``, learnt now if new (the least recently heard learnt
+        peer forgotten beyond ``max_peers``)."""
         peer = self._by_address.get(address)
         if peer is None:
             learnt = [p for p in self.peers if not p.fixed]
@@ -347,7 +416,7 @@ class UdpLink(Link):
                 self._by_address.pop(oldest.address, None)
                 self._drop_peer(oldest)
             peer = self._by_address[address] = self._new_peer(address)
-        self._deliver(peer, data, datagram=True)
+        return peer
 
     def _write(self, peer: Peer, data: bytes) -> bool:
         if self._sock is None or self._closed:
