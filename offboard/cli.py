@@ -28,6 +28,12 @@ def _connection(text: str) -> str:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 
+EXIT_CODES = ("exit codes: 0 success (fly: the flight done, landed and disarmed; check: it "
+              "would start), 1 the flight ended otherwise (failsafe, aborted, yielded, "
+              "failed: the reason on stderr) or another failure, 2 bad input (a message "
+              "names the file, key or option)")
+
+
 def _seeds(text: str) -> list[int]:
     """``3`` -> seeds 0, 1, 2; ``4,7`` -> seeds 4 and 7."""
     try:
@@ -77,12 +83,15 @@ def _version() -> str:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="offboard", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="offboard", description=__doc__.splitlines()[0],
+                                     epilog=EXIT_CODES)
     parser.add_argument("--version", action="version", version=_version())
     sub = parser.add_subparsers(dest="command", required=True)
 
     ev = sub.add_parser("evaluate", help="reproduce Table I / Figs. 4-7 in closed-loop simulation")
-    ev.add_argument("--profile", default="mission_profiles/aggressive_circle.toml")
+    ev.add_argument("--profile", default="mission_profiles/aggressive_circle.toml",
+                    help="the mission profile simulated (default: %(default)s, the paper's "
+                    "2 g circle)")
     ev.add_argument("--seeds", type=_seeds, default=[0, 1, 2],
                     help="number of seeds (0..N-1) or a comma list (default 3)")
     ev.add_argument("--controllers", type=_controllers, default=list(CONTROLLERS),
@@ -98,10 +107,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "serial:///dev/ttyAMA0:921600, or as MAVSDK, pymavlink and MAVProxy "
                         "write them (udpin://:14540, udpin:0.0.0.0:14540, /dev/ttyAMA0,921600)"
                         " (default: %(default)s, PX4's offboard port)")
-    common.add_argument("--profile", default="mission_profiles/aggressive_circle.toml",
+    common.add_argument("--profile", default="hover",
                         help="a mission profile: a TOML file or a shipped profile's name "
-                        "(hover, px4_sitl/circle_05g, ...) (default: %(default)s, the "
-                        "paper's 2 g circle at 14.3 m/s)")
+                        "(hover, px4_sitl/circle_05g, aggressive_circle: the paper's 2 g "
+                        "circle at 14.3 m/s, ...) (default: %(default)s, 10 s at 10 m)")
     common.add_argument("--controller", choices=CONTROLLERS, default="proposed",
                         help="the position controller (default: %(default)s, ANESO)")
     common.add_argument("--gains", metavar="FILE", help="controller TOML over the default "
@@ -143,12 +152,12 @@ def build_parser() -> argparse.ArgumentParser:
                         "plugin (MAVSDK: no .tlog, as MAVSDK does not hand over the raw "
                         "traffic, and no MAVLink signing: --signing-key is refused with it)")
 
-    ch = sub.add_parser("check", parents=[common],
+    ch = sub.add_parser("check", parents=[common], epilog=EXIT_CODES,
                         help="everything fly checks before arming, against the live "
                         "autopilot, without arming (exit 0: the flight would start)")
     ch.set_defaults(dry_run=True)
 
-    fl = sub.add_parser("fly", parents=[common],
+    fl = sub.add_parser("fly", parents=[common], epilog=EXIT_CODES,
                         help="fly a profile on a PX4/ArduPilot vehicle over MAVLink")
     fl.set_defaults(dry_run=False)
     fl.add_argument("--dry-run", action="store_true",
@@ -169,7 +178,9 @@ def build_parser() -> argparse.ArgumentParser:
     fl.add_argument("--gcs-system-id", type=int, action="append", metavar="N",
                     help="ground-station system id allowed to upload and command (repeat; "
                     "default 255)")
-    fl.add_argument("--allow-upload-in-flight", action="store_true")
+    fl.add_argument("--allow-upload-in-flight", action="store_true",
+                    help="accept a new upload (or a clear) while the vehicle flies the "
+                    "last one (default: refused with MAV_MISSION_DENIED until it is down)")
     fl.add_argument("--upload-timeout-s", type=float, help="give up waiting (default never)")
 
     pr = sub.add_parser("profile", help="mission profiles: --schema prints every key "
@@ -181,21 +192,33 @@ def build_parser() -> argparse.ArgumentParser:
     up.add_argument("--connect", required=True, type=_connection,
                     help="how to reach the companion, e.g. udpout://10.0.0.2:14551")
     up.add_argument("file", help="QGroundControl .plan or QGC WPL 110 .waypoints")
-    up.add_argument("--target-system", type=int, default=1)
-    up.add_argument("--target-component", type=int, default=191)
+    up.add_argument("--target-system", type=int, default=1,
+                    help="the companion's system id, the vehicle's (default: %(default)s)")
+    up.add_argument("--target-component", type=int, default=191,
+                    help="the companion's component id (default: %(default)s, "
+                    "MAV_COMP_ID_ONBOARD_COMPUTER)")
     up.add_argument("--system-id", type=int, default=255, help="our (ground station) id")
     up.add_argument("--signing-key", help="MAVLink 2 signing key file (32 bytes or 64 hex)")
-    up.add_argument("--timeout-s", type=float, default=1.5, help="re-send after this")
-    up.add_argument("--retries", type=int, default=5)
+    up.add_argument("--timeout-s", type=float, default=1.5,
+                    help="re-send after this many seconds without an answer (default: "
+                    "%(default)g)")
+    up.add_argument("--retries", type=int, default=5,
+                    help="sends of one message before giving up (default: %(default)s)")
 
     de = sub.add_parser("demo", help="fly a profile on the bundled plant over real MAVLink")
-    de.add_argument("--profile", default="mission_profiles/aggressive_circle.toml")
-    de.add_argument("--flavor", choices=("px4", "ardupilot"), default="px4")
-    de.add_argument("--controller", choices=CONTROLLERS, default="proposed")
-    de.add_argument("--log-dir", default="logs")
-    de.add_argument("--seed", type=int, default=0)
+    de.add_argument("--profile", default="mission_profiles/aggressive_circle.toml",
+                    help="the profile flown on the plant (default: %(default)s)")
+    de.add_argument("--flavor", choices=("px4", "ardupilot"), default="px4",
+                    help="which autopilot the plant speaks as (default: %(default)s)")
+    de.add_argument("--controller", choices=CONTROLLERS, default="proposed",
+                    help="the position controller (default: %(default)s, ANESO)")
+    de.add_argument("--log-dir", default="logs",
+                    help="where the .tlog and the trace go (default: %(default)s)")
+    de.add_argument("--seed", type=int, default=0,
+                    help="the plant's noise and wind seed (default: %(default)s)")
     de.add_argument("--json", metavar="OUT", help="write the flight summary here")
-    de.add_argument("--backend", choices=("pymavlink", "mavsdk"), default="pymavlink")
+    de.add_argument("--backend", choices=("pymavlink", "mavsdk"), default="pymavlink",
+                    help="the companion's MAVLink stack (default: %(default)s)")
 
     tu = sub.add_parser("tune", help="tune controller gains with Optuna on Dask: every "
                         "controller the same trials, seeds and constraints")

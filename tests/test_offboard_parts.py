@@ -252,6 +252,30 @@ def test_trace_writer_rejects_wrong_width_and_flushes(tmp_path):
     assert (tmp_path / "t.csv").read_text().splitlines() == ["t_s,x_m", "0.0,1.0"]
 
 
+def test_trace_utc_column_follows_the_system_clock_when_it_is_set(tmp_path, monkeypatch):
+    # GIVEN a trace with a UTC column from its monotonic t_s, on a computer whose system
+    #       clock reads 1000 s behind (a Pi without a real-time clock, before NTP)
+    import offboard.companion.trace as trace_module
+    mono = [50.0]
+    wall = [1_700_000_000.0 - 1000.0]
+    monkeypatch.setattr(trace_module.time, "monotonic", lambda: mono[0])
+    monkeypatch.setattr(trace_module.time, "time", lambda: wall[0])
+    tr = TraceWriter(tmp_path / "t.csv", ["t_s", "x_m"], utc_of="t_s")
+    tr.write((49.9, 1.0))
+    tr.drain()
+    # WHEN NTP sets the clock (+1000 s) and 1 s of monotonic time passes
+    wall[0] += 1000.0 + 1.0
+    mono[0] += 1.0
+    tr.write((50.9, 2.0))
+    tr.close()
+    # THEN each row's UTC is its t_s on the system clock as it read at the drain
+    lines = (tmp_path / "t.csv").read_text().splitlines()
+    assert lines[0] == "t_s,x_m,utc_s"
+    utc = [float(line.split(",")[2]) for line in lines[1:]]
+    assert utc[0] == pytest.approx(1_700_000_000.0 - 1000.0 - 0.1)
+    assert utc[1] == pytest.approx(1_700_000_000.0 + 0.9)
+
+
 def test_trace_rows_are_written_by_the_drain_task_and_none_lost_at_close(tmp_path):
     # GIVEN a trace whose drain task runs every 10 ms
     path = tmp_path / "t.csv"

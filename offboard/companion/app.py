@@ -111,7 +111,7 @@ async def fly(args: FlyArgs, log=print) -> dict[str, Any]:
     mass = airframe.mass_kg
     log_dir = Path(args.log_dir)
     tlog, stamp = _new_tlog(log_dir)
-    trace = TraceWriter(log_dir / f"flight-{stamp}.csv", TRACE_COLUMNS)
+    trace = TraceWriter(log_dir / f"flight-{stamp}.csv", TRACE_COLUMNS, utc_of="t_s")
     signing = None
     if args.signing_key:
         signing = SigningConfig(load_signing_key(args.signing_key))

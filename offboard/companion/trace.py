@@ -6,6 +6,11 @@ row (a tuple append, well under a microsecond); the rows are formatted and writt
 which writes every row still pending and fsyncs. Callers close it in ``finally`` blocks,
 so a Ctrl-C loses nothing and a crash of the process at most ``flush_s`` of rows. The
 MAVLink side of the log is ``offboard.mavlink.tlog``.
+
+``utc_of``: the name of a column on ``time.monotonic()`` (the trace's ``t_s``); a last
+column ``utc_s`` (Unix time, s) is then added at each drain from the system clock's offset
+to the monotonic one read at that drain, so it follows the clock when NTP sets it in
+flight (a Raspberry Pi has no real-time clock: it starts from the last shutdown's time).
 """
 
 from __future__ import annotations
@@ -13,6 +18,7 @@ from __future__ import annotations
 import asyncio
 import csv
 import os
+import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import IO
@@ -21,13 +27,15 @@ from typing import IO
 class TraceWriter:
     """CSV rows of named float columns, written off the caller's path."""
 
-    def __init__(self, path: str | Path, columns: Sequence[str], flush_s: float = 0.25) -> None:
+    def __init__(self, path: str | Path, columns: Sequence[str], flush_s: float = 0.25,
+                 utc_of: str | None = None) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._f: IO[str] | None = open(self.path, "w", newline="")
         self._w = csv.writer(self._f)
-        self._w.writerow(columns)
-        self.columns = tuple(columns)
+        self._w.writerow((*columns, "utc_s") if utc_of is not None else columns)
+        self.columns = tuple(columns)  # what write() takes
+        self._utc_index = None if utc_of is None else self.columns.index(utc_of)
         self._flush_s = flush_s
         self._pending: list[Sequence[float | str]] = []
         self.rows = 0  # rows accepted by write()
@@ -46,6 +54,10 @@ class TraceWriter:
         if self._f is None or not self._pending:
             return 0
         rows, self._pending = self._pending, []
+        i = self._utc_index
+        if i is not None:
+            offset_s = time.time() - time.monotonic()
+            rows = [(*row, f"{row[i] + offset_s:.6f}") for row in rows]
         self._w.writerows(rows)
         self._f.flush()
         return len(rows)
