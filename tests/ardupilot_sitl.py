@@ -64,8 +64,12 @@ def _port_free(port: int) -> bool:
 class ArduPilotSitl:
     """One real ArduCopter SITL process (the "+" quad, ArduPilot's physics)."""
 
-    def __init__(self, workdir: Path, params: dict[str, float] | None = None) -> None:
+    def __init__(self, workdir: Path, params: dict[str, float] | None = None,
+                 serial1: str | None = None) -> None:
+        """``serial1``: SITL's serial 1 on this device (``uart:DEVICE:BAUD``, e.g. a pty
+        of ``tests.serial_relay``) instead of its TCP port 5762 + 10 I."""
         self.binary = sitl_binary()
+        self.serial1 = serial1
         self.workdir = workdir
         workdir.mkdir(parents=True, exist_ok=True)
         self.instance = free_instance()
@@ -83,10 +87,23 @@ class ArduPilotSitl:
         """Where the companion connects (MAVSDK-style URL)."""
         return f"tcp://127.0.0.1:{self.port}"
 
+    def _command(self) -> list[str]:
+        if self.serial1 is None:
+            return [str(self.binary), "-I", str(self.instance), "--param-file",
+                    str(self.param_file)]
+        # the wrapper takes no --serialN: its own command line (arducopter-sitl's exec),
+        # with serial 1 on the device
+        here = self.binary.resolve().parent
+        return ["env", f"LD_PRELOAD={here / 'loopback_only.so'}", str(here / "arducopter"),
+                "--model", "+", "--speedup", "1", "-I", str(self.instance),
+                "--home", "-35.363261,149.165230,584,353",
+                "--defaults", f"{here / 'copter.parm'},{self.param_file.resolve()}",
+                "--serial0", f"tcp:{self.port}", "--serial1", f"uart:{self.serial1}", "-w"]
+
     def start(self) -> None:
         self._log = open(self.log_path, "w")
         self.proc = subprocess.Popen(
-            [str(self.binary), "-I", str(self.instance), "--param-file", str(self.param_file)],
+            self._command(),
             cwd=self.workdir, stdout=self._log, stderr=subprocess.STDOUT,
             start_new_session=True, preexec_fn=autopilot_priority)
         self.started_s = time.monotonic()

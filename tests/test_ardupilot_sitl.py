@@ -39,6 +39,7 @@ from tests.plant_process import (
     horizontal_rmse_m,
     press_ctrl_c,
 )
+from tests.serial_relay import SerialRelay
 
 pytestmark = pytest.mark.ardupilot_sitl
 
@@ -153,6 +154,34 @@ def test_half_g_circle_with_configure_within_8_cm(sitl, tmp_path):
     assert s["params_restored"] is True
     assert s["rmse_m"]["x"] <= 0.08 and s["rmse_m"]["y"] <= 0.08
     _no_hard_ground_contact(sitl, s)
+
+
+def test_half_g_circle_over_a_serial_line_at_921600_baud(tmp_path):
+    # GIVEN ArduCopter SITL's serial 1 (SERIAL1_BAUD 921) on one end of a serial line that
+    #       carries 921600 baud (tests/serial_relay.py: two pty pairs and a relay at baud /
+    #       10 bytes per second), the companion on the other end as on a Raspberry Pi's
+    #       UART (a SITL of its own: the module's has serial 1 on TCP)
+    log: list[str] = []
+    with SerialRelay(921600) as line:
+        sitl = ArduPilotSitl(tmp_path / "sitl", params={"SERIAL1_PROTOCOL": 2,
+                                                        "SERIAL1_BAUD": 921},
+                             serial1=f"{line.a}:921600")
+        try:
+            sitl.start()
+            # WHEN the companion flies the 0.5 g circle over it with --configure
+            s = _run(fly(FlyArgs(
+                f"serial://{line.b}:921600", str(PROFILES / "circle_05g.toml"),
+                log_dir=str(tmp_path / "logs"), configure=True, restore_params=True,
+                telemetry_timeout_s=SITL_TELEMETRY_TIMEOUT_S), log=log.append),
+                FLIGHT_TIMEOUT_S)
+        finally:
+            sitl.stop()
+    _report("0.5 g circle over a 921600 baud serial line", s)
+    # THEN the link budget fits every stream at 250 Hz, and it flies as over TCP
+    assert any("serial link at 921600 baud: streams at 250 Hz" in x for x in log), log
+    assert s["result"] == "done", (s.get("error"), s["transitions"][-3:])
+    assert s["rmse_m"]["x"] <= 0.08 and s["rmse_m"]["y"] <= 0.08
+    assert s["setpoint_rate_hz"] > 150.0
 
 
 def test_one_g_circle_with_configure_within_12_cm(sitl, tmp_path):

@@ -19,6 +19,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from offboard.companion.app import fly, free_udp_port
 from tests.plant_process import PROFILE, ROUNDED_S, Plant, _run, _when
+from tests.serial_relay import SerialRelay
 
 
 @pytest.fixture(params=["px4", "ardupilot"])
@@ -232,6 +233,37 @@ def test_a_router_restart_in_flight_keeps_the_vehicle_link(tmp_path):
     assert "telemetry stale" in s["transitions"][-1][2]
     assert plant.saw(f"now talks from ('127.0.0.1', {router.out_ports[1]})"), plant.lines
     assert plant.saw("autopilot hold commanded") and plant.saw("autopilot land commanded")
+
+
+def test_serial_link_at_921600_flies_at_250_hz_and_57600_is_refused(tmp_path):
+    # GIVEN the plant on one end of a serial line that carries baud / 10 bytes per second
+    #       (two pty pairs and a relay: tests/serial_relay.py), the companion on the other
+    # WHEN the companion flies over it at 921600 baud, as a Raspberry Pi on a flight
+    #      controller's TELEM port
+    # THEN its link budget fits every stream at 250 Hz (LOCAL_POSITION_NED 40 B,
+    #      ATTITUDE_QUATERNION 60 B, HIGHRES_IMU 75 B per frame: 43.8 kB/s of 92.2 kB/s)
+    #      and the flight is done; at 57600 baud (MAVSDK's and MAVProxy's default) it is
+    #      refused before arming, saying what the link carries and what to set.
+    results = {}
+    for baud in (921600, 57600):
+        (tmp_path / str(baud)).mkdir()
+        with SerialRelay(baud) as line:
+            plant = Plant("px4", tmp_path / str(baud), ("--mavlink", f"serial://{line.a}:{baud}"))
+            try:
+                results[baud] = _run(fly(dataclasses.replace(
+                    plant.args(), connect=f"serial://{line.b}:{baud}"), log=plant.log))
+            finally:
+                plant.stop()
+            results[baud]["lines"] = plant.lines
+    fast, slow = results[921600], results[57600]
+    assert fast["result"] == "done", fast["transitions"]
+    assert any("serial link at 921600 baud: streams at 250 Hz" in line
+               for line in fast["lines"]), fast["lines"]
+    assert fast["setpoint_rate_hz"] > 150.0
+    assert slow["result"] == "failed", slow["transitions"]
+    why = slow.get("error", "")
+    assert "57600 baud cannot carry" in why and "921600" in why, why
+    assert not any(p == "arm" for _t, p, _w in slow["transitions"])
 
 
 def test_telemetry_timeout_option_rides_through_a_shorter_dropout(tmp_path):

@@ -371,3 +371,28 @@ def test_a_serial_device_that_appears_later_is_waited_for(tmp_path):
     with pytest.raises(ConnectionError):
         asyncio.run(_open_vehicle_link(f"serial://{tmp_path / 'not_a_tty'}:921600", 5.0,
                                        lines.append))
+
+
+def test_link_budget_counts_mavlink2_frames_and_fits_the_rate_to_the_baud():
+    from offboard.companion import link_budget as lb
+    # frame = payload (the message definitions' field sizes) + 12 (MAVLink 2 header, CRC)
+    #   LOCAL_POSITION_NED: uint32 + 6 float = 28; ATTITUDE_QUATERNION: uint32 + 7 float
+    #   + float[4] repr_offset_q = 48; HIGHRES_IMU: uint64 + 13 float + uint16 + uint8 id
+    #   = 63; SET_ATTITUDE_TARGET: uint32 + float[4] + 4 float + 3 uint8 = 39 (+ float[3]
+    #   thrust_body where the dialect has it)
+    assert lb.frame_bytes("LOCAL_POSITION_NED") == 40
+    assert lb.frame_bytes("ATTITUDE_QUATERNION") == 60
+    assert lb.frame_bytes("HIGHRES_IMU") == 75
+    assert lb.frame_bytes("SET_ATTITUDE_TARGET") in (51, 63)
+    assert lb.frame_bytes("HEARTBEAT", signed=True) == 9 + 12 + 13
+    # 921600 baud = 92160 B/s each way; 250 Hz of the three control streams is 43750 B/s
+    full = lb.plan(921600, 250.0, 100.0)
+    assert full.stream_hz == 250.0 and 43_750 < full.down_b_s < 0.8 * 92_160
+    # 230400 baud = 23040 B/s: 100 Hz is 17500 B/s of them (+ health), 125 Hz 21875: too much
+    assert lb.plan(230400, 250.0, 100.0).stream_hz == 100.0
+    assert "slowed to fit" in lb.plan(230400, 250.0, 100.0).describe()
+    # 115200 = 11520 B/s < 17500: refused, saying what to set
+    refused = lb.plan(115200, 250.0, 100.0)
+    assert refused.stream_hz is None and "921600" in refused.describe()
+    # signing adds 13 B a frame: 230400 no longer carries 100 Hz (22 kB/s > 80 %)
+    assert lb.plan(230400, 250.0, 100.0, signed=True).stream_hz is None

@@ -45,7 +45,7 @@ from offboard.config.schema import ConfigError
 from offboard.control.cascade import for_inner_loop, make_position_controller
 from offboard.control.thrust_model import ThrustModel
 from offboard.control.translational import NO_DRAG, Drag
-from offboard.mavlink import load_signing_key, open_link, parse_url
+from offboard.mavlink import LinkUrlError, Scheme, load_signing_key, open_link, parse_url
 from offboard.mavlink.codec import SigningConfig
 from offboard.mavlink.tlog import TlogWriter
 
@@ -208,6 +208,7 @@ async def fly(args: FlyArgs, log=print) -> dict[str, Any]:
                           connect_timeout_s=args.startup_timeout_s,
                           startup_timeout_s=args.startup_timeout_s, dry_run=args.dry_run,
                           stale_s=args.telemetry_timeout_s,
+                          link_baud=_serial_baud(args.connect), link_signed=signing is not None,
                           imu_stale_s=2.0 * args.telemetry_timeout_s,
                           velocity_crossover_rad_s=(
                               profile.estimator.velocity_crossover_rad_s
@@ -302,6 +303,15 @@ async def fly(args: FlyArgs, log=print) -> dict[str, Any]:
         trace_task.cancel()
         trace.close()  # writes every row still pending
     return summary
+
+
+def _serial_baud(connect: str) -> int | None:
+    """The baud rate of a serial vehicle link, None for any other."""
+    try:
+        url = parse_url(connect)
+    except LinkUrlError:
+        return None  # (refused when the link is opened, with its message)
+    return url.baud if url.scheme is Scheme.SERIAL else None
 
 
 def _new_tlog(log_dir: Path) -> tuple[TlogWriter, str]:

@@ -36,6 +36,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+from offboard.companion import link_budget
 from offboard.companion.drag import DragModel, TransferDrag, assumed_drag_n_s2_m2
 from offboard.companion.envelope import EnvelopeGuard
 from offboard.companion.inner_loop import InnerLoop, InnerLoopError, prepare_inner_loop
@@ -89,6 +90,10 @@ class FlightOptions:
     stale_s: float = 0.1
     imu_stale_s: float = 0.2  # HIGHRES_IMU: the acceleration of e_a (watchdog from PRIME)
     min_telemetry_hz: float = 100.0
+    link_baud: int | None = None
+    """The vehicle link's baud rate when it is a serial port: the streams asked for are
+    fitted to it (``offboard.companion.link_budget``), or the flight is refused."""
+    link_signed: bool = False  # (its frames carry a signature: 13 bytes more each)
     land_on_failsafe: bool = True
     configure: bool = False
     prime_s: float = 1.2
@@ -481,8 +486,16 @@ class FlightManager(OperatorCommands, ControlTick):
     async def _checks(self) -> None:
         s = self.session
         o = self.opt
+        stream_hz = o.rate_hz
+        if o.link_baud:
+            budget = link_budget.plan(o.link_baud, o.rate_hz, o.min_telemetry_hz,
+                                      o.link_signed)
+            self.log(budget.describe())
+            if budget.stream_hz is None:
+                raise FlightError(Phase.CHECKS, budget.describe())
+            stream_hz = budget.stream_hz
         for msg_id in (MSG_LOCAL_POSITION_NED, MSG_ATTITUDE_QUATERNION, MSG_HIGHRES_IMU):
-            await self._cmd(Phase.CHECKS, s.set_message_interval(msg_id, o.rate_hz))
+            await self._cmd(Phase.CHECKS, s.set_message_interval(msg_id, stream_hz))
         await self._cmd(Phase.CHECKS, s.set_message_interval(MSG_EXTENDED_SYS_STATE, 5.0))
         estimator = (MSG_EKF_STATUS_REPORT if s.status.flavor is Flavor.ARDUPILOT
                      else MSG_ESTIMATOR_STATUS)
