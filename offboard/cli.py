@@ -169,6 +169,11 @@ def build_parser() -> argparse.ArgumentParser:
     fl.add_argument("--await-upload", action="store_true",
                     help="wait for a ground station to upload a mission (MAVLink mission "
                     "protocol, component 191) and fly it on MAV_CMD_MISSION_START")
+    fl.add_argument("--mission-from-autopilot", action="store_true",
+                    help="fly the mission stored on the autopilot (uploaded to it by "
+                    "QGroundControl or Mission Planner as usual), read over the vehicle "
+                    "link and flown as one smooth trajectory; the autopilot's mission is "
+                    "not changed")
     fl.add_argument("--start-on-upload", action="store_true",
                     help="with --await-upload: fly the mission as soon as it is accepted")
     fl.add_argument("--gcs-connect", metavar="URL", type=_connection,
@@ -365,10 +370,16 @@ def _cmd_fly(args: argparse.Namespace) -> int:
     from offboard.companion.app import FlyArgs, fly
 
     dry_run = args.command == "check" or args.dry_run
+    if args.command == "fly" and args.mission_from_autopilot and (
+            args.await_upload or args.start_on_upload):
+        print("offboard fly: --mission-from-autopilot and --await-upload/--start-on-upload "
+              "are two sources of the mission: give one", file=sys.stderr)
+        return 2
     flying = {} if args.command == "check" else dict(
         land_on_failsafe=not args.no_land_on_failsafe,
         await_upload=args.await_upload or args.start_on_upload,
         start_on_upload=args.start_on_upload, gcs_connect=args.gcs_connect,
+        mission_from_autopilot=args.mission_from_autopilot,
         gcs_systems=tuple(args.gcs_system_id or (255,)),
         allow_upload_in_flight=args.allow_upload_in_flight,
         upload_timeout_s=args.upload_timeout_s, restore_params=args.restore_params)

@@ -29,6 +29,7 @@ from pymavlink import mavutil
 
 from offboard.companion.app import FlyArgs, fly, free_tcp_port, free_udp_port
 from offboard.companion.flight import unexpected_steps
+from offboard.mavlink import open_link
 from offboard.mission.upload import upload_file
 from tests.ardupilot_sitl import ArduPilotSitl, ground_hits, hit_speed_m_s
 from tests.plant_process import (
@@ -435,6 +436,53 @@ def test_uploaded_plan_is_flown_where_it_is_on_the_map(sitl, tmp_path):
     for w in CMAC_DESK_NED_M:
         miss = min(math.dist(w, p) for p in pos)
         assert miss < 0.5, (w, miss)
+    _no_hard_ground_contact(sitl, s)
+
+
+def test_the_mission_uploaded_to_arducopter_is_read_and_flown(sitl, tmp_path):
+    # GIVEN the held-out .plan uploaded to ArduCopter itself (component 1) by a ground
+    #       station on its serial 1, as Mission Planner or QGroundControl upload
+    from offboard.mission.upload import MissionClient
+
+    gcs_url = f"tcp://127.0.0.1:{sitl.gcs_port}"
+    log: list[str] = []
+
+    async def scenario():
+        deadline = time.monotonic() + 60.0
+        while not (result := await upload_file(gcs_url, DATA / "cmac_desk.plan",
+                                               target_component=1)).ok:
+            # (just booted, ArduPilot answers MAV_MISSION_NO_SPACE until its mission
+            # storage is up: a ground station tries again)
+            assert time.monotonic() < deadline, result
+            await asyncio.sleep(1.0)
+        # WHEN the companion starts with --mission-from-autopilot
+        s = await fly(FlyArgs(sitl.url, str(PROFILES / "circle_05g.toml"),
+                              log_dir=str(tmp_path / "logs"), configure=True,
+                              restore_params=True, mission_from_autopilot=True,
+                              telemetry_timeout_s=SITL_TELEMETRY_TIMEOUT_S), log=log.append)
+        link = await open_link(gcs_url)
+        try:
+            after = await MissionClient(link, 1, 1).download()
+        finally:
+            link.close()
+        return s, after
+
+    s, after = asyncio.run(asyncio.wait_for(scenario(), FLIGHT_TIMEOUT_S))
+    _report("the autopilot's own mission", s)
+    # THEN it read the mission over its own link, flew it as one trajectory within 0.5 m
+    #      of every waypoint at its place on the map, and ArduCopter's mission is unchanged
+    #      (but item 0, the home ArduPilot keeps there)
+    assert s["result"] == "done", (s.get("error"), log[-5:])
+    assert any("the autopilot's mission:" in line for line in log), log
+    with open(s["trace"]) as f:
+        pos = [(float(r["x_m"]), float(r["y_m"]), float(r["z_m"])) for r in csv.DictReader(f)]
+    for w in CMAC_DESK_NED_M:
+        miss = min(math.dist(w, p) for p in pos)
+        assert miss < 0.5, (w, miss)
+    from offboard.mission.plan_import import load_mission_file
+    sent = load_mission_file(DATA / "cmac_desk.plan").items
+    assert [(i.command, i.x, i.y, i.z) for i in after[1:]] == [
+        (i.command, i.x, i.y, i.z) for i in sent[1:]]
     _no_hard_ground_contact(sitl, s)
 
 

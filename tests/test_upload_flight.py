@@ -8,7 +8,10 @@ import csv
 import math
 from pathlib import Path
 
+import pytest
+
 from offboard.companion.app import fly, free_udp_port
+from offboard.mavlink import open_link
 from offboard.mission.upload import upload_file
 from tests.plant_process import Plant, _run, _when
 
@@ -59,3 +62,47 @@ def test_uploaded_waypoints_are_flown_where_they_are_on_the_map(tmp_path):
     for w in DESK_TRIANGLE_NED_M:
         miss = min(math.dist(w, p) for p in pos)
         assert miss < TOLERANCE_M, (w, miss)
+
+
+@pytest.mark.parametrize("flavor", ["ardupilot", "px4"])
+def test_the_autopilots_own_mission_is_read_and_flown_unchanged(tmp_path, flavor):
+    # GIVEN the same held-out plan uploaded to the autopilot itself (component 1), as
+    #       QGroundControl or Mission Planner upload: to ArduPilot with its home as item 0,
+    #       to PX4 without one (PX4 keeps no home item; QGC strips it)
+    # WHEN the companion starts with --mission-from-autopilot
+    # THEN it reads the mission over the vehicle link, flies it as one trajectory passing
+    #      within 0.5 m of every waypoint where it is on the map, and the autopilot's
+    #      mission is the same afterwards.
+    from offboard.mission.plan_import import load_mission_file
+    from offboard.mission.upload import MissionClient, upload
+
+    plant = Plant(flavor, tmp_path)
+    items = load_mission_file(DATA / "desk_triangle.waypoints").items
+    if flavor == "px4":
+        items = items[1:]
+    plant_url = f"udpout://127.0.0.1:{plant.plant_port}"
+
+    async def scenario():
+        result = await upload(plant_url, items, target_component=1)
+        assert result.ok, result
+        s = await fly(plant.args(mission_from_autopilot=True), log=plant.log)
+        link = await open_link(plant_url)
+        try:
+            after = await MissionClient(link, 1, 1).download()
+        finally:
+            link.close()
+        return s, after
+
+    try:
+        s, after = _run(scenario(), 120.0)
+    finally:
+        plant.stop()
+    assert s["result"] == "done", s
+    assert plant.saw(f"the autopilot's mission: {len(items) + (flavor == 'px4')} items read")
+    with open(s["trace"]) as f:
+        pos = [(float(r["x_m"]), float(r["y_m"]), float(r["z_m"])) for r in csv.DictReader(f)]
+    for w in DESK_TRIANGLE_NED_M:
+        miss = min(math.dist(w, p) for p in pos)
+        assert miss < TOLERANCE_M, (w, miss)
+    assert [(i.command, i.x, i.y, i.z) for i in after] == [
+        (i.command, i.x, i.y, i.z) for i in items]

@@ -19,7 +19,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from offboard.companion.flight import (
     PRE_ARM,
@@ -45,9 +45,20 @@ from offboard.config.schema import ConfigError
 from offboard.control.cascade import for_inner_loop, make_position_controller
 from offboard.control.thrust_model import ThrustModel
 from offboard.control.translational import NO_DRAG, Drag
-from offboard.mavlink import LinkUrlError, Scheme, load_signing_key, open_link, parse_url
+from offboard.mavlink import (
+    LinkUrlError,
+    Received,
+    Scheme,
+    load_signing_key,
+    open_link,
+    parse_url,
+)
 from offboard.mavlink.codec import SigningConfig
+from offboard.mavlink.dialect import Flavor
 from offboard.mavlink.tlog import TlogWriter
+
+if TYPE_CHECKING:
+    from offboard.trajectory import Trajectory
 
 
 @dataclass
@@ -65,6 +76,7 @@ class FlyArgs:
     prime_s: float = 1.2
     backend: str = "pymavlink"
     await_upload: bool = False  # fly the mission a ground station uploads, not the profile's
+    mission_from_autopilot: bool = False  # fly the mission stored on the autopilot (QGC's)
     start_on_upload: bool = False  # fly it at once (else on MAV_CMD_MISSION_START)
     gcs_connect: str | None = None  # a separate link for ground stations (else the vehicle's)
     gcs_systems: tuple[int, ...] = (255,)  # system ids allowed to upload
@@ -139,6 +151,9 @@ async def fly(args: FlyArgs, log=print) -> dict[str, Any]:
             holder: dict[str, Any] = {}
 
             def on_message(msg, peer) -> None:
+                download = holder.get("download")
+                if download is not None and msg.get_type().startswith("MISSION_"):
+                    download.deliver(msg, peer)  # the autopilot's mission, being read
                 # a ground station on the autopilot's radio reaches us through its routing
                 if args.gcs_connect is None and not ("m" in holder
                                                      and holder["m"].handle(msg, peer)):
@@ -195,6 +210,12 @@ async def fly(args: FlyArgs, log=print) -> dict[str, Any]:
             trajectory = check.trajectory
             summary["mission_items"] = len(server.mission)
             server.flying = True
+        elif args.mission_from_autopilot:
+            if link is None:
+                raise FlightError(Phase.CONNECT, "--mission-from-autopilot needs the "
+                                  "pymavlink backend")
+            trajectory, summary["mission_items"] = await _autopilot_mission(
+                args, profile, link, holder, session, log)
         manager = FlightManager(
             session, trajectory,
             controller_factory(args.controller, cfg, mass, airframe_drag(airframe)), mass,
@@ -395,6 +416,76 @@ def _mission_server(args: FlyArgs, profile: Profile, signing: SigningConfig | No
         raise FlightError(Phase.CONNECT, "--await-upload with --backend mavsdk needs "
                           "--gcs-connect")
     return MissionServer(carrier.send, config, validate=check), check
+
+
+class _MissionReader:
+    """What the mission client needs of a link (``recv``, ``send``, ``peers``, our ids),
+    over the vehicle link whose messages go to ``on_message``: the mission protocol's
+    messages are queued here while the autopilot's mission is read."""
+
+    def __init__(self, link) -> None:
+        self._link = link
+        self.url, self.system_id, self.component_id = link.url, link.system_id, link.component_id
+        self._queue: asyncio.Queue = asyncio.Queue()
+
+    @property
+    def peers(self):
+        return self._link.peers
+
+    def send(self, msg) -> int:
+        return self._link.send(msg)
+
+    def deliver(self, msg, peer) -> None:
+        self._queue.put_nowait(Received(msg, peer))
+
+    async def recv(self, timeout_s: float | None = None) -> Received:
+        async with asyncio.timeout(timeout_s):
+            return await self._queue.get()
+
+
+async def _autopilot_mission(args: FlyArgs, profile: Profile, link, holder: dict,
+                             session, log) -> tuple[Trajectory, int]:
+    """The mission stored on the autopilot (what QGroundControl or Mission Planner
+    uploaded to it), read with the mission protocol (it is not changed) and made the
+    trajectory to fly in the vehicle's frame; FlightError when it cannot be read or flown.
+    ArduPilot's item 0 is its home; PX4 keeps no home item, so one is put first."""
+    from offboard.mission.plan_import import MAV_CMD_NAV_WAYPOINT, MAV_FRAME_GLOBAL_INT, MissionItem
+    from offboard.mission.server import FlightCheck
+    from offboard.mission.upload import MissionClient, MissionError
+
+    deadline = time.monotonic() + args.startup_timeout_s
+    while session.status.flavor is None:  # the autopilot identified (its HEARTBEAT)
+        if time.monotonic() > deadline:
+            raise FlightError(Phase.CONNECT, "no autopilot HEARTBEAT within "
+                              f"{args.startup_timeout_s:.0f} s: no mission to read")
+        await asyncio.sleep(0.1)
+    origin_task = asyncio.get_running_loop().create_task(_request_origin(session, log))
+    holder["download"] = reader = _MissionReader(link)
+    try:
+        try:
+            items = await MissionClient(reader, *session.target).download()
+        except MissionError as exc:
+            raise FlightError(Phase.CONNECT, f"the autopilot's mission: {exc}") from None
+        if session.status.flavor is Flavor.PX4:
+            items = (MissionItem(0, MAV_FRAME_GLOBAL_INT, MAV_CMD_NAV_WAYPOINT),
+                     *(dataclasses.replace(it, seq=it.seq + 1) for it in items))
+        log(f"the autopilot's mission: {len(items)} items read (it is not changed)")
+        check = FlightCheck(profile.limits, profile.geofence, args.default_speed_m_s,
+                            frame=lambda: vehicle_frame(session.status,
+                                                        _position_ned_m(session)))
+        while check.frame() is None:
+            if time.monotonic() > deadline:
+                raise FlightError(Phase.CONNECT, "the vehicle's position origin did not "
+                                  "come: the mission's waypoints cannot be placed")
+            await asyncio.sleep(0.2)
+        code, reason = check(items)
+        if code != 0:
+            raise FlightError(Phase.CONNECT, f"the autopilot's mission cannot be flown: "
+                              f"{reason}")
+        return check.trajectory, len(items)
+    finally:
+        holder.pop("download", None)
+        origin_task.cancel()
 
 
 async def _request_origin(session, log, period_s: float = 2.0) -> None:
