@@ -82,10 +82,15 @@ class Plant:
              f"udpout://127.0.0.1:{self.companion_port}",
              *(EKF_DELAY if flavor == "ardupilot" else ()), *FAST_LANDING[flavor], *extra],
             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, preexec_fn=autopilot_priority)
-        time.sleep(0.5)
-        assert self.proc.poll() is None, self.proc.stderr.read().decode()
-        self.profile = tmp_path / "short_hover.toml"
-        self.profile.write_text(PROFILE)
+        try:
+            time.sleep(0.5)
+            assert self.proc.poll() is None, self.proc.stderr.read().decode()
+            self.profile = tmp_path / "short_hover.toml"
+            self.profile.write_text(PROFILE)
+        except BaseException:  # (no stop() will come for a plant that was never returned)
+            self.proc.kill()
+            self.proc.wait()
+            raise
         self.log_dir = tmp_path / "logs"
         self.lines: list[str] = []
 

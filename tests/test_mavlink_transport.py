@@ -486,6 +486,32 @@ def test_a_signing_link_moves_its_lock_only_for_a_signed_heartbeat():
     run(scenario())
 
 
+def test_a_datagram_that_waited_in_the_socket_is_stamped_when_it_arrived():
+    # GIVEN a udpin link and a sender
+    import time
+
+    async def scenario():
+        link = await open_link("udpin://127.0.0.1:0")
+        host, port = link.local_address
+        sender = await open_link(f"udpout://{host}:{port}", system_id=1, component_id=1)
+        try:
+            # WHEN a datagram arrives while this process does not run for 0.15 s
+            sent_s = time.monotonic()
+            sender.send(_cmd(1))
+            time.sleep(0.15)  # noqa: ASYNC251 - blocks the loop: the datagram waits
+            received = await link.recv(WAIT_S)
+            read_s = time.monotonic()
+            # THEN its arrival is the kernel's (SO_TIMESTAMPNS), not the late read
+            arrival = received.peer.last_rx_monotonic_s
+            assert arrival - sent_s < 0.02 and read_s - arrival > 0.13, (
+                arrival - sent_s, read_s - arrival)
+        finally:
+            link.close()
+            sender.close()
+
+    run(scenario())
+
+
 def test_accept_only_drops_every_other_source_before_decoding_and_counts_it():
     # GIVEN a udpin link that has heard from two senders, then accepts only the first
     async def scenario():

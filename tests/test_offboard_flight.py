@@ -266,6 +266,32 @@ def test_serial_link_at_921600_flies_at_250_hz_and_57600_is_refused(tmp_path):
     assert not any(p == "arm" for _t, p, _w in slow["transitions"])
 
 
+def test_a_computer_too_slow_to_fly_ends_in_the_autopilots_hold(tmp_path, monkeypatch):
+    # GIVEN a companion whose every telemetry message is handled 60 ms after it arrived
+    #       (a computer too busy to keep up: twice the 30 ms of sample age at which an
+    #       unshaped inner loop is late, tick.LATE_LIMIT_S; the watchdog's 100 ms is not
+    #       reached: the messages keep coming)
+    from offboard.companion.vehicle import VehicleSession
+
+    handle = VehicleSession.handle
+
+    def late(self, msg, rx_s=None):
+        asyncio.get_running_loop().call_later(0.06, handle, self, msg, rx_s)
+
+    monkeypatch.setattr(VehicleSession, "handle", late)
+    plant = Plant("px4", tmp_path)
+    try:
+        s = _run(fly(plant.args(), log=plant.log))
+    finally:
+        plant.stop()
+    # THEN once in the air most ticks are late and the flight ends in FAILSAFE saying so:
+    #      the autopilot's hold, then its landing
+    assert s["result"] == "failsafe", s["transitions"]
+    assert "control loop too late" in s["transitions"][-1][2], s["transitions"][-1]
+    assert s["transitions"][-2][1] == "takeoff"
+    assert plant.saw("autopilot hold commanded") and plant.saw("autopilot land commanded")
+
+
 def test_telemetry_timeout_option_rides_through_a_shorter_dropout(tmp_path):
     # GIVEN the same hover and a 0.2 s telemetry dropout at t = 12 s (twice the default
     #       100 ms limit, below the autopilot's 0.3 s setpoint timeout that --configure sets)

@@ -29,6 +29,7 @@ so that a pause slows the reference along its own path and a continue re-times i
 from __future__ import annotations
 
 import asyncio
+import collections
 import contextlib
 import math
 import time
@@ -52,7 +53,13 @@ from offboard.companion.phases import (  # noqa: F401 - the flight's API, here a
     unexpected_steps,
 )
 from offboard.companion.readiness import PX4_READY_STATES, estimator_waits, px4_needs_our_stream
-from offboard.companion.tick import TRACE_COLUMNS, ControlTick, LoopStats  # noqa: F401
+from offboard.companion.tick import (  # noqa: F401
+    LATE_WINDOW,
+    TRACE_COLUMNS,
+    ControlTick,
+    LoopStats,
+    late_limit_s,
+)
 from offboard.companion.trace import TraceWriter
 from offboard.companion.vehicle import CommandError, ParamError, VehicleSession, texts_since
 from offboard.config.geofence import Geofence
@@ -94,6 +101,11 @@ class FlightOptions:
     """The vehicle link's baud rate when it is a serial port: the streams asked for are
     fitted to it (``offboard.companion.link_budget``), or the flight is refused."""
     link_signed: bool = False  # (its frames carry a signature: 13 bytes more each)
+    late_limit_s: float | None = None
+    """A setpoint sent more than this (s) after its telemetry arrived is late (the
+    computer's own delay, the time in the socket included); when over half the ticks of the last
+    ``LATE_WINDOW`` are, the loop is too slow to fly: failsafe. None: from the inner loop
+    (``late_limit_s``: shaped or not)."""
     land_on_failsafe: bool = True
     configure: bool = False
     prime_s: float = 1.2
@@ -172,6 +184,9 @@ class FlightManager(OperatorCommands, ControlTick):
         self._last_sample_t = None  # sample time of the last update
         self._last_tick_t = None  # sample time of the last sample seen
         self._last_send_s = -math.inf
+        self._late: collections.deque[int] = collections.deque(maxlen=LATE_WINDOW)
+        self._late_count = 0  # late ticks in _late (tick._too_late)
+        self._late_limit_s = math.inf  # set in CHECKS, from the inner loop
         self._land_requested = False
         self._guard_task: asyncio.Task | None = None
         self._land_gap_logged = False  # a telemetry gap in LAND is said once
@@ -525,6 +540,9 @@ class FlightManager(OperatorCommands, ControlTick):
         except ValueError as exc:
             raise FlightError(Phase.CHECKS, f"hover thrust: {exc}") from None
         self.log(f"autopilot inner loop: {self.inner_loop.describe()}")
+        shaped = any(math.isfinite(a) for a in self.inner_loop.max_accel_rad_s2[:2])
+        self._late_limit_s = (o.late_limit_s if o.late_limit_s is not None
+                              else late_limit_s(shaped))
         if o.limits is not None:
             problems = check_feasibility(
                 self.trajectory, o.limits, self.thrust_model.max_thrust_n, self.mass_kg,

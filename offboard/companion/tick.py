@@ -24,6 +24,33 @@ from offboard.companion.phases import Phase
 from offboard.control.rotation import q_body_z
 from offboard.types import VehicleState
 
+LATE_WINDOW = 125
+"""Ticks over which lateness is judged (0.5 s at 250 Hz): one pause (a garbage
+collection, a busy moment) makes a few late ticks, a computer too slow to fly makes most."""
+LATE_LIMIT_SHAPED_S = 0.010
+"""How long (s) after its telemetry arrived a setpoint may be sent before the tick is
+late (the kernel's arrival stamp on UDP: time spent waiting in the socket while this
+process was not scheduled counts), on an autopilot that slew-limits its rate targets
+(ArduPilot's ATC_ACCEL_*_MAX, on by default). Measured on the plant's ArduCopter-SITL
+quad on that default shaping with a noisy estimate (0.04 m / 0.1 m/s: the marginal hover
+of tests/test_offboard_flight.py), every setpoint delayed by D: D = 10 and 12.5 ms flew
+(tilt RMS 7.6 / 9.6 deg), 15 ms limit-cycled (40 deg), 17.5 ms flew, 20 ms limit-cycled
+until the envelope guard ended it (67 deg); at 20 ms a command low-pass of 5, 15 or
+25 Hz instead of 10 limit-cycled as well (40-66 deg): no cut-off flies that delay."""
+LATE_LIMIT_S = 0.030
+"""The same without rate-target shaping (PX4; ArduPilot with --configure). Measured on
+the plant's SIH quad (PX4 flavour, SIH's rate tune) on the 0.5 g circle, every setpoint
+delayed by D: D = 20 ms flew at 0.018 / 0.017 m, 40 ms at 0.098 / 0.092 m (5 x worse,
+tilt peaks 63 deg)."""
+LATE_PHASES = (Phase.TAKEOFF, Phase.TRACK, Phase.HOVER)  # airborne, on our setpoints
+
+
+def late_limit_s(shaped: bool) -> float:
+    """The sample age (s) beyond which a tick is late, for an inner loop that slew-limits
+    its rate targets (``shaped``) or not."""
+    return LATE_LIMIT_SHAPED_S if shaped else LATE_LIMIT_S
+
+
 TRACE_COLUMNS = (
     "t_s", "autopilot_t_s", "phase",
     "ref_x_m", "ref_y_m", "ref_z_m", "ref_vx_m_s", "ref_vy_m_s", "ref_vz_m_s",
@@ -133,6 +160,8 @@ class ControlTick:
         self._last_send_s = sent
         if self.phase is Phase.CHECKS:
             return  # the idle stream for PX4's checks: not part of the flight's figures
+        if self.phase in LATE_PHASES and self._too_late(sent - rx_s):
+            return
         st = self.stats
         st.updates += 1
         st.send_times_s.append(sent)
@@ -146,6 +175,25 @@ class ControlTick:
                                   *ref.velocity_m_s, *ref.acceleration_m_s2, *state.position_m,
                                   *state.velocity_m_s,
                                   *state.acceleration_m_s2, *state.attitude_q, *d, *rates, thrust))
+
+    def _too_late(self, age_s: float) -> bool:
+        """Count this tick's lateness (the time from its telemetry's arrival to the setpoint:
+        what this computer added to the loop's delay); when over half of
+        the last ``LATE_WINDOW`` ticks were late, stop streaming and fail safe (True)."""
+        window = self._late
+        late = 1 if age_s > self._late_limit_s else 0
+        if len(window) == LATE_WINDOW:
+            self._late_count -= window[0]
+        window.append(late)
+        self._late_count += late
+        if len(window) < LATE_WINDOW or 2 * self._late_count <= LATE_WINDOW:
+            return False
+        self._streaming = False
+        self._spawn(self._failsafe(
+            f"control loop too late: {self._late_count} of the last {LATE_WINDOW} setpoints "
+            f"sent over {self._late_limit_s * 1e3:.0f} ms after their telemetry arrived (this one "
+            f"{age_s * 1e3:.0f} ms); the vehicle cannot be flown on them"))
+        return True
 
     def _spawn(self, coro) -> None:
         """Run ``coro`` from the receive path, keeping a reference until it is done."""

@@ -34,6 +34,7 @@ import asyncio
 import contextlib
 import logging
 import socket
+import struct
 import time
 from collections.abc import Callable, Sequence
 from typing import Any, NamedTuple
@@ -55,6 +56,9 @@ MSG_ID_HEARTBEAT = 0
 MAX_UDP_PEERS = 32  # udpin: the least recently heard learnt peer is forgotten beyond this
 CONNECT_TIMEOUT_S = 5.0
 MAX_DATAGRAM_B = 65535
+SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)  # (Linux's value; Python names it)
+STAMP_BUFFER_B = socket.CMSG_SPACE(16) if hasattr(socket, "CMSG_SPACE") else 64
+_TIMESPEC = struct.Struct("@qq")  # struct timespec on 64-bit Linux: seconds, nanoseconds
 MAX_DRAIN_DATAGRAMS = 4096  # one drain: a 2 MiB receive buffer of telemetry, bounded
 log = logging.getLogger(__name__)
 
@@ -234,8 +238,11 @@ class Link:
         if self.on_peer_lost is not None:
             self._call(self.on_peer_lost, peer)
 
-    def _deliver(self, peer: Peer, data: bytes, datagram: bool) -> None:
-        now_s = time.monotonic()  # arrival, before decoding
+    def _deliver(self, peer: Peer, data: bytes, datagram: bool,
+                 arrival_s: float | None = None) -> None:
+        """``arrival_s``: when the kernel received it (local monotonic clock), if known;
+        else now, before decoding."""
+        now_s = time.monotonic() if arrival_s is None else arrival_s
         if self._only is not None and peer is not self._only:
             if not self._may_relock(now_s):
                 self._reject(len(data))
@@ -358,6 +365,10 @@ class UdpLink(Link):
                           f"{self._local[1]}: {error.strerror}") from None
         with contextlib.suppress(OSError):  # bursts of 250 Hz telemetry: a deep buffer
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 21)
+        self._stamped = False
+        with contextlib.suppress(OSError, AttributeError):  # the kernel's arrival stamps
+            sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+            self._stamped = True
         self._sock, self._loop = sock, loop
         loop.add_reader(sock.fileno(), self.drain)
         self.local_address = tuple(sock.getsockname()[:2])
@@ -366,27 +377,42 @@ class UdpLink(Link):
                 self._by_address[address] = self._new_peer(address, fixed=True)
 
     def drain(self) -> int:
-        """Deliver every datagram waiting in the socket now; returns how many."""
+        """Deliver every datagram waiting in the socket now; returns how many. Each is
+        stamped with the kernel's arrival time (SO_TIMESTAMPNS, on the system clock, moved
+        to the monotonic one), so one that waited in the socket while this process was
+        not scheduled is known to have waited (the loop's lateness, the e2e latency)."""
         sock = self._sock
         n = 0
+        stamped = self._stamped
+        if stamped:
+            to_monotonic_s = time.monotonic() - time.time()
         for _ in range(MAX_DRAIN_DATAGRAMS):
             if sock is None:
                 break
+            arrival_s = None
             try:
-                data, address = sock.recvfrom(MAX_DATAGRAM_B)
+                if stamped:
+                    data, ancillary, _flags, address = sock.recvmsg(MAX_DATAGRAM_B,
+                                                                    STAMP_BUFFER_B)
+                    for level, kind, cdata in ancillary:
+                        if level == socket.SOL_SOCKET and kind == SO_TIMESTAMPNS:
+                            sec, nsec = _TIMESPEC.unpack_from(cdata)
+                            arrival_s = sec + nsec * 1e-9 + to_monotonic_s
+                else:
+                    data, address = sock.recvfrom(MAX_DATAGRAM_B)
             except (BlockingIOError, InterruptedError):
                 break
             except OSError:  # ICMP port unreachable from a peer not (yet) listening
                 continue
             n += 1
-            self._datagram(data, (address[0], address[1]))
+            self._datagram(data, (address[0], address[1]), arrival_s)
             sock = self._sock  # a callback may have closed the link
         return n
 
-    def _datagram(self, data: bytes, address: Address) -> None:
+    def _datagram(self, data: bytes, address: Address, arrival_s: float | None = None) -> None:
         only = self._only
         if only is not None and address != only.address:  # before any peer is learnt
-            now_s = time.monotonic()
+            now_s = time.monotonic() if arrival_s is None else arrival_s
             if not self._may_relock(now_s):
                 self._reject(len(data))
                 return
@@ -403,7 +429,7 @@ class UdpLink(Link):
             self._relock(peer)
             self._hand_on(peer, msgs, now_s)
             return
-        self._deliver(self._learn(address), data, datagram=True)
+        self._deliver(self._learn(address), data, datagram=True, arrival_s=arrival_s)
 
     def _learn(self, address: Address) -> Peer:
         """The peer at ``address``, learnt now if new (the least recently heard learnt
