@@ -174,6 +174,12 @@ def build_parser() -> argparse.ArgumentParser:
                     "QGroundControl or Mission Planner as usual), read over the vehicle "
                     "link and flown as one smooth trajectory; the autopilot's mission is "
                     "not changed")
+    fl.add_argument("--pilot-engaged", action="store_true",
+                    help="the pilot takes off in any mode and starts the flight by switching "
+                    "to OFFBOARD (PX4) / GUIDED (ArduPilot) in the air: the companion streams "
+                    "a hold until then, flies from where the vehicle is, goes back to waiting "
+                    "when the pilot switches away (a switch back resumes the track), and "
+                    "ends in the autopilot's hold; it never arms, takes off or lands")
     fl.add_argument("--start-on-upload", action="store_true",
                     help="with --await-upload: fly the mission as soon as it is accepted")
     fl.add_argument("--gcs-connect", metavar="URL", type=_connection,
@@ -379,7 +385,7 @@ def _cmd_fly(args: argparse.Namespace) -> int:
         land_on_failsafe=not args.no_land_on_failsafe,
         await_upload=args.await_upload or args.start_on_upload,
         start_on_upload=args.start_on_upload, gcs_connect=args.gcs_connect,
-        mission_from_autopilot=args.mission_from_autopilot,
+        mission_from_autopilot=args.mission_from_autopilot, pilot_engaged=args.pilot_engaged,
         gcs_systems=tuple(args.gcs_system_id or (255,)),
         allow_upload_in_flight=args.allow_upload_in_flight,
         upload_timeout_s=args.upload_timeout_s, restore_params=args.restore_params)

@@ -54,6 +54,7 @@ from sitl_plant.autopilot import (
     PLANT_DT_S,
     RESULT_ACCEPTED,
     RESULT_DENIED,
+    RESULT_FAILED,
     RESULT_TEMPORARILY_REJECTED,
     RESULT_UNSUPPORTED,
     Autopilot,
@@ -487,6 +488,8 @@ class MavlinkServer:
             msg_id, interval_us = int(p[0]), p[1]
             if msg_id not in STREAMABLE:
                 return RESULT_UNSUPPORTED
+            if msg_id == HEARTBEAT and self.ap.flavor is Flavor.PX4:
+                return RESULT_FAILED  # PX4 SITL: HEARTBEAT at 10 Hz refused (measured)
             if interval_us < 0:
                 link.set_rate(msg_id, None, self.ap.t_s)
             else:

@@ -206,13 +206,20 @@ async def _when(plant: Plant, text: str, timeout_s: float = 40.0,
                 task: asyncio.Task | None = None) -> None:
     """Until the flight's log has a line with ``text``; fails after ``timeout_s``, or as
     soon as ``task`` (the flight) has ended without it."""
+    await when_logged(plant.lines, text, timeout_s, task, plant.status)
+
+
+async def when_logged(lines: list[str], text: str, timeout_s: float = 40.0,
+                      task: asyncio.Task | None = None, status=lambda: "") -> None:
+    """Until ``lines`` (a flight's log) has one with ``text``; fails after ``timeout_s``,
+    or as soon as ``task`` (the flight) has ended without it, with ``status()`` (what the
+    simulator says) in the message."""
     deadline = time.monotonic() + timeout_s
-    while not plant.saw(text):
+    while not any(text in line for line in lines):
         if task is not None and task.done():
             raise AssertionError(f"the flight ended before {text!r}: "
-                                 f"{task.exception() or task.result()}; {plant.status()}")
-        assert time.monotonic() < deadline, \
-            f"never saw {text!r}: {plant.lines[-5:]}; {plant.status()}"
+                                 f"{task.exception() or task.result()}; {status()}")
+        assert time.monotonic() < deadline, f"never saw {text!r}: {lines[-5:]}; {status()}"
         await asyncio.sleep(0.05)
 
 

@@ -39,6 +39,7 @@ from tests.plant_process import (
     check_stopped_before_lift_off,
     horizontal_rmse_m,
     press_ctrl_c,
+    when_logged,
 )
 from tests.serial_relay import SerialRelay
 
@@ -253,6 +254,73 @@ def test_pilot_mode_change_yields(sitl, tmp_path):
         _land_and_wait(gcs)
         _restore_defaults(gcs)
     assert s["params_restored"] is False  # still armed (BRAKE) when the companion left
+    _no_hard_ground_contact(sitl, s)
+
+
+def _pilot_takes_off(port: int, height_m: float) -> None:
+    """The pilot, from a ground station on serial 1: GUIDED, arm (retried while ArduPilot's
+    pre-arm checks still fail after the last flight), take off to ``height_m``, BRAKE."""
+    with _gcs(port) as m:
+        result, _ = _command(m, 1, 176, (1, 4))  # GUIDED
+        assert result == 0, f"GUIDED: MAV_RESULT {result}"
+        deadline = time.monotonic() + 30.0
+        while (result := _command(m, 1, 400, (1,))[0]) != 0:  # arm
+            assert time.monotonic() < deadline, f"arm: MAV_RESULT {result}"
+            time.sleep(1.0)
+        result, _ = _command(m, 1, 22, (0, 0, 0, 0, 0, 0, height_m))  # NAV_TAKEOFF
+        assert result == 0, f"NAV_TAKEOFF: MAV_RESULT {result}"
+        deadline = time.monotonic() + 30.0
+        while _altitude(m) < height_m - 0.5:
+            assert time.monotonic() < deadline, "the pilot's take-off did not climb"
+    _gcs_set_mode(port, 17)  # BRAKE: holds without sticks (SITL's throttle rests low)
+
+
+def test_the_pilot_engages_takes_over_and_resumes(sitl, tmp_path):
+    # GIVEN `offboard fly --pilot-engaged` on the 0.5 g circle, started with the vehicle
+    #       on the ground: it waits in ENGAGE and streams nothing (ArduPilot)
+    log: list[str] = []
+
+    async def scenario():
+        task = asyncio.create_task(fly(FlyArgs(
+            sitl.url, str(PROFILES / "circle_05g.toml"), log_dir=str(tmp_path / "logs"),
+            configure=True, restore_params=True, pilot_engaged=True,
+            telemetry_timeout_s=SITL_TELEMETRY_TIMEOUT_S), log=log.append))
+        await when_logged(log, "phase engage", 60.0, task)
+        # WHEN the pilot takes off in GUIDED from a ground station and holds in BRAKE,
+        await asyncio.to_thread(_pilot_takes_off, sitl.gcs_port, 10.0)
+        # ... switches to GUIDED, in the track switches to BRAKE for 2 s and back
+        await asyncio.to_thread(_gcs_set_mode, sitl.gcs_port, 4)
+        await when_logged(log, "phase track", 60.0, task)
+        await asyncio.sleep(3.0)
+        await asyncio.to_thread(_gcs_set_mode, sitl.gcs_port, 17)
+        await when_logged(log, "the pilot has it", 5.0, task)
+        await asyncio.sleep(2.0)
+        await asyncio.to_thread(_gcs_set_mode, sitl.gcs_port, 4)
+        return await asyncio.wait_for(task, FLIGHT_TIMEOUT_S)
+
+    s = _run(scenario(), FLIGHT_TIMEOUT_S + 120.0)
+    _report("pilot-engaged 0.5 g circle, taken over and resumed", s)
+    print("; ".join(f"{p}: {w}" for _, p, w in s["transitions"]))
+    # THEN the flight went ENGAGE, TRANSFER, TRACK, back to ENGAGE at the switch away,
+    #      TRANSFER and TRACK again from where the track was left, the final hover and DONE
+    #      in ArduPilot's LOITER, tracking as a companion-started flight does (0.08 m)
+    phases = [p for _, p, _ in s["transitions"]]
+    assert s["result"] == "done", s.get("error")
+    assert phases == ["checks", "engage", "transfer", "track", "engage", "transfer",
+                      "track", "hover", "done"], s["transitions"]
+    resumed = [w for _, p, w in s["transitions"] if p == "track"][1]
+    assert 3.0 <= float(resumed.split()[1]) <= 5.5, resumed
+    assert max(s["rmse_m"][a] for a in "xy") < 0.08, s["rmse_m"]
+    with _gcs(sitl.gcs_port) as m:
+        # ... handed back in LOITER (5), which the pilot flies (SITL's throttle, low, sinks
+        #     it) and lands
+        deadline = time.monotonic() + 5.0
+        while (hb := m.recv_match(type="HEARTBEAT", blocking=True, timeout=1)) is None \
+                or hb.get_srcComponent() != 1:
+            assert time.monotonic() < deadline, "no HEARTBEAT from ArduPilot"
+        assert hb.custom_mode == 5, hb
+        _land_and_wait(m)
+        _restore_defaults(m)
     _no_hard_ground_contact(sitl, s)
 
 

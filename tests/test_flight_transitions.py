@@ -17,10 +17,17 @@ def test_every_phase_has_a_row_and_only_terminal_phases_have_no_way_out():
     px4 = [Phase.CONNECT, Phase.CHECKS, Phase.PRIME, Phase.ARM, Phase.OFFBOARD,
            Phase.TAKEOFF, Phase.TRACK, Phase.HOVER, Phase.LAND, Phase.DONE]
     ardupilot = [p for p in px4 if p is not Phase.OFFBOARD]
-    for seq in (px4, ardupilot):
+    # ... and the pilot-engaged one (offboard.companion.engage), with the pilot taking
+    #     over in the track and switching back
+    pilot = [Phase.CONNECT, Phase.CHECKS, Phase.ENGAGE, Phase.TRANSFER, Phase.TRACK,
+             Phase.ENGAGE, Phase.TRANSFER, Phase.TRACK, Phase.HOVER, Phase.DONE]
+    for seq in (px4, ardupilot, pilot):
         assert all(b in TRANSITIONS[a] for a, b in zip(seq, seq[1:], strict=False))
+    # the pilot-engaged flight never arms, primes or takes off
+    assert not {Phase.PRIME, Phase.ARM, Phase.OFFBOARD, Phase.TAKEOFF} & (
+        TRANSITIONS[Phase.ENGAGE] | TRANSITIONS[Phase.TRANSFER])
     # and nothing arms again or goes back on the ground once flying
-    for flying in (Phase.TAKEOFF, Phase.TRACK, Phase.HOVER, Phase.LAND):
+    for flying in (Phase.TAKEOFF, Phase.TRANSFER, Phase.TRACK, Phase.HOVER, Phase.LAND):
         assert not {Phase.PRIME, Phase.ARM, Phase.OFFBOARD, Phase.CHECKS} & TRANSITIONS[flying]
 
 

@@ -37,10 +37,12 @@ from tests.plant_process import (
     check_stopped_before_lift_off,
     horizontal_rmse_m,
     press_ctrl_c,
+    when_logged,
 )
 from tests.px4_sitl import (
     MAV_MODE_FLAG_SAFETY_ARMED,
     MAV_STATE_CRITICAL,
+    PX4_HOLD,
     PX4_OFFBOARD,
     PX4_POSCTL,
     PX4_RTL,
@@ -370,6 +372,72 @@ def test_pilot_switches_to_return_companion_yields_px4_returns_and_lands(px4, tm
     p = gcs.fresh("LOCAL_POSITION_NED")
     print(f"\nPX4 RTL landed at {p.x:.1f} {p.y:.1f} m from the origin")
     assert math.hypot(p.x, p.y) < 3.0  # home is where it took off, by the origin
+
+
+def _px4_pilot_takes_off(gcs: Px4Gcs, height_m: float) -> None:
+    """The pilot, from the ground station: arm in Hold (retried while PX4's pre-flight
+    checks fail after the last flight), MAV_CMD_NAV_TAKEOFF to ``height_m`` above home
+    (param7 AMSL, as PX4 takes it); PX4 ends its take-off in Hold (AUTO.LOITER)."""
+    deadline = time.monotonic() + 30.0
+    while (result := gcs.command(400, (1.0,))[0]) != 0:  # arm
+        assert time.monotonic() < deadline, f"arm: MAV_RESULT {result}"
+        time.sleep(1.0)
+    p = gcs.fresh("GLOBAL_POSITION_INT")
+    home_amsl_m = (p.alt - p.relative_alt) / 1000.0
+    nan = math.nan
+    result, texts = gcs.command(22, (nan, 0.0, 0.0, nan, nan, nan, home_amsl_m + height_m))
+    assert result == 0, f"NAV_TAKEOFF: MAV_RESULT {result} {texts}"
+    deadline = time.monotonic() + 40.0
+    while gcs.altitude_m() < height_m - 0.5 or gcs.heartbeat_msg().custom_mode != PX4_HOLD:
+        assert time.monotonic() < deadline, "PX4's take-off did not reach its height"
+
+
+def test_the_pilot_engages_takes_over_and_resumes(px4, tmp_path):
+    # GIVEN `offboard fly --pilot-engaged` on the 0.5 g circle, started with the vehicle
+    #       on the ground: it waits in ENGAGE (streaming zero thrust: PX4 needs a live
+    #       stream to enter OFFBOARD)
+    gcs = _gcs(px4)
+    log: list[str] = []
+
+    async def scenario():
+        task = asyncio.create_task(fly(FlyArgs(
+            px4.url, str(PROFILES / "circle_05g.toml"), log_dir=str(tmp_path / "logs"),
+            configure=True, restore_params=True, pilot_engaged=True,
+            system_id=px4.system_id, telemetry_timeout_s=SITL_TELEMETRY_TIMEOUT_S),
+            log=log.append))
+        await when_logged(log, "phase engage", 60.0, task)
+        # WHEN the pilot takes off with PX4's Takeoff (ending in Hold) from a ground station,
+        await asyncio.to_thread(_px4_pilot_takes_off, gcs, 10.0)
+        # ... switches to OFFBOARD, in the track switches to Hold for 2 s and back
+        await asyncio.to_thread(gcs.set_mode, PX4_OFFBOARD)
+        await when_logged(log, "phase track", 60.0, task)
+        await asyncio.sleep(3.0)
+        await asyncio.to_thread(gcs.set_mode, PX4_HOLD)
+        await when_logged(log, "the pilot has it", 5.0, task)
+        await asyncio.sleep(2.0)
+        await asyncio.to_thread(gcs.set_mode, PX4_OFFBOARD)
+        return await asyncio.wait_for(task, FLIGHT_TIMEOUT_S)
+
+    s = _run(scenario(), FLIGHT_TIMEOUT_S + 120.0)
+    _report("pilot-engaged 0.5 g circle, taken over and resumed", s)
+    print("; ".join(f"{p}: {w}" for _, p, w in s["transitions"]))
+    try:
+        # THEN the flight went ENGAGE, TRANSFER, TRACK, back to ENGAGE at the switch away,
+        #      TRANSFER and TRACK again from where the track was left, the final hover and
+        #      DONE in PX4's Hold, tracking as a companion-started flight does (0.03 m)
+        phases = [p for _, p, _ in s["transitions"]]
+        assert s["result"] == "done", s.get("error")
+        assert phases == ["checks", "engage", "transfer", "track", "engage", "transfer",
+                          "track", "hover", "done"], s["transitions"]
+        resumed = [w for _, p, w in s["transitions"] if p == "track"][1]
+        assert 3.0 <= float(resumed.split()[1]) <= 5.5, resumed
+        assert max(s["rmse_m"][a] for a in "xy") < 0.03, s["rmse_m"]
+        hb = gcs.heartbeat_msg()
+        assert hb.custom_mode == PX4_HOLD and hb.base_mode & MAV_MODE_FLAG_SAFETY_ARMED, hb
+    finally:  # the pilot lands; --configure's parameters back (refused while armed)
+        gcs.land_and_wait(90.0)
+        for c in s.get("params_changed", []):
+            gcs.set_param(c["name"], c["old"])
 
 
 @pytest.mark.parametrize(("marker", "after_s"), [("take-off: climb", 1.5),

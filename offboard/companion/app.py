@@ -77,6 +77,7 @@ class FlyArgs:
     backend: str = "pymavlink"
     await_upload: bool = False  # fly the mission a ground station uploads, not the profile's
     mission_from_autopilot: bool = False  # fly the mission stored on the autopilot (QGC's)
+    pilot_engaged: bool = False  # the pilot takes off and switches (companion.engage)
     start_on_upload: bool = False  # fly it at once (else on MAV_CMD_MISSION_START)
     gcs_connect: str | None = None  # a separate link for ground stations (else the vehicle's)
     gcs_systems: tuple[int, ...] = (255,)  # system ids allowed to upload
@@ -228,6 +229,7 @@ async def fly(args: FlyArgs, log=print) -> dict[str, Any]:
                           drag_given=airframe.drag_given,
                           connect_timeout_s=args.startup_timeout_s,
                           startup_timeout_s=args.startup_timeout_s, dry_run=args.dry_run,
+                          pilot_engaged=args.pilot_engaged,
                           stale_s=args.telemetry_timeout_s,
                           link_baud=_serial_baud(args.connect), link_signed=signing is not None,
                           imu_stale_s=2.0 * args.telemetry_timeout_s,
@@ -245,6 +247,9 @@ async def fly(args: FlyArgs, log=print) -> dict[str, Any]:
             interrupts += 1
             if interrupts == 1 and manager.phase in PRE_ARM:
                 log(f"Ctrl-C: stopping: nothing armed yet (in {manager.phase.value})")
+                manager.request_land()
+            elif interrupts == 1 and manager.phase is Phase.ENGAGE:
+                log("Ctrl-C: stopping: not engaged, the pilot has the vehicle")
                 manager.request_land()
             elif interrupts == 1:
                 log("Ctrl-C: stopping: hover where the vehicle is and land (again: autopilot "
@@ -265,6 +270,10 @@ async def fly(args: FlyArgs, log=print) -> dict[str, Any]:
             if manager.phase is Phase.LAND:
                 log("SIGTERM: exiting; the autopilot's landing goes on")
                 manager.abandon()
+                return
+            if manager.phase is Phase.ENGAGE:
+                log("SIGTERM: exiting; not engaged, the pilot has the vehicle")
+                manager.request_land()
                 return
             log("SIGTERM: handing over to the autopilot's hold and exiting")
             manager.request_hold()

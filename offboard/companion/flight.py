@@ -39,6 +39,7 @@ from pathlib import Path
 
 from offboard.companion import link_budget
 from offboard.companion.drag import DragModel, TransferDrag, assumed_drag_n_s2_m2
+from offboard.companion.engage import PILOT_LEGS, PilotEngaged
 from offboard.companion.envelope import EnvelopeGuard
 from offboard.companion.inner_loop import InnerLoop, InnerLoopError, prepare_inner_loop
 from offboard.companion.operator import OperatorCommands
@@ -74,6 +75,7 @@ from offboard.trajectory.retime import Retimed
 from offboard.trajectory.slowed import Slowed, ThrustEnvelope
 from offboard.trajectory.transfer import Brake, Chain, Transfer
 
+MSG_HEARTBEAT = 0
 MSG_LOCAL_POSITION_NED = 32
 MSG_ATTITUDE_QUATERNION = 31
 MSG_HIGHRES_IMU = 105
@@ -83,6 +85,10 @@ MSG_GPS_RAW_INT = 24
 MSG_EKF_STATUS_REPORT = 193  # ArduPilot
 MSG_ESTIMATOR_STATUS = 230  # PX4
 HEALTH_RATE_HZ = 2.0
+MODE_WATCH_HZ = 10.0
+"""HEARTBEAT asked at this rate (ArduPilot) so that a pilot's mode change is seen within
+0.1 s, not 1 s: ArduCopter SITL sends it at 10 Hz when asked; PX4 SITL refuses a HEARTBEAT
+interval (MAV_RESULT_FAILED, measured), so there it stays 1 Hz."""
 
 
 TRANSFER_MIN_M = 0.1
@@ -142,12 +148,16 @@ class FlightOptions:
     velocity_crossover_rad_s: float = DEFAULT_VELOCITY_CROSSOVER_RAD_S
     """The velocity the controller gets is the autopilot's above this (rad/s) and the rate
     of change of its position below (``offboard.control.velocity_blend``); 0: as sent."""
+    pilot_engaged: bool = False
+    """The pilot takes off and engages the flight by switching to OFFBOARD / GUIDED in the
+    air; a switch away hands it back, a switch back resumes (``offboard.companion.engage``);
+    at the end the autopilot's hold."""
     dry_run: bool = False
     """Stop after CHECKS (phase CHECKED): everything before arming is checked against the
     live autopilot, no parameter is written (``configure`` reports what it would set)."""
 
 
-class FlightManager(OperatorCommands, ControlTick):
+class FlightManager(OperatorCommands, PilotEngaged, ControlTick):
     def __init__(
         self,
         session: VehicleSession,
@@ -190,7 +200,8 @@ class FlightManager(OperatorCommands, ControlTick):
         self._land_requested = False
         self._guard_task: asyncio.Task | None = None
         self._land_gap_logged = False  # a telemetry gap in LAND is said once
-        self._track_rows: list[tuple[float, tuple, tuple]] = []
+        self._ours_seen_s = math.inf  # the last HEARTBEAT showing our mode (arrival, local)
+        self._track_rows: list[tuple[float, tuple, tuple, float]] = []  # t, ref, pos, rx
         self._velocity = ConsistentVelocity(self.opt.velocity_crossover_rad_s)
         self._seq_task: asyncio.Task | None = None  # run()'s task
         self._in_sequence = False  # run() is in the sequence (not yet in its clean-up)
@@ -292,6 +303,8 @@ class FlightManager(OperatorCommands, ControlTick):
             self._enter(Phase.CHECKED, "every pre-arm check passed, not armed"
                         + (f"; --configure would set {would}" if would else ""))
             return self.phase
+        if self.opt.pilot_engaged:
+            return await self._pilot_flight()
         self._enter(Phase.PRIME, f"streaming setpoints for {self.opt.prime_s:.1f} s")
         self._streaming = True
         self._last_send_s = self.clock()  # the stall check counts from here
@@ -519,6 +532,12 @@ class FlightManager(OperatorCommands, ControlTick):
                 await s.set_message_interval(msg_id, HEALTH_RATE_HZ)
             except CommandError as exc:
                 self.log(f"message {msg_id} not available ({exc}): not checked")
+        if s.status.flavor is Flavor.ARDUPILOT:
+            try:
+                await s.set_message_interval(MSG_HEARTBEAT, MODE_WATCH_HZ)
+            except CommandError as exc:
+                self.log(f"HEARTBEAT at {MODE_WATCH_HZ:g} Hz refused ({exc}): a mode change "
+                         "is seen within 1 s")
         await self._wait_ready()
         await asyncio.sleep(1.0)
         for name in ("LOCAL_POSITION_NED", "ATTITUDE_QUATERNION", "HIGHRES_IMU"):
@@ -719,10 +738,15 @@ class FlightManager(OperatorCommands, ControlTick):
             return self._leg_time()
         return max(self._last_tick_t - self._ref_t0, 0.0)
 
-    def _fly(self, phase: Phase, ref: Trajectory, why: str = "") -> None:
-        if phase is Phase.TAKEOFF:
+    def _fly(self, phase: Phase, ref: Trajectory, why: str = "",
+             from_tau_s: float | None = None) -> None:
+        """Fly ``ref`` from now as ``phase``; ``from_tau_s``: from that time of its own, at
+        rest there, up to speed along its path (a track resumed)."""
+        if phase in (Phase.TAKEOFF, Phase.TRANSFER):
             self.controller.reset()
         self._ref = Retimed(ref, self.opt.brake_accel_m_s2)  # a ground station may pause it
+        if from_tau_s:
+            self._ref.start_at_rest(from_tau_s)
         self._ref_t0 = self.session.intake.vehicle_now_s(self.clock())
         if phase is self.phase and not why:  # TAKEOFF after its lift-off: it goes on
             self.log(f"[{self.clock():10.3f}] {phase.value} reference {ref.duration_s:.1f} s")
@@ -763,7 +787,14 @@ class FlightManager(OperatorCommands, ControlTick):
         now = self.clock()
         if self.phase in FLYING:
             mode = s.status.mode
-            if mode is not Mode.OFFBOARD and self.phase is not Phase.OFFBOARD:
+            if mode is Mode.OFFBOARD:
+                self._ours_seen_s = s.status.last_heartbeat_s
+            elif self.phase is not Phase.OFFBOARD:
+                self._unscore_since(self._ours_seen_s)
+                if self._pilot_leg and self.phase in PILOT_LEGS:
+                    self._pilot_took_over(mode.value if mode
+                                          else f"custom mode {s.status.custom_mode}")
+                    return
                 self._stop_streaming()
                 self._enter(Phase.YIELDED, f"mode changed to "
                             f"{mode.value if mode else s.status.custom_mode} by someone else")
@@ -776,6 +807,8 @@ class FlightManager(OperatorCommands, ControlTick):
             now = self.clock()
             age = s.intake.age_s(now)
             imu_age = s.intake.imu_age_s(now)
+        if self.phase is Phase.ENGAGE:
+            return  # the pilot flies: nothing to hold; the stream follows the telemetry
         if self.phase is Phase.LAND:
             # The autopilot lands on its own and nothing is streamed: a telemetry gap here
             # must not command HOLD over its LAND (_wait_landed bounds the wait).
@@ -808,6 +841,9 @@ class FlightManager(OperatorCommands, ControlTick):
         if self.phase in ENDED:  # ended already: its own exit (hold, disarm) is done
             return
         self._stop_streaming()
+        if self.phase is Phase.ENGAGE:  # not engaged: the pilot flies, nothing is commanded
+            self._enter(Phase.FAILSAFE, f"{why}; not engaged: nothing commanded")
+            return
         self._enter(Phase.FAILSAFE, why)
         if not self.session.status.armed:
             self.log("not armed: nothing to hold")

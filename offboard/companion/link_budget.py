@@ -31,10 +31,11 @@ CANDIDATE_HZ = (250.0, 200.0, 125.0, 100.0, 50.0)
 
 CONTROL_STREAMS = ("LOCAL_POSITION_NED", "ATTITUDE_QUATERNION", "HIGHRES_IMU")
 """At the loop rate."""
-FIXED_STREAMS_HZ = {"HEARTBEAT": 1.0, "EXTENDED_SYS_STATE": 5.0, "SYS_STATUS": 2.0,
+FIXED_STREAMS_HZ = {"HEARTBEAT": 10.0, "EXTENDED_SYS_STATE": 5.0, "SYS_STATUS": 2.0,
                     "GPS_RAW_INT": 2.0, "ESTIMATOR_STATUS": 2.0, "EKF_STATUS_REPORT": 2.0}
 """Health streams (``offboard.companion.flight``'s CHECKS; both estimators' reports
-counted, as the flavour is not known here)."""
+counted, as the flavour is not known here; HEARTBEAT at ArduPilot's 10 Hz, asked for to
+see a mode change sooner)."""
 SENT_PER_TICK = ("SET_ATTITUDE_TARGET",)
 SENT_FIXED_HZ = {"HEARTBEAT": 1.0}
 

@@ -34,7 +34,7 @@ class OperatorCommands:
         hold command runs as one of the flight's own tasks, which :meth:`run` waits for:
         the flight ends (FAILSAFE) at once, and the command must not die with it. Before
         anything is armed there is no hold: the operator's stop."""
-        if self.phase in PRE_ARM:
+        if self.phase in PRE_ARM or self.phase is Phase.ENGAGE:  # (ENGAGE: the pilot's)
             self.request_land()
             return
         self._spawn(self._failsafe("operator asked for hold", land=False))
@@ -65,7 +65,7 @@ class OperatorCommands:
 
     def _in_leg(self) -> bool:
         """Flying one of our references (after lift-off, before LAND)."""
-        return self.phase in (Phase.TAKEOFF, Phase.TRACK, Phase.HOVER) \
+        return self.phase in (Phase.TAKEOFF, Phase.TRANSFER, Phase.TRACK, Phase.HOVER) \
             and self._ref is not None and self._liftoff_t0 is None
 
     def pause(self) -> str:
@@ -105,6 +105,8 @@ class OperatorCommands:
         """MAV_CMD_NAV_RETURN_TO_LAUNCH: brake, return above the launch point, land there."""
         if not self._in_leg():
             return self.ground_land() + " (not airborne on a trajectory: no return leg)"
+        if self._launch_m is None:  # pilot-engaged, the take-off not seen
+            return self.ground_land() + " (no launch point: the pilot took off unseen)"
         self._return_requested = True
         self.request_land()
         return "returning: braking, then to the launch point at this height, land there"

@@ -3,9 +3,15 @@
     CONNECT -> CHECKS -> PRIME -> ARM -> OFFBOARD -> TAKEOFF -> TRACK -> HOVER -> LAND -> DONE
 
 (``CHECKS -> CHECKED`` for a dry run; on ArduPilot GUIDED is set in PRIME, before ARM:
-``ARM -> TAKEOFF``) and the exits FAILSAFE, YIELDED, FAILED, ABORTED. Every step the
-sequence (``offboard.companion.flight.FlightManager``) may take is in :data:`TRANSITIONS`;
-a terminal phase (:data:`ENDED`) is final.
+``ARM -> TAKEOFF``) and the exits FAILSAFE, YIELDED, FAILED, ABORTED. Engaged by the pilot
+(``fly --pilot-engaged``, ``offboard.companion.engage``), the vehicle is flying already:
+
+    CONNECT -> CHECKS -> ENGAGE -> TRANSFER -> TRACK -> HOVER -> DONE (the autopilot's hold)
+
+and a switch away from OFFBOARD / GUIDED in TRANSFER, TRACK or HOVER goes back to ENGAGE
+(the pilot has it; switching back resumes where the track was left, with a new transfer).
+Every step the sequence (``offboard.companion.flight.FlightManager``) may take is in
+:data:`TRANSITIONS`; a terminal phase (:data:`ENDED`) is final.
 """
 
 from __future__ import annotations
@@ -19,6 +25,8 @@ class Phase(StrEnum):
     PRIME = "prime"
     ARM = "arm"
     OFFBOARD = "offboard"
+    ENGAGE = "engage"  # --pilot-engaged: streaming a hold, waiting for the pilot's switch
+    TRANSFER = "transfer"  # --pilot-engaged: from where the vehicle is to the track
     TAKEOFF = "takeoff"
     TRACK = "track"
     HOVER = "hover"
@@ -41,13 +49,18 @@ TRANSITIONS: dict[Phase, frozenset[Phase]] = {
     # lift-off: no flight; in flight: only the envelope guard ends in ABORTED). FAILED: a
     # refused command or check. YIELDED: someone else's mode change while flying.
     Phase.CONNECT: frozenset({Phase.CHECKS, Phase.ABORTED, Phase.FAILSAFE}),
-    Phase.CHECKS: frozenset({Phase.PRIME, Phase.CHECKED}) | _EXITS,
+    Phase.CHECKS: frozenset({Phase.PRIME, Phase.CHECKED, Phase.ENGAGE}) | _EXITS,
     Phase.PRIME: frozenset({Phase.ARM}) | _EXITS,  # (ArduPilot: GUIDED is set in PRIME)
     Phase.ARM: frozenset({Phase.OFFBOARD, Phase.TAKEOFF}) | _EXITS,  # (PX4, ArduPilot)
     Phase.OFFBOARD: frozenset({Phase.TAKEOFF}) | _EXITS,
     Phase.TAKEOFF: frozenset({Phase.TRACK, Phase.HOVER, Phase.LAND, Phase.YIELDED}) | _EXITS,
-    Phase.TRACK: frozenset({Phase.HOVER, Phase.YIELDED}) | _EXITS,
-    Phase.HOVER: frozenset({Phase.HOVER, Phase.LAND, Phase.YIELDED}) | _EXITS,  # a 2nd stop
+    # pilot-engaged: ENGAGE until the pilot's switch; a switch away goes back to it
+    Phase.ENGAGE: frozenset({Phase.TRANSFER}) | _EXITS,
+    Phase.TRANSFER: frozenset({Phase.TRACK, Phase.HOVER, Phase.ENGAGE}) | _EXITS,
+    Phase.TRACK: frozenset({Phase.HOVER, Phase.YIELDED, Phase.ENGAGE}) | _EXITS,
+    # (a 2nd stop; pilot-engaged: DONE is the autopilot's hold at the end)
+    Phase.HOVER: frozenset({Phase.HOVER, Phase.LAND, Phase.YIELDED, Phase.ENGAGE,
+                            Phase.DONE}) | _EXITS,
     Phase.LAND: frozenset({Phase.DONE, Phase.FAILED, Phase.FAILSAFE}),
     **{end: frozenset() for end in (Phase.DONE, Phase.FAILSAFE, Phase.YIELDED, Phase.FAILED,
                                      Phase.ABORTED, Phase.CHECKED)},
@@ -73,7 +86,7 @@ def unexpected_steps(transitions) -> list[tuple[str, str]]:
 
 PRE_ARM = (Phase.CONNECT, Phase.CHECKS)
 """Nothing armed, nothing streamed for the flight: the operator's stop ends the wait."""
-FLYING = (Phase.OFFBOARD, Phase.TAKEOFF, Phase.TRACK, Phase.HOVER)
+FLYING = (Phase.OFFBOARD, Phase.TAKEOFF, Phase.TRANSFER, Phase.TRACK, Phase.HOVER)
 
 
 class FlightEnded(Exception):

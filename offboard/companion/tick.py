@@ -42,7 +42,8 @@ LATE_LIMIT_S = 0.030
 the plant's SIH quad (PX4 flavour, SIH's rate tune) on the 0.5 g circle, every setpoint
 delayed by D: D = 20 ms flew at 0.018 / 0.017 m, 40 ms at 0.098 / 0.092 m (5 x worse,
 tilt peaks 63 deg)."""
-LATE_PHASES = (Phase.TAKEOFF, Phase.TRACK, Phase.HOVER)  # airborne, on our setpoints
+# airborne, on our setpoints
+LATE_PHASES = (Phase.TAKEOFF, Phase.TRANSFER, Phase.TRACK, Phase.HOVER)
 
 
 def late_limit_s(shaped: bool) -> float:
@@ -116,7 +117,12 @@ class ControlTick:
         # the trace keeps what the autopilot reported.
         flown = self._velocity.apply(state, gap)
         s = self.session
-        if self.phase in (Phase.PRIME, Phase.ARM) or self._ref is None:
+        if self.phase is Phase.ENGAGE:  # the pilot flies: a hold, in case of the switch
+            hold = self._hold_setpoint(flown, dt)
+            if hold is None:
+                return
+            (rates, thrust), ref, d_f = hold, None, None
+        elif self.phase in (Phase.PRIME, Phase.ARM) or self._ref is None:
             rates, thrust, ref, d_f = (0.0, 0.0, 0.0), 0.0, None, None
             if self._liftoff_t0 is not None:  # lift-off: level, ramped thrust
                 thrust = self._liftoff_thrust()
@@ -142,7 +148,7 @@ class ControlTick:
                 return
             rates, thrust, d_f = sp.body_rates_rad_s, sp.thrust_normalized, sp.disturbance_force_n
             if self._transfer_drag is not None and d_f is not None \
-                    and self.phase is Phase.TAKEOFF:  # (the PID has no observer: no d_f)
+                    and self.phase in (Phase.TAKEOFF, Phase.TRANSFER):  # (PID: no d_f)
                 self._transfer_drag.add(flown.velocity_m_s, d_f)
             if self._guarding and self._envelope_trip is None:
                 self._envelope_trip = self._envelope.update(t, ref.position_m,
@@ -158,8 +164,8 @@ class ControlTick:
         s.send_rates_thrust(int(state.t_s * 1e3), rates, thrust)
         sent = self.clock()
         self._last_send_s = sent
-        if self.phase is Phase.CHECKS:
-            return  # the idle stream for PX4's checks: not part of the flight's figures
+        if self.phase in (Phase.CHECKS, Phase.ENGAGE):
+            return  # PX4's idle stream, the pilot's hold: not part of the flight's figures
         if self.phase in LATE_PHASES and self._too_late(sent - rx_s):
             return
         st = self.stats
@@ -168,7 +174,7 @@ class ControlTick:
         st.latency_us.append((sent - rx_s) * 1e6)
         if ref is not None:
             if self.phase is Phase.TRACK:
-                self._track_rows.append((ref.t_s, ref.position_m, state.position_m))
+                self._track_rows.append((ref.t_s, ref.position_m, state.position_m, rx_s))
             if self.trace is not None:
                 d = d_f or (math.nan, math.nan, math.nan)
                 self.trace.write((state.t_s, t, self.phase.value, *ref.position_m,
@@ -202,6 +208,17 @@ class ControlTick:
         task.add_done_callback(self._tasks.discard)
 
     # -- summary ------------------------------------------------------------------------------
+
+    def _unscore_since(self, t_s: float) -> None:
+        """Someone else took the vehicle at a time after ``t_s`` (local clock: the last
+        HEARTBEAT that still showed our mode) that is not known better: the track's rows
+        received since are not scored (the autopilot's own mode flew them)."""
+        rows = self._track_rows
+        keep = [r for r in rows if r[3] <= t_s]
+        if len(keep) < len(rows):
+            self.log(f"tracking figures: the last {len(rows) - len(keep)} track samples not "
+                     "scored (flown after the mode may have changed)")
+            self._track_rows = keep
 
     def tracking_summary(self, tolerance_m: float, hold_s: float) -> dict:
         """MD, RMSE and response time over the TRACK phase (companion's estimate)."""

@@ -69,6 +69,12 @@ class Retimed(Trajectory):
         """Ramp the clock back to full speed from ``t_s``; returns the ramp's time [s]."""
         return self._ramp(t_s, 1.0)
 
+    def start_at_rest(self, tau_s: float) -> None:
+        """Begin (at wall time 0) stopped at the base's ``tau_s`` and ramp up to full speed
+        from there, as a continue does: a track resumed from rest where it was left."""
+        self._t0, self._tau0, self._r0, self._r1, self._ramp_s = 0.0, tau_s, 0.0, 0.0, 0.0
+        self.resume(0.0)
+
     def done(self, t_s: float) -> bool:
         return self.tau(t_s) >= self.base.duration_s
 
