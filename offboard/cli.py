@@ -205,6 +205,7 @@ def build_parser() -> argparse.ArgumentParser:
     up.add_argument("file", help="QGroundControl .plan or QGC WPL 110 .waypoints")
     up.add_argument("--target-system", type=int, default=1,
                     help="the companion's system id, the vehicle's (default: %(default)s)")
+    # 191 MAV_COMP_ID_ONBOARD_COMPUTER, typed in: parsing arguments imports no pymavlink
     up.add_argument("--target-component", type=int, default=191,
                     help="the companion's component id (default: %(default)s, "
                     "MAV_COMP_ID_ONBOARD_COMPUTER)")

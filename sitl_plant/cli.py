@@ -18,6 +18,8 @@ import dataclasses
 import signal
 import sys
 
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
 from offboard.config.controller import load_controller_config
 from offboard.config.faults import FAULT_SPEC_FORMS, parse_fault
 from offboard.mavlink import SigningConfig, TcpServerLink, UdpLink, load_signing_key
@@ -193,8 +195,8 @@ async def _run(args: argparse.Namespace) -> int:
 # -- benchmark --------------------------------------------------------------------------------
 
 BENCH_RATE_HZ = 250.0
-BENCH_MESSAGES = {"ATTITUDE_QUATERNION": 31, "LOCAL_POSITION_NED": 32, "HIGHRES_IMU": 105,
-                  "ODOMETRY": 331}
+BENCH_MESSAGES = {name: getattr(mavlink, f"MAVLINK_MSG_ID_{name}") for name in (
+    "ATTITUDE_QUATERNION", "LOCAL_POSITION_NED", "HIGHRES_IMU", "ODOMETRY")}
 BENCH_SPEEDS = (1.0, 5.0)
 
 
@@ -206,20 +208,21 @@ def bench_client(port: int, seconds: float) -> None:
     import socket
     import time
 
-    from pymavlink.dialects.v20 import ardupilotmega as mavlink
-
     from offboard.mavlink import FrameCodec
 
-    codec = FrameCodec(255, 190)
+    codec = FrameCodec(255, mavlink.MAV_COMP_ID_MISSIONPLANNER)
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
     sock.bind(("127.0.0.1", 0))
     sock.settimeout(0.1)
     target = ("127.0.0.1", port)
-    sock.sendto(codec.pack(mavlink.MAVLink_heartbeat_message(6, 8, 0, 0, 0, 3)), target)
+    sock.sendto(codec.pack(mavlink.MAVLink_heartbeat_message(
+        mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, mavlink.MAV_STATE_UNINIT,
+        3)), target)  # mavlink_version 3: a fixed value, no generated constant
     for msg_id in BENCH_MESSAGES.values():
         sock.sendto(codec.pack(mavlink.MAVLink_command_long_message(
-            1, 1, 511, 0, msg_id, 1e6 / BENCH_RATE_HZ, 0, 0, 0, 0, 0)), target)
+            1, 1, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, msg_id, 1e6 / BENCH_RATE_HZ,
+            0, 0, 0, 0, 0)), target)
     counts = dict.fromkeys(BENCH_MESSAGES, 0)
     start = time.monotonic() + 0.5
     end = start + seconds
@@ -253,7 +256,7 @@ async def _bench_run(args: argparse.Namespace, speed: float, seconds: float) -> 
     if ap.flavor is Flavor.ARDUPILOT:
         ap.set_mode(Mode.OFFBOARD)  # GUIDED: ArduPilot takes off only there
     ap.arm()
-    ap.command(22, (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 5.0))
+    ap.command(mavlink.MAV_CMD_NAV_TAKEOFF, (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 5.0))
     ap.run_for(6.0)
     server = MavlinkServer(ap, LinkConfig(("127.0.0.1", 0), ()), speed)
     _, port = await server.start()

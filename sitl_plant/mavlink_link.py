@@ -49,7 +49,6 @@ from offboard.control.rotation import q_rotate_inv
 from offboard.mavlink import Link, Peer, Scheme, SigningConfig, UdpLink, open_link, parse_url
 from offboard.mission.protocol import MissionProtocol, MissionResult, ProtocolConfig
 from sitl_plant.autopilot import (
-    CMD_DO_SET_MODE,
     HOME_ALT_AMSL_M,
     PLANT_DT_S,
     RESULT_ACCEPTED,
@@ -123,11 +122,9 @@ DEFAULT_RATES_HZ: dict[Flavor, dict[int, float]] = {
     Flavor.ARDUPILOT: {HEARTBEAT: 1.0},
 }
 
-CMD_SET_MESSAGE_INTERVAL = 511
-CMD_REQUEST_MESSAGE = 512
-CMD_REQUEST_AUTOPILOT_CAPABILITIES = 520
 # command -> how many leading params must be finite (the rest: NaN -> 0, param7 kept)
-_REQUIRED_PARAMS = {176: 2, 400: 1, 511: 2, 512: 1}
+_REQUIRED_PARAMS = {mavlink.MAV_CMD_DO_SET_MODE: 2, mavlink.MAV_CMD_COMPONENT_ARM_DISARM: 1,
+                    mavlink.MAV_CMD_SET_MESSAGE_INTERVAL: 2, mavlink.MAV_CMD_REQUEST_MESSAGE: 1}
 
 _SENSORS = (
     mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL
@@ -137,6 +134,10 @@ _SENSORS = (
     | mavlink.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL
     | mavlink.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS | mavlink.MAV_SYS_STATUS_AHRS
 )
+_IMU_UPDATED = (  # HIGHRES_IMU fields_updated: accelerometer and gyro
+    mavlink.HIGHRES_IMU_UPDATED_XACC | mavlink.HIGHRES_IMU_UPDATED_YACC
+    | mavlink.HIGHRES_IMU_UPDATED_ZACC | mavlink.HIGHRES_IMU_UPDATED_XGYRO
+    | mavlink.HIGHRES_IMU_UPDATED_YGYRO | mavlink.HIGHRES_IMU_UPDATED_ZGYRO)
 
 
 @dataclass(frozen=True)
@@ -423,7 +424,7 @@ class MavlinkServer:
                 result = self.ap.set_custom_mode(msg.custom_mode).result
             else:
                 result = RESULT_UNSUPPORTED
-            self._ack(link, msg, CMD_DO_SET_MODE, result)
+            self._ack(link, msg, mavlink.MAV_CMD_DO_SET_MODE, result)
         elif kind == "SET_ATTITUDE_TARGET":
             rates = (msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate)
             if not self.ap.set_attitude_target(msg.type_mask, rates, msg.thrust,
@@ -484,7 +485,7 @@ class MavlinkServer:
             # ones); these leading params are ids, flags or modes and must be numbers.
             return RESULT_DENIED
         p = tuple(0.0 if math.isnan(v) and i < 6 else v for i, v in enumerate(p))
-        if command == CMD_SET_MESSAGE_INTERVAL:
+        if command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
             msg_id, interval_us = int(p[0]), p[1]
             if msg_id not in STREAMABLE:
                 return RESULT_UNSUPPORTED
@@ -498,11 +499,11 @@ class MavlinkServer:
                 link.set_rate(msg_id, 1.0 / hz, self.ap.t_s, self.ap.telemetry_shared_phase)
                 self._next_due_min = self.ap.t_s
             return RESULT_ACCEPTED
-        if command == CMD_REQUEST_AUTOPILOT_CAPABILITIES or (
-                command == CMD_REQUEST_MESSAGE and int(p[0]) == AUTOPILOT_VERSION):
+        if command == mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES or (
+                command == mavlink.MAV_CMD_REQUEST_MESSAGE and int(p[0]) == AUTOPILOT_VERSION):
             self._after_ack.append(self._autopilot_version())
             return RESULT_ACCEPTED
-        if command == CMD_REQUEST_MESSAGE:
+        if command == mavlink.MAV_CMD_REQUEST_MESSAGE:
             msg_id = int(p[0])
             if msg_id not in STREAMABLE:
                 return RESULT_UNSUPPORTED
@@ -663,7 +664,7 @@ class MavlinkServer:
         ap = self.ap
         return mavlink.MAVLink_heartbeat_message(
             mavlink.MAV_TYPE_QUADROTOR, self._autopilot_type, ap.base_mode, ap.custom_mode,
-            ap.system_status, 3)
+            ap.system_status, 3)  # mavlink_version 3: a fixed value, no generated constant
 
     def _attitude_quaternion(self):
         m = self.ap.reported
@@ -680,7 +681,7 @@ class MavlinkServer:
         m = self.ap.reported
         return mavlink.MAVLink_highres_imu_message(
             self._t_us, *m.accel_body_m_s2, *m.gyro_rad_s, 0.0, 0.0, 0.0, 1013.25, 0.0,
-            -m.position_m[2], 25.0, 0b111111, 0)
+            -m.position_m[2], 25.0, _IMU_UPDATED, 0)
 
     def _odometry(self):
         m = self.ap.reported
@@ -721,7 +722,8 @@ class MavlinkServer:
         return mavlink.MAVLink_sys_status_message(*bits, 100, 16000, -1, 100, 0, 0, 0, 0, 0, 0)
 
     def _extended_sys_state(self):
-        return mavlink.MAVLink_extended_sys_state_message(0, self.ap.landed_state)
+        return mavlink.MAVLink_extended_sys_state_message(mavlink.MAV_VTOL_STATE_UNDEFINED,
+                                                          self.ap.landed_state)
 
     def _attitude(self):
         m = self.ap.reported

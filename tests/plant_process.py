@@ -31,6 +31,16 @@ outlier_probability = 0.0
 """
 
 
+PLANT_LATE_LIMIT_S = 0.1
+"""The late-tick limit of flights on the plant whose subject is not timing: the plant and
+the companion share this machine's two cores with the suite's other worker (and the host
+takes 10-40 % of them: steal time measured), and there the companion's median latency
+reached 20-80 ms, its worst 0.5 s, for seconds, while the plant, starved alike, flew on.
+The guard itself, at the inner loop's own limits, is tested by
+``test_a_computer_too_slow_to_fly_ends_in_the_autopilots_hold``; on real SITL the flights
+keep those limits."""
+
+
 EKF_DELAY = ("--ekf-delay-s", "2")
 """ArduPilot's EKF start-up, compressed from the measured 41.7 s: the companion's wait for
 the estimator runs in every ArduPilot end-to-end test."""
@@ -96,7 +106,8 @@ class Plant:
 
     def args(self, **kw) -> FlyArgs:
         return FlyArgs(f"udpin://127.0.0.1:{self.companion_port}", str(self.profile),
-                       log_dir=str(self.log_dir), configure=True, **kw)
+                       log_dir=str(self.log_dir), configure=True,
+                       **{"late_limit_s": PLANT_LATE_LIMIT_S, **kw})
 
     @property
     def url(self) -> str:

@@ -15,7 +15,6 @@ from pymavlink.dialects.v20 import common as mavlink
 pytest.importorskip("mavsdk")
 
 from offboard.companion.app import (
-    FlyArgs,
     controller_factory,
     fly,
     free_udp_port,
@@ -67,9 +66,7 @@ def flights(tmp_path_factory):
         tmp = tmp_path_factory.mktemp(backend)
         plant = Plant("px4", tmp)
         try:
-            out[backend] = _run(fly(FlyArgs(plant.url, str(plant.profile),
-                                            log_dir=str(plant.log_dir), configure=True,
-                                            backend=backend), log=plant.log))
+            out[backend] = _run(fly(plant.args(backend=backend), log=plant.log))
             out[backend]["log_tail"] = plant.lines[-3:]
         finally:
             plant.stop()
@@ -288,9 +285,7 @@ def test_mavsdk_backend_hands_arducopter_to_its_hold(tmp_path):
     plant = Plant("ardupilot", tmp_path)
     try:
         async def scenario():
-            task = asyncio.create_task(fly(FlyArgs(
-                plant.url, str(plant.profile), log_dir=str(plant.log_dir), configure=True,
-                backend="mavsdk"), log=plant.log))
+            task = asyncio.create_task(fly(plant.args(backend="mavsdk"), log=plant.log))
             await _when(plant, "phase track", task=task)
             os.kill(os.getpid(), signal.SIGINT)
             await _when(plant, "operator stop", task=task)

@@ -267,21 +267,21 @@ def test_serial_link_at_921600_flies_at_250_hz_and_57600_is_refused(tmp_path):
 
 
 def test_a_computer_too_slow_to_fly_ends_in_the_autopilots_hold(tmp_path, monkeypatch):
-    # GIVEN a companion whose every telemetry message is handled 60 ms after it arrived
-    #       (a computer too busy to keep up: twice the 30 ms of sample age at which an
+    # GIVEN a companion whose every telemetry message is handled 45 ms after it arrived
+    #       (a computer too busy to keep up: 1.5 x the 30 ms of sample age at which an
     #       unshaped inner loop is late, tick.LATE_LIMIT_S; the watchdog's 100 ms is not
-    #       reached: the messages keep coming)
+    #       reached: the messages keep coming, and 2 s of them pass before the guard acts)
     from offboard.companion.vehicle import VehicleSession
 
     handle = VehicleSession.handle
 
     def late(self, msg, rx_s=None):
-        asyncio.get_running_loop().call_later(0.06, handle, self, msg, rx_s)
+        asyncio.get_running_loop().call_later(0.045, handle, self, msg, rx_s)
 
     monkeypatch.setattr(VehicleSession, "handle", late)
     plant = Plant("px4", tmp_path)
     try:
-        s = _run(fly(plant.args(), log=plant.log))
+        s = _run(fly(plant.args(late_limit_s=None), log=plant.log))  # the guard's own
     finally:
         plant.stop()
     # THEN once in the air most ticks are late and the flight ends in FAILSAFE saying so:

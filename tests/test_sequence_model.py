@@ -44,7 +44,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from offboard.companion.app import FlyArgs, fly
 from offboard.companion.phases import ENDED, Phase, unexpected_steps
 from offboard.mavlink.dialect import Mode
-from tests.plant_process import FAST_LANDING_PARAMS
+from tests.plant_process import FAST_LANDING_PARAMS, PLANT_LATE_LIMIT_S
 from tests.virtual_time import InprocPlant, run
 
 PROFILE = """
@@ -189,7 +189,7 @@ async def _case(flavor: str, wait: str, event: str, tmp_path):
             loop.call_soon(_inject, event, script, presses, steps, task)
 
     args = FlyArgs(plant.url, str(profile), log_dir=str(tmp_path / "logs"), configure=True,
-                   startup_timeout_s=30.0, prime_s=0.3)
+                   startup_timeout_s=30.0, prime_s=0.3, late_limit_s=PLANT_LATE_LIMIT_S)
     task = loop.create_task(fly(args, log=log))
     await asyncio.sleep(3.0 if wait == "connect" else 0.05)  # the companion listens first
     if not task.done():  # (stopped while waiting for the autopilot: it never boots)

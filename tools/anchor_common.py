@@ -45,18 +45,13 @@ from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from offboard import metrics
 from offboard.companion.flight import FlightOptions
 from offboard.companion.inner_loop import ParamChange, restore_params
 from offboard.companion.readiness import PX4_READY_STATES, estimator_waits
-from offboard.companion.vehicle import (
-    MAV_COMP_ID_ONBOARD_COMPUTER,
-    CommandError,
-    ParamError,
-    VehicleSession,
-    texts_since,
-)
+from offboard.companion.vehicle import CommandError, ParamError, VehicleSession, texts_since
 from offboard.config.profile import Profile, load_profile
 from offboard.mavlink import make_link
 from offboard.mavlink.dialect import Flavor, Mode
@@ -542,7 +537,7 @@ async def fly(url: str, profile: Profile, anchors: Mapping[Flavor, AutopilotAnch
             link.accept_only(peer)  # as offboard fly: only the autopilot from now on
         f.on_message(msg, peer.last_rx_monotonic_s)
 
-    link = make_link(url, component_id=MAV_COMP_ID_ONBOARD_COMPUTER, on_message=on_message)
+    link = make_link(url, component_id=mavlink.MAV_COMP_ID_ONBOARD_COMPUTER, on_message=on_message)
     s = VehicleSession(link.send, tlog=tlog)
     f = Flight(s, stop or asyncio.Event(), log)
     s.on_state = f.on_state

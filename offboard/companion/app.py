@@ -21,6 +21,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
 from offboard.companion.flight import (
     PRE_ARM,
     TRACE_COLUMNS,
@@ -33,11 +35,7 @@ from offboard.companion.gcwatch import GcWatch
 from offboard.companion.ground import GroundCommands, GroundConfig
 from offboard.companion.inner_loop import InnerLoop, restore_params
 from offboard.companion.trace import TraceWriter
-from offboard.companion.vehicle import (
-    MAV_COMP_ID_ONBOARD_COMPUTER,
-    VehicleSession,
-    vehicle_frame,
-)
+from offboard.companion.vehicle import VehicleSession, vehicle_frame
 from offboard.config.airframe import Airframe, load_airframe
 from offboard.config.controller import profile_controller_config
 from offboard.config.profile import Profile, load_profile
@@ -74,6 +72,7 @@ class FlyArgs:
     system_id: int = 1
     signing_key: str | None = None
     prime_s: float = 1.2
+    late_limit_s: float | None = None  # FlightOptions.late_limit_s (None: the inner loop's)
     backend: str = "pymavlink"
     await_upload: bool = False  # fly the mission a ground station uploads, not the profile's
     mission_from_autopilot: bool = False  # fly the mission stored on the autopilot (QGC's)
@@ -174,10 +173,10 @@ async def fly(args: FlyArgs, log=print) -> dict[str, Any]:
 
             link = await _open_vehicle_link(
                 args.connect, args.startup_timeout_s, log, system_id=args.system_id,
-                component_id=MAV_COMP_ID_ONBOARD_COMPUTER, signing=signing,
+                component_id=mavlink.MAV_COMP_ID_ONBOARD_COMPUTER, signing=signing,
                 on_message=on_message)
             session = VehicleSession(link.send, tlog=tlog,
-                                     own_ids=(args.system_id, MAV_COMP_ID_ONBOARD_COMPUTER))
+                                     own_ids=(args.system_id, mavlink.MAV_COMP_ID_ONBOARD_COMPUTER))
             holder["s"] = session
             session.drain = link.drain
         session.start_heartbeat()
@@ -187,7 +186,7 @@ async def fly(args: FlyArgs, log=print) -> dict[str, Any]:
                     ground.handle(msg, peer, gcs_link.send)
 
             gcs_link = await open_link(args.gcs_connect, system_id=args.system_id,
-                                       component_id=MAV_COMP_ID_ONBOARD_COMPUTER,
+                                       component_id=mavlink.MAV_COMP_ID_ONBOARD_COMPUTER,
                                        signing=signing, on_message=on_gcs)
         trajectory = profile.trajectory
         if args.await_upload:
@@ -229,7 +228,7 @@ async def fly(args: FlyArgs, log=print) -> dict[str, Any]:
                           drag_given=airframe.drag_given,
                           connect_timeout_s=args.startup_timeout_s,
                           startup_timeout_s=args.startup_timeout_s, dry_run=args.dry_run,
-                          pilot_engaged=args.pilot_engaged,
+                          pilot_engaged=args.pilot_engaged, late_limit_s=args.late_limit_s,
                           stale_s=args.telemetry_timeout_s,
                           link_baud=_serial_baud(args.connect), link_signed=signing is not None,
                           imu_stale_s=2.0 * args.telemetry_timeout_s,
@@ -458,7 +457,8 @@ async def _autopilot_mission(args: FlyArgs, profile: Profile, link, holder: dict
     uploaded to it), read with the mission protocol (it is not changed) and made the
     trajectory to fly in the vehicle's frame; FlightError when it cannot be read or flown.
     ArduPilot's item 0 is its home; PX4 keeps no home item, so one is put first."""
-    from offboard.mission.plan_import import MAV_CMD_NAV_WAYPOINT, MAV_FRAME_GLOBAL_INT, MissionItem
+    from offboard.mission.plan_import import MissionItem
+    from offboard.mission.protocol import MissionResult
     from offboard.mission.server import FlightCheck
     from offboard.mission.upload import MissionClient, MissionError
 
@@ -476,7 +476,7 @@ async def _autopilot_mission(args: FlyArgs, profile: Profile, link, holder: dict
         except MissionError as exc:
             raise FlightError(Phase.CONNECT, f"the autopilot's mission: {exc}") from None
         if session.status.flavor is Flavor.PX4:
-            items = (MissionItem(0, MAV_FRAME_GLOBAL_INT, MAV_CMD_NAV_WAYPOINT),
+            items = (MissionItem(0, mavlink.MAV_FRAME_GLOBAL_INT, mavlink.MAV_CMD_NAV_WAYPOINT),
                      *(dataclasses.replace(it, seq=it.seq + 1) for it in items))
         log(f"the autopilot's mission: {len(items)} items read (it is not changed)")
         check = FlightCheck(profile.limits, profile.geofence, args.default_speed_m_s,
@@ -488,7 +488,7 @@ async def _autopilot_mission(args: FlyArgs, profile: Profile, link, holder: dict
                                   "come: the mission's waypoints cannot be placed")
             await asyncio.sleep(0.2)
         code, reason = check(items)
-        if code != 0:
+        if code != MissionResult.ACCEPTED:
             raise FlightError(Phase.CONNECT, f"the autopilot's mission cannot be flown: "
                               f"{reason}")
         return check.trajectory, len(items)

@@ -43,6 +43,8 @@ from __future__ import annotations
 import asyncio
 import math
 
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
 from offboard.companion.drag import TransferDrag
 from offboard.companion.phases import Phase
 from offboard.control.rotation import q_to_euler
@@ -52,8 +54,6 @@ from offboard.trajectory.hover import Hover
 from offboard.trajectory.transfer import Brake, Chain, Transfer
 from offboard.types import Reference, VehicleState
 
-MAV_LANDED_STATE_ON_GROUND = 1
-MAV_LANDED_STATE_IN_AIR = 2
 PILOT_LEGS = (Phase.TRANSFER, Phase.TRACK, Phase.HOVER)
 """Where a switch away is the pilot taking over (back to ENGAGE), when ``_pilot_leg``."""
 
@@ -80,7 +80,7 @@ class PilotEngaged:
         st = self.session.status
         if st.flavor is Flavor.ARDUPILOT:
             return None  # GUIDED needs no stream, and would take it (module docstring)
-        if not (st.armed and st.landed_state == MAV_LANDED_STATE_IN_AIR):
+        if not (st.armed and st.landed_state == mavlink.MAV_LANDED_STATE_IN_AIR):
             return (0.0, 0.0, 0.0), 0.0
         yaw = q_to_euler(state.attitude_q)[2]
         self.controller.reset()
@@ -218,7 +218,7 @@ class PilotEngaged:
                 self._enter(Phase.ABORTED, "operator stop while waiting for the pilot: "
                             "nothing commanded, the pilot has the vehicle")
                 return False
-            if st.landed_state == MAV_LANDED_STATE_ON_GROUND:  # a return's launch point
+            if st.landed_state == mavlink.MAV_LANDED_STATE_ON_GROUND:  # a return's launch point
                 state = s.intake.state()
                 if state is not None:
                     self._launch_m = state.position_m
@@ -226,7 +226,7 @@ class PilotEngaged:
                 switched_out, said_ground, said_stale = True, False, False
             elif switched_out:
                 now = self.clock()
-                if not (st.armed and st.landed_state == MAV_LANDED_STATE_IN_AIR):
+                if not (st.armed and st.landed_state == mavlink.MAV_LANDED_STATE_IN_AIR):
                     if not said_ground:
                         self.log(f"{self._our_mode_name()} on the ground (landed state "
                                  f"{st.landed_state}): the companion engages in the air "

@@ -37,6 +37,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
 from offboard.companion import link_budget
 from offboard.companion.drag import DragModel, TransferDrag, assumed_drag_n_s2_m2
 from offboard.companion.engage import PILOT_LEGS, PilotEngaged
@@ -75,15 +77,6 @@ from offboard.trajectory.retime import Retimed
 from offboard.trajectory.slowed import Slowed, ThrustEnvelope
 from offboard.trajectory.transfer import Brake, Chain, Transfer
 
-MSG_HEARTBEAT = 0
-MSG_LOCAL_POSITION_NED = 32
-MSG_ATTITUDE_QUATERNION = 31
-MSG_HIGHRES_IMU = 105
-MSG_EXTENDED_SYS_STATE = 245
-MSG_SYS_STATUS = 1
-MSG_GPS_RAW_INT = 24
-MSG_EKF_STATUS_REPORT = 193  # ArduPilot
-MSG_ESTIMATOR_STATUS = 230  # PX4
 HEALTH_RATE_HZ = 2.0
 MODE_WATCH_HZ = 10.0
 """HEARTBEAT asked at this rate (ArduPilot) so that a pilot's mode change is seen within
@@ -109,9 +102,9 @@ class FlightOptions:
     link_signed: bool = False  # (its frames carry a signature: 13 bytes more each)
     late_limit_s: float | None = None
     """A setpoint sent more than this (s) after its telemetry arrived is late (the
-    computer's own delay, the time in the socket included); when over half the ticks of the last
-    ``LATE_WINDOW`` are, the loop is too slow to fly: failsafe. None: from the inner loop
-    (``late_limit_s``: shaped or not)."""
+    computer's own delay, the time in the socket included); when over ``LATE_FRACTION`` of
+    the last ``LATE_WINDOW`` ticks are, the loop is too slow to fly: failsafe. None: from the
+    inner loop (``late_limit_s``: shaped or not)."""
     land_on_failsafe: bool = True
     configure: bool = False
     prime_s: float = 1.2
@@ -522,19 +515,24 @@ class FlightManager(OperatorCommands, PilotEngaged, ControlTick):
             if budget.stream_hz is None:
                 raise FlightError(Phase.CHECKS, budget.describe())
             stream_hz = budget.stream_hz
-        for msg_id in (MSG_LOCAL_POSITION_NED, MSG_ATTITUDE_QUATERNION, MSG_HIGHRES_IMU):
+        for msg_id in (mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
+                       mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION,
+                       mavlink.MAVLINK_MSG_ID_HIGHRES_IMU):
             await self._cmd(Phase.CHECKS, s.set_message_interval(msg_id, stream_hz))
-        await self._cmd(Phase.CHECKS, s.set_message_interval(MSG_EXTENDED_SYS_STATE, 5.0))
-        estimator = (MSG_EKF_STATUS_REPORT if s.status.flavor is Flavor.ARDUPILOT
-                     else MSG_ESTIMATOR_STATUS)
-        for msg_id in (MSG_SYS_STATUS, MSG_GPS_RAW_INT, estimator):
+        await self._cmd(Phase.CHECKS, s.set_message_interval(
+            mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 5.0))
+        estimator = (mavlink.MAVLINK_MSG_ID_EKF_STATUS_REPORT  # ArduPilot
+                     if s.status.flavor is Flavor.ARDUPILOT
+                     else mavlink.MAVLINK_MSG_ID_ESTIMATOR_STATUS)  # PX4
+        for msg_id in (mavlink.MAVLINK_MSG_ID_SYS_STATUS, mavlink.MAVLINK_MSG_ID_GPS_RAW_INT,
+                       estimator):
             try:  # health streams: used when the autopilot has them
                 await s.set_message_interval(msg_id, HEALTH_RATE_HZ)
             except CommandError as exc:
                 self.log(f"message {msg_id} not available ({exc}): not checked")
         if s.status.flavor is Flavor.ARDUPILOT:
             try:
-                await s.set_message_interval(MSG_HEARTBEAT, MODE_WATCH_HZ)
+                await s.set_message_interval(mavlink.MAVLINK_MSG_ID_HEARTBEAT, MODE_WATCH_HZ)
             except CommandError as exc:
                 self.log(f"HEARTBEAT at {MODE_WATCH_HZ:g} Hz refused ({exc}): a mode change "
                          "is seen within 1 s")

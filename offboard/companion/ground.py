@@ -31,16 +31,6 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from offboard.mission.server import statustext_messages
 
-MAV_COMP_ID_ONBOARD_COMPUTER = 191
-MAV_CMD_NAV_RETURN_TO_LAUNCH = 20
-MAV_CMD_NAV_LAND = 21
-MAV_CMD_DO_PAUSE_CONTINUE = 193
-MAV_RESULT_ACCEPTED = 0
-MAV_RESULT_TEMPORARILY_REJECTED = 1
-MAV_RESULT_DENIED = 2
-MAV_RESULT_UNSUPPORTED = 3
-MAV_SEVERITY_WARNING = 4
-MAV_SEVERITY_INFO = 6
 log = logging.getLogger(__name__)
 
 
@@ -84,11 +74,12 @@ class GroundCommands:
         if msg.get_type() not in ("COMMAND_LONG", "COMMAND_INT"):
             return False
         if (msg.target_system != self.config.system_id
-                or msg.target_component != MAV_COMP_ID_ONBOARD_COMPUTER):
+                or msg.target_component != mavlink.MAV_COMP_ID_ONBOARD_COMPUTER):
             return False
         reply = send or self.send
         result, text = self._execute(msg)
-        severity = MAV_SEVERITY_INFO if result == MAV_RESULT_ACCEPTED else MAV_SEVERITY_WARNING
+        severity = (mavlink.MAV_SEVERITY_INFO if result == mavlink.MAV_RESULT_ACCEPTED
+                    else mavlink.MAV_SEVERITY_WARNING)
         self.answered.append((msg.command, result, text))
         self.log_line(f"ground station {msg.get_srcSystem()}: command {msg.command}: {text}")
         self._chunk_id = self._chunk_id % 65535 + 1
@@ -104,25 +95,25 @@ class GroundCommands:
         handlers: dict[int, Callable[[], str]] = {}
         if self.pilot is not None:
             p = self.pilot
-            handlers = {MAV_CMD_NAV_LAND: p.ground_land,
-                        MAV_CMD_NAV_RETURN_TO_LAUNCH: p.ground_return}
-            if command == MAV_CMD_DO_PAUSE_CONTINUE:
+            handlers = {mavlink.MAV_CMD_NAV_LAND: p.ground_land,
+                        mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH: p.ground_return}
+            if command == mavlink.MAV_CMD_DO_PAUSE_CONTINUE:
                 if msg.param1 not in (0.0, 1.0):
-                    return MAV_RESULT_DENIED, (f"pause/continue: param1 = {msg.param1:g}, "
-                                               "must be 0 (pause) or 1 (continue)")
+                    return mavlink.MAV_RESULT_DENIED, (f"pause/continue: param1 = {msg.param1:g}, "
+                                                       "must be 0 (pause) or 1 (continue)")
                 handlers[command] = p.pause if msg.param1 == 0.0 else p.resume
-        if command not in (MAV_CMD_DO_PAUSE_CONTINUE, MAV_CMD_NAV_LAND,
-                           MAV_CMD_NAV_RETURN_TO_LAUNCH):
-            return MAV_RESULT_UNSUPPORTED, f"offboard: command {command} not supported"
+        if command not in (mavlink.MAV_CMD_DO_PAUSE_CONTINUE, mavlink.MAV_CMD_NAV_LAND,
+                           mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH):
+            return mavlink.MAV_RESULT_UNSUPPORTED, f"offboard: command {command} not supported"
         system = msg.get_srcSystem()
         if system not in self.config.allowed_systems:
-            return MAV_RESULT_DENIED, (f"offboard: command denied: system {system} is not an "
-                                       "allowed ground station")
+            return mavlink.MAV_RESULT_DENIED, (f"offboard: command denied: system {system} is "
+                                               "not an allowed ground station")
         if self.config.require_signed and not msg.get_signed():
-            return MAV_RESULT_DENIED, "offboard: command denied: unsigned message"
+            return mavlink.MAV_RESULT_DENIED, "offboard: command denied: unsigned message"
         if self.pilot is None:
-            return MAV_RESULT_TEMPORARILY_REJECTED, "offboard: no flight in progress"
+            return mavlink.MAV_RESULT_TEMPORARILY_REJECTED, "offboard: no flight in progress"
         try:
-            return MAV_RESULT_ACCEPTED, "offboard: " + handlers[command]()
+            return mavlink.MAV_RESULT_ACCEPTED, "offboard: " + handlers[command]()
         except Refused as exc:
-            return MAV_RESULT_TEMPORARILY_REJECTED, f"offboard: {exc}"
+            return mavlink.MAV_RESULT_TEMPORARILY_REJECTED, f"offboard: {exc}"

@@ -22,8 +22,9 @@ from dataclasses import dataclass
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 BITS_PER_BYTE = 10  # 8N1: a start and a stop bit per byte
-HEADER_CRC_B = 12  # MAVLink 2: 10 header bytes, 2 CRC
-SIGNATURE_B = 13
+CRC_B = 2  # MAVLink's X.25 checksum: 2 bytes, typed in (pymavlink names no constant for it)
+HEADER_CRC_B = mavlink.HEADER_LEN_V2 + CRC_B  # MAVLink 2: 10 header bytes, 2 CRC
+SIGNATURE_B = mavlink.MAVLINK_SIGNATURE_BLOCK_LEN
 SHARE = 0.8
 """Of the capacity each way, what the companion's streams may take (the autopilot's own
 default streams and retries need the rest)."""

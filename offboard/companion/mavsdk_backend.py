@@ -80,38 +80,28 @@ import threading
 import time
 from collections.abc import Callable
 
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
 from offboard.companion.telemetry import StreamStats, TelemetryIntake
-from offboard.companion.vehicle import (
-    MAV_CMD_COMPONENT_ARM_DISARM,
-    MAV_CMD_DO_SET_MODE,
-    MAV_CMD_RUN_PREARM_CHECKS,
-    MAV_CMD_SET_MESSAGE_INTERVAL,
-    MAV_COMP_ID_AUTOPILOT1,
-    MAV_RESULT_ACCEPTED,
-    STATUS_TEXTS_KEPT,
-    AutopilotStatus,
-    CommandError,
-    StatusText,
-)
+from offboard.companion.vehicle import STATUS_TEXTS_KEPT, AutopilotStatus, CommandError, StatusText
 from offboard.control.rotation import q_normalize
 from offboard.mavlink.dialect import Flavor, Mode, set_mode_params
 from offboard.types import Vec3, VehicleState
 
-MSG_LOCAL_POSITION_NED = 32
-MSG_ATTITUDE_QUATERNION = 31
-MSG_HIGHRES_IMU = 105
-MSG_EXTENDED_SYS_STATE = 245
-MAV_STATE_STANDBY = 3
 # Stream names as offboard.companion.telemetry tracks them: the MAVLink messages MAVSDK decodes.
 POSE = "LOCAL_POSITION_NED"
 ATTITUDE = "ATTITUDE_QUATERNION"
 IMU = "HIGHRES_IMU"
 # MAVSDK's StatusTextType names -> MAV_SEVERITY.
-_SEVERITY = {"EMERGENCY": 0, "ALERT": 1, "CRITICAL": 2, "ERROR": 3, "WARNING": 4, "NOTICE": 5,
-             "INFO": 6, "DEBUG": 7}
+_SEVERITY = {name: getattr(mavlink, f"MAV_SEVERITY_{name}") for name in (
+    "EMERGENCY", "ALERT", "CRITICAL", "ERROR", "WARNING", "NOTICE", "INFO", "DEBUG")}
 # MAV_RESULT codes (offboard.companion.vehicle.MAV_RESULT_NAMES) nearest to MAVSDK's result names.
-_RESULT_CODES = {"BUSY": 1, "COMMAND_DENIED": 2, "COMMAND_DENIED_LANDED_STATE_UNKNOWN": 2,
-                 "COMMAND_DENIED_NOT_LANDED": 2, "NO_SETPOINT_SET": 2, "UNSUPPORTED": 3,
+_RESULT_CODES = {"BUSY": mavlink.MAV_RESULT_TEMPORARILY_REJECTED,
+                 "COMMAND_DENIED": mavlink.MAV_RESULT_DENIED,
+                 "COMMAND_DENIED_LANDED_STATE_UNKNOWN": mavlink.MAV_RESULT_DENIED,
+                 "COMMAND_DENIED_NOT_LANDED": mavlink.MAV_RESULT_DENIED,
+                 "NO_SETPOINT_SET": mavlink.MAV_RESULT_DENIED,
+                 "UNSUPPORTED": mavlink.MAV_RESULT_UNSUPPORTED,
                  "TIMEOUT": None, "NO_SYSTEM": None, "CONNECTION_ERROR": None}
 
 
@@ -119,7 +109,8 @@ def _command_error(command: int, exc: Exception) -> CommandError:
     """CommandError for a MAVSDK error (``exc.result`` is MAVSDK's result enum)."""
     result = getattr(exc, "result", None)
     name = getattr(result, "name", str(exc))
-    return CommandError(command, _RESULT_CODES.get(name, 4), f"MAVSDK {name}")
+    return CommandError(command, _RESULT_CODES.get(name, mavlink.MAV_RESULT_FAILED),
+                        f"MAVSDK {name}")
 
 
 class MavsdkIntake(TelemetryIntake):
@@ -245,7 +236,7 @@ class MavsdkSession:
         # MAVSDK does not pass on HEARTBEAT system_status; first_autopilot has found a
         # running autopilot, so readiness waits on the local position (and whatever
         # health streams this backend can request: none).
-        self.status.system_status = MAV_STATE_STANDBY
+        self.status.system_status = mavlink.MAV_STATE_STANDBY
         self._tel, self._action, self._param = (Telemetry(self._raw), Action(self._raw),
                                                 Param(self._raw))
         self._subscribe()
@@ -320,7 +311,7 @@ class MavsdkSession:
         self.status.last_heartbeat_s = rx_s
 
     def _on_status_text(self, t, rx_s: float) -> None:
-        severity = _SEVERITY.get(getattr(t.type, "name", ""), 6)
+        severity = _SEVERITY.get(getattr(t.type, "name", ""), mavlink.MAV_SEVERITY_INFO)
         self.status_texts.append(StatusText(rx_s, severity, t.text.rstrip("\t ")))
         del self.status_texts[:-STATUS_TEXTS_KEPT]
 
@@ -335,7 +326,8 @@ class MavsdkSession:
 
     async def request_prearm_report(self) -> None:
         """MAVSDK has no call for MAV_CMD_RUN_PREARM_CHECKS: refused (UNSUPPORTED)."""
-        raise CommandError(MAV_CMD_RUN_PREARM_CHECKS, 3, "not available through MAVSDK")
+        raise CommandError(mavlink.MAV_CMD_RUN_PREARM_CHECKS, mavlink.MAV_RESULT_UNSUPPORTED,
+                           "not available through MAVSDK")
 
     def _on_landed_state(self, ls, _rx_s: float) -> None:
         self.status.landed_state = int(ls)
@@ -363,14 +355,14 @@ class MavsdkSession:
 
     async def set_message_interval(self, msg_id: int, rate_hz: float) -> None:
         tel = self._tel
-        setter = {MSG_LOCAL_POSITION_NED: tel.set_rate_position_velocity_ned,
-                  MSG_ATTITUDE_QUATERNION: tel.set_rate_attitude_quaternion,
-                  MSG_HIGHRES_IMU: tel.set_rate_imu,
-                  MSG_EXTENDED_SYS_STATE: tel.set_rate_landed_state}.get(msg_id)
+        setter = {mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: tel.set_rate_position_velocity_ned,
+                  mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: tel.set_rate_attitude_quaternion,
+                  mavlink.MAVLINK_MSG_ID_HIGHRES_IMU: tel.set_rate_imu,
+                  mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: tel.set_rate_landed_state}.get(msg_id)
         if setter is None:
-            raise CommandError(MAV_CMD_SET_MESSAGE_INTERVAL, 3,
+            raise CommandError(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAV_RESULT_UNSUPPORTED,
                                f"no MAVSDK telemetry rate for message {msg_id}")
-        await self._command(MAV_CMD_SET_MESSAGE_INTERVAL, setter, float(rate_hz))
+        await self._command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, setter, float(rate_hz))
 
     async def read_param(self, name: str) -> float:
         from mavsdk.plugins.param import ParamError, ParamResult
@@ -402,17 +394,18 @@ class MavsdkSession:
 
     async def arm(self, arm: bool = True) -> None:
         a = self._action
-        await self._command(MAV_CMD_COMPONENT_ARM_DISARM, a.arm if arm else a.disarm)
+        await self._command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, a.arm if arm else a.disarm)
         self.status.armed = arm  # from the ACK at once, as VehicleSession.arm
 
     async def set_mode(self, mode: Mode) -> None:
         if self.system is None:
-            raise CommandError(MAV_CMD_DO_SET_MODE, None, "autopilot not identified")
+            raise CommandError(mavlink.MAV_CMD_DO_SET_MODE, None, "autopilot not identified")
         if mode is Mode.OFFBOARD:
             off = self._off
             if off is None:
-                raise CommandError(MAV_CMD_DO_SET_MODE, 2, "MAVSDK NO_SETPOINT_SET")
-            await self._command(MAV_CMD_DO_SET_MODE, off.start)
+                raise CommandError(mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_RESULT_DENIED,
+                                   "MAVSDK NO_SETPOINT_SET")
+            await self._command(mavlink.MAV_CMD_DO_SET_MODE, off.start)
             return
         # Leaving offboard (failsafe hold, landing, ...): MAVSDK must not keep re-sending
         # the last setpoint, whatever the command's fate.
@@ -428,8 +421,9 @@ class MavsdkSession:
         action = {Mode.HOLD: a.hold, Mode.LAND: a.land, Mode.RTL: a.return_to_launch,
                   Mode.TAKEOFF: a.takeoff}.get(mode)
         if action is None:
-            raise CommandError(MAV_CMD_DO_SET_MODE, 3, f"MAVSDK has no action for {mode.value}")
-        await self._command(MAV_CMD_DO_SET_MODE, action)
+            raise CommandError(mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_RESULT_UNSUPPORTED,
+                               f"MAVSDK has no action for {mode.value}")
+        await self._command(mavlink.MAV_CMD_DO_SET_MODE, action)
 
     async def _set_mode_direct(self, mode: Mode) -> None:
         """MAV_CMD_DO_SET_MODE with this flavour's mode numbers (``set_mode_params``), sent
@@ -442,11 +436,11 @@ class MavsdkSession:
             self._direct = MavlinkDirect(self._raw)
         p1, p2, p3 = set_mode_params(self.status.flavor, mode)
         target = self.status.system_id
-        fields = {"target_system": target, "target_component": MAV_COMP_ID_AUTOPILOT1,
-                  "command": MAV_CMD_DO_SET_MODE, "confirmation": 0, "param1": p1,
+        fields = {"target_system": target, "target_component": mavlink.MAV_COMP_ID_AUTOPILOT1,
+                  "command": mavlink.MAV_CMD_DO_SET_MODE, "confirmation": 0, "param1": p1,
                   "param2": p2, "param3": p3, "param4": 0, "param5": 0, "param6": 0,
                   "param7": 0}
-        cmd = MavlinkMessage("COMMAND_LONG", 0, 0, target, MAV_COMP_ID_AUTOPILOT1,
+        cmd = MavlinkMessage("COMMAND_LONG", 0, 0, target, mavlink.MAV_COMP_ID_AUTOPILOT1,
                              json.dumps(fields))
         ack = None
 
@@ -454,10 +448,11 @@ class MavsdkSession:
             nonlocal ack
             ack = self._direct.send_command(cmd)
 
-        await self._command(MAV_CMD_DO_SET_MODE, send)
+        await self._command(mavlink.MAV_CMD_DO_SET_MODE, send)
         result = json.loads(ack.fields_json).get("result")
-        if result != MAV_RESULT_ACCEPTED:
-            raise CommandError(MAV_CMD_DO_SET_MODE, result, f"{mode.value} (MAVLink direct)")
+        if result != mavlink.MAV_RESULT_ACCEPTED:
+            raise CommandError(mavlink.MAV_CMD_DO_SET_MODE, result,
+                               f"{mode.value} (MAVLink direct)")
 
     # -- setpoints -------------------------------------------------------------------------------
 

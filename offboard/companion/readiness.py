@@ -35,40 +35,38 @@ Pure: the caller passes the session's status and the position's age.
 
 from __future__ import annotations
 
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
 from offboard.mavlink.dialect import Flavor, Mode
 
-MAV_STATE_UNINIT = 0
-MAV_STATE_BOOT = 1
-MAV_STATE_CALIBRATING = 2
-MAV_STATE_STANDBY = 3
-MAV_STATE_NAMES = {0: "UNINIT", 1: "BOOT", 2: "CALIBRATING", 3: "STANDBY", 4: "ACTIVE",
-                   5: "CRITICAL", 6: "EMERGENCY", 7: "POWEROFF", 8: "FLIGHT_TERMINATION"}
-PX4_READY_STATES = (3, 4, 5)  # STANDBY (checks pass), ACTIVE / CRITICAL (armed)
-PREARM_CHECK = 0x10000000  # MAV_SYS_STATUS_PREARM_CHECK
-SENSOR_GPS = 0x20  # MAV_SYS_STATUS_SENSOR_GPS
-GPS_FIX_3D = 3
+MAV_STATE_NAMES = {s: mavlink.enums["MAV_STATE"][s].name.removeprefix("MAV_STATE_")
+                   for s in range(mavlink.MAV_STATE_UNINIT, mavlink.MAV_STATE_ENUM_END)}
+PX4_READY_STATES = (  # STANDBY (checks pass), ACTIVE / CRITICAL (armed)
+    mavlink.MAV_STATE_STANDBY, mavlink.MAV_STATE_ACTIVE, mavlink.MAV_STATE_CRITICAL)
 POSITION_FRESH_S = 0.5
 
-# EKF_STATUS_FLAGS (ardupilotmega.xml) and ESTIMATOR_STATUS_FLAGS (common.xml) share the
-# low bits; they differ above 512.
-EST_ATTITUDE = 1
-EST_VELOCITY_HORIZ = 2
-EST_VELOCITY_VERT = 4
-EST_POS_HORIZ_REL = 8
-EST_POS_HORIZ_ABS = 16
-EST_POS_VERT_ABS = 32
-EST_CONST_POS_MODE = 128
-EST_PRED_POS_HORIZ_REL = 256
-_NEEDED_COMMON = {"attitude": EST_ATTITUDE, "horizontal velocity": EST_VELOCITY_HORIZ,
-                  "vertical velocity": EST_VELOCITY_VERT, "vertical position": EST_POS_VERT_ABS}
+# ArduPilot EKF_STATUS_FLAGS (ardupilotmega.xml), PX4 ESTIMATOR_STATUS_FLAGS (common.xml)
 _NEEDED = {
-    Flavor.ARDUPILOT: _NEEDED_COMMON,
-    Flavor.PX4: {**_NEEDED_COMMON, "horizontal aiding": EST_PRED_POS_HORIZ_REL},
+    Flavor.ARDUPILOT: {"attitude": mavlink.EKF_ATTITUDE,
+                       "horizontal velocity": mavlink.EKF_VELOCITY_HORIZ,
+                       "vertical velocity": mavlink.EKF_VELOCITY_VERT,
+                       "vertical position": mavlink.EKF_POS_VERT_ABS},
+    Flavor.PX4: {"attitude": mavlink.ESTIMATOR_ATTITUDE,
+                 "horizontal velocity": mavlink.ESTIMATOR_VELOCITY_HORIZ,
+                 "vertical velocity": mavlink.ESTIMATOR_VELOCITY_VERT,
+                 "vertical position": mavlink.ESTIMATOR_POS_VERT_ABS,
+                 "horizontal aiding": mavlink.ESTIMATOR_PRED_POS_HORIZ_REL},
+}
+_HORIZONTAL = {
+    Flavor.ARDUPILOT: mavlink.EKF_POS_HORIZ_REL | mavlink.EKF_POS_HORIZ_ABS,
+    Flavor.PX4: mavlink.ESTIMATOR_POS_HORIZ_REL | mavlink.ESTIMATOR_POS_HORIZ_ABS,
 }
 _BAD = {
-    Flavor.ARDUPILOT: {"constant-position mode": EST_CONST_POS_MODE,
-                       "uninitialized": 1024, "GPS glitch": 32768},
-    Flavor.PX4: {"GPS glitch": 1024, "accelerometer error": 2048},
+    Flavor.ARDUPILOT: {"constant-position mode": mavlink.EKF_CONST_POS_MODE,
+                       "uninitialized": mavlink.EKF_UNINITIALIZED,
+                       "GPS glitch": mavlink.EKF_GPS_GLITCHING},
+    Flavor.PX4: {"GPS glitch": mavlink.ESTIMATOR_GPS_GLITCH,
+                 "accelerometer error": mavlink.ESTIMATOR_ACCEL_ERROR},
 }
 _ESTIMATOR_MESSAGE = {Flavor.ARDUPILOT: "EKF_STATUS_REPORT", Flavor.PX4: "ESTIMATOR_STATUS"}
 
@@ -92,19 +90,20 @@ def estimator_waits(status, position_age_s: float) -> list[str]:
     LOCAL_POSITION_NED is (inf when none came)."""
     waits = []
     if status.flavor is Flavor.PX4:
-        if status.system_status == MAV_STATE_CALIBRATING:
+        if status.system_status == mavlink.MAV_STATE_CALIBRATING:
             waits.append("PX4 calibrating (HEARTBEAT system_status CALIBRATING)")
         elif status.system_status not in PX4_READY_STATES:
             waits.append("PX4 pre-flight checks failing (HEARTBEAT system_status "
                          f"{MAV_STATE_NAMES.get(status.system_status, status.system_status)})")
-    elif status.system_status in (0, MAV_STATE_BOOT, MAV_STATE_CALIBRATING):
+    elif status.system_status in (mavlink.MAV_STATE_UNINIT, mavlink.MAV_STATE_BOOT,
+                                  mavlink.MAV_STATE_CALIBRATING):
         waits.append(f"autopilot booting (HEARTBEAT system_status {status.system_status})")
     if not position_age_s <= POSITION_FRESH_S:
         waits.append("LOCAL_POSITION_NED (no local position estimate yet)")
     flags = status.estimator_flags
     if flags is not None and status.flavor in _BAD:
         missing = [name for name, bit in _NEEDED[status.flavor].items() if not flags & bit]
-        if not flags & (EST_POS_HORIZ_REL | EST_POS_HORIZ_ABS):
+        if not flags & _HORIZONTAL[status.flavor]:
             missing.append("horizontal position")
         bad = [name for name, bit in _BAD[status.flavor].items() if flags & bit]
         if missing or bad:
@@ -112,9 +111,11 @@ def estimator_waits(status, position_age_s: float) -> list[str]:
             waits.append(f"{_ESTIMATOR_MESSAGE[status.flavor]} flags {flags:#x}: {what}")
     present = status.sensors_present
     if present is not None:
-        if present & PREARM_CHECK and status.sensors_enabled & PREARM_CHECK \
-                and not status.sensors_health & PREARM_CHECK:
+        prearm = mavlink.MAV_SYS_STATUS_PREARM_CHECK
+        if present & prearm and status.sensors_enabled & prearm \
+                and not status.sensors_health & prearm:
             waits.append("SYS_STATUS pre-arm checks not passing")
-        if present & SENSOR_GPS and (status.gps_fix_type or 0) < GPS_FIX_3D:
+        if present & mavlink.MAV_SYS_STATUS_SENSOR_GPS \
+                and (status.gps_fix_type or 0) < mavlink.GPS_FIX_TYPE_3D_FIX:
             waits.append(f"GPS 3-D fix (GPS_RAW_INT fix_type {status.gps_fix_type})")
     return waits

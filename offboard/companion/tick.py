@@ -24,9 +24,18 @@ from offboard.companion.phases import Phase
 from offboard.control.rotation import q_body_z
 from offboard.types import VehicleState
 
-LATE_WINDOW = 125
-"""Ticks over which lateness is judged (0.5 s at 250 Hz): one pause (a garbage
-collection, a busy moment) makes a few late ticks, a computer too slow to fly makes most."""
+LATE_WINDOW = 500
+"""Ticks over which lateness is judged (2 s at 250 Hz): a pause or a busy moment (a
+garbage collection, another process starting: on a loaded 2-core machine half the ticks of
+0.5 s were late, and the flight flew on) makes some late ticks, a computer too slow to fly
+makes nearly all of them for seconds (the plant's ArduCopter quad with two CPU hogs beside
+the companion: the backlog grew from the take-off on, every tick late, and without the
+guard tilt 32-156 deg until the envelope guard ended it at 3 m of error, three runs of
+three)."""
+LATE_FRACTION = 0.8
+"""Late ticks, of the window, that end the flight: on a 2-core machine running the test
+suite's two workers beside it, flights that flew on had up to 85 % of a 0.5 s window and
+50-85 % of a 2 s one late (median latency 20-80 ms, PX4 flavour)."""
 LATE_LIMIT_SHAPED_S = 0.010
 """How long (s) after its telemetry arrived a setpoint may be sent before the tick is
 late (the kernel's arrival stamp on UDP: time spent waiting in the socket while this
@@ -184,15 +193,15 @@ class ControlTick:
 
     def _too_late(self, age_s: float) -> bool:
         """Count this tick's lateness (the time from its telemetry's arrival to the setpoint:
-        what this computer added to the loop's delay); when over half of
-        the last ``LATE_WINDOW`` ticks were late, stop streaming and fail safe (True)."""
+        what this computer added to the loop's delay); when over ``LATE_FRACTION`` of the
+        last ``LATE_WINDOW`` ticks were late, stop streaming and fail safe (True)."""
         window = self._late
         late = 1 if age_s > self._late_limit_s else 0
         if len(window) == LATE_WINDOW:
             self._late_count -= window[0]
         window.append(late)
         self._late_count += late
-        if len(window) < LATE_WINDOW or 2 * self._late_count <= LATE_WINDOW:
+        if len(window) < LATE_WINDOW or self._late_count <= LATE_FRACTION * LATE_WINDOW:
             return False
         self._streaming = False
         self._spawn(self._failsafe(

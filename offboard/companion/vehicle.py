@@ -27,43 +27,19 @@ from dataclasses import dataclass
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from offboard.companion.telemetry import TelemetryIntake
-from offboard.mavlink.dialect import (
-    MAV_MODE_FLAG_SAFETY_ARMED,
-    Flavor,
-    Mode,
-    decode_mode,
-    set_mode_params,
-)
+from offboard.mavlink.dialect import Flavor, Mode, decode_mode, set_mode_params
 from offboard.mavlink.events import px4_event_text
 from offboard.mavlink.tlog import TlogWriter
 from offboard.types import Vec3, VehicleState
 
-MAV_COMP_ID_AUTOPILOT1 = 1
-MAV_COMP_ID_ONBOARD_COMPUTER = 191
-MAV_TYPE_ONBOARD_CONTROLLER = 18
-MAV_AUTOPILOT_INVALID = 8
-MAV_STATE_ACTIVE = 4
-MAV_RESULT_ACCEPTED = 0
-MAV_RESULT_IN_PROGRESS = 5
-MAV_CMD_COMPONENT_ARM_DISARM = 400
-MAV_CMD_DO_SET_MODE = 176
-MAV_CMD_SET_MESSAGE_INTERVAL = 511
-MAV_PARAM_TYPE_INT32 = 6
-MAV_PARAM_TYPE_REAL32 = 9
-MAV_LANDED_STATE_ON_GROUND = 1
-# SET_ATTITUDE_TARGET type_mask: attitude ignored, body rates and thrust used (PX4
-# mavlink_receiver.cpp: rates when neither roll- nor pitch-rate ignore bit is set).
-ATTITUDE_IGNORE = 128
-
-MAV_RESULT_NAMES = {0: "ACCEPTED", 1: "TEMPORARILY_REJECTED", 2: "DENIED", 3: "UNSUPPORTED",
-                    4: "FAILED", 5: "IN_PROGRESS", 6: "CANCELLED"}
-
-
-MAV_CMD_REQUEST_MESSAGE = 512
-MAV_CMD_RUN_PREARM_CHECKS = 401
+MAV_RESULT_NAMES = {
+    mavlink.MAV_RESULT_ACCEPTED: "ACCEPTED",
+    mavlink.MAV_RESULT_TEMPORARILY_REJECTED: "TEMPORARILY_REJECTED",
+    mavlink.MAV_RESULT_DENIED: "DENIED", mavlink.MAV_RESULT_UNSUPPORTED: "UNSUPPORTED",
+    mavlink.MAV_RESULT_FAILED: "FAILED", mavlink.MAV_RESULT_IN_PROGRESS: "IN_PROGRESS",
+    6: "CANCELLED",  # MAV_RESULT_CANCELLED: not in pymavlink's dialects (2.4.50)
+}
 STATUS_TEXTS_KEPT = 200
-MSG_GPS_GLOBAL_ORIGIN = 49
-MSG_HOME_POSITION = 242
 
 
 def vehicle_frame(status: AutopilotStatus, position_ned_m=None):
@@ -85,7 +61,7 @@ def vehicle_frame(status: AutopilotStatus, position_ned_m=None):
         return None
     origin = GeoPoint(*status.origin)
     if (position_ned_m is not None and not status.armed
-            and status.landed_state == MAV_LANDED_STATE_ON_GROUND):
+            and status.landed_state == mavlink.MAV_LANDED_STATE_ON_GROUND):
         return LocalFrame(origin, ned_to_geodetic(*position_ned_m, origin))
     return LocalFrame(origin, GeoPoint(*status.home) if status.home else origin)
 
@@ -102,11 +78,8 @@ class StatusText:
     text: str
 
 
-MAV_SEVERITY_WARNING = 4
-
-
 def texts_since(texts: list[StatusText], since_s: float,
-                max_severity: int = MAV_SEVERITY_WARNING) -> list[str]:
+                max_severity: int = mavlink.MAV_SEVERITY_WARNING) -> list[str]:
     """The texts that arrived at or after ``since_s`` with severity up to ``max_severity``
     (WARNING and worse by default: PX4's "Preflight Fail: ..." and "Arming denied: ..."
     are CRITICAL), oldest first, duplicates dropped."""
@@ -141,9 +114,9 @@ class AutopilotStatus:
     custom_mode: int = 0
     mode: Mode | None = None
     armed: bool = False
-    landed_state: int = 0
+    landed_state: int = mavlink.MAV_LANDED_STATE_UNDEFINED
     last_heartbeat_s: float = -math.inf
-    system_status: int = 0  # HEARTBEAT MAV_STATE (1 BOOT, 3 STANDBY, 4 ACTIVE)
+    system_status: int = mavlink.MAV_STATE_UNINIT  # HEARTBEAT MAV_STATE
     sensors_present: int | None = None  # SYS_STATUS onboard_control_sensors_* bits
     sensors_enabled: int = 0
     sensors_health: int = 0
@@ -192,14 +165,15 @@ class VehicleSession:
         if st.flavor is not None and msg.get_srcSystem() != st.system_id:
             return  # another system routed onto this link: not the vehicle (tlog has it)
         if kind == "HEARTBEAT":
-            if src_comp == MAV_COMP_ID_AUTOPILOT1 and msg.type != MAV_TYPE_ONBOARD_CONTROLLER:
+            if (src_comp == mavlink.MAV_COMP_ID_AUTOPILOT1
+                    and msg.type != mavlink.MAV_TYPE_ONBOARD_CONTROLLER):
                 flavor = Flavor.from_heartbeat(msg.autopilot)
                 if flavor is not None:
                     st.flavor = flavor
                     st.system_id = msg.get_srcSystem()
                     st.custom_mode = msg.custom_mode
                     st.mode = decode_mode(flavor, msg.custom_mode)
-                    st.armed = bool(msg.base_mode & MAV_MODE_FLAG_SAFETY_ARMED)
+                    st.armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
                     st.last_heartbeat_s = rx_s
                     st.system_status = msg.system_status
         elif kind == "EXTENDED_SYS_STATE":
@@ -217,13 +191,13 @@ class VehicleSession:
         elif kind == "HOME_POSITION":
             st.home = (msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3)
         elif kind == "EVENT":
-            said = px4_event_text(msg) if src_comp == MAV_COMP_ID_AUTOPILOT1 else None
+            said = px4_event_text(msg) if src_comp == mavlink.MAV_COMP_ID_AUTOPILOT1 else None
             if said is not None:
                 self.status_texts.append(StatusText(rx_s, *said))
                 del self.status_texts[:-STATUS_TEXTS_KEPT]
         elif kind == "STATUSTEXT":
             text = msg.text if isinstance(msg.text, str) else msg.text.decode(errors="replace")
-            if msg.get_srcComponent() == MAV_COMP_ID_AUTOPILOT1:
+            if msg.get_srcComponent() == mavlink.MAV_COMP_ID_AUTOPILOT1:
                 self.status_texts.append(StatusText(rx_s, msg.severity,
                                                     text.rstrip("\x00").rstrip("\t ")))
                 del self.status_texts[:-STATUS_TEXTS_KEPT]
@@ -268,9 +242,9 @@ class VehicleSession:
         """Our own HEARTBEAT at 1 Hz as an onboard computer (until ``close``)."""
         async def beat() -> None:
             while True:
-                self.send(self.mav.heartbeat_encode(MAV_TYPE_ONBOARD_CONTROLLER,
-                                                    MAV_AUTOPILOT_INVALID, 0, 0,
-                                                    MAV_STATE_ACTIVE))
+                self.send(self.mav.heartbeat_encode(mavlink.MAV_TYPE_ONBOARD_CONTROLLER,
+                                                    mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
+                                                    mavlink.MAV_STATE_ACTIVE))
                 await asyncio.sleep(1.0)
 
         self._hb_task = asyncio.get_running_loop().create_task(beat())
@@ -282,7 +256,7 @@ class VehicleSession:
 
     @property
     def target(self) -> tuple[int, int]:
-        return self.status.system_id or 1, MAV_COMP_ID_AUTOPILOT1
+        return self.status.system_id or 1, mavlink.MAV_COMP_ID_AUTOPILOT1
 
     async def command(self, command: int, params: tuple[float, ...] = (), timeout_s: float = 1.0,
                       retries: int = 3, progress_timeout_s: float = 10.0) -> int:
@@ -320,14 +294,14 @@ class VehicleSession:
                 ack = await self.wait_for(is_ack, timeout_s)
             except TimeoutError:
                 continue
-            while ack.result == MAV_RESULT_IN_PROGRESS:
+            while ack.result == mavlink.MAV_RESULT_IN_PROGRESS:
                 try:
                     ack = await self.wait_for(is_ack, progress_timeout_s)
                 except TimeoutError:
-                    raise CommandError(command, MAV_RESULT_IN_PROGRESS,
+                    raise CommandError(command, mavlink.MAV_RESULT_IN_PROGRESS,
                                        f"in progress, no final ACK within "
                                        f"{progress_timeout_s:.0f} s") from None
-            if ack.result != MAV_RESULT_ACCEPTED:
+            if ack.result != mavlink.MAV_RESULT_ACCEPTED:
                 # The autopilot's reasons come as STATUSTEXT just before the ACK (PX4:
                 # "Preflight Fail: ...", then "Arming denied: ..."); a moment more for
                 # texts sent after it.
@@ -340,29 +314,30 @@ class VehicleSession:
     async def arm(self, arm: bool = True) -> None:
         """Arm or disarm; accepted, the armed state is taken from the ACK at once (the next
         HEARTBEAT, up to 1 s later, confirms it)."""
-        await self.command(MAV_CMD_COMPONENT_ARM_DISARM, (1.0 if arm else 0.0,))
+        await self.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, (1.0 if arm else 0.0,))
         self.status.armed = arm
 
     async def set_mode(self, mode: Mode) -> None:
         if self.status.flavor is None:
-            raise CommandError(MAV_CMD_DO_SET_MODE, None, "autopilot not identified")
-        await self.command(MAV_CMD_DO_SET_MODE, set_mode_params(self.status.flavor, mode))
+            raise CommandError(mavlink.MAV_CMD_DO_SET_MODE, None, "autopilot not identified")
+        await self.command(mavlink.MAV_CMD_DO_SET_MODE, set_mode_params(self.status.flavor, mode))
 
     async def set_message_interval(self, msg_id: int, rate_hz: float) -> None:
-        await self.command(MAV_CMD_SET_MESSAGE_INTERVAL, (float(msg_id), 1e6 / rate_hz))
+        await self.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, (float(msg_id), 1e6 / rate_hz))
 
     async def request_prearm_report(self) -> None:
         """MAV_CMD_RUN_PREARM_CHECKS: PX4 runs its health and arming checks and reports
         every failing one as STATUSTEXT ("Preflight Fail: ...", commander
         ``HealthAndArmingChecks::update(force_reporting)``). ArduPilot answers it too
         (its pre-arm failures as "PreArm: ..." texts)."""
-        await self.command(MAV_CMD_RUN_PREARM_CHECKS)
+        await self.command(mavlink.MAV_CMD_RUN_PREARM_CHECKS)
 
     async def request_origin(self) -> None:
         """Ask for GPS_GLOBAL_ORIGIN and HOME_POSITION (MAV_CMD_REQUEST_MESSAGE): the
         frame of LOCAL_POSITION_NED and of relative altitudes (``status.origin/home``)."""
-        for msg_id in (MSG_GPS_GLOBAL_ORIGIN, MSG_HOME_POSITION):
-            await self.command(MAV_CMD_REQUEST_MESSAGE, (float(msg_id),))
+        for msg_id in (mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN,
+                       mavlink.MAVLINK_MSG_ID_HOME_POSITION):
+            await self.command(mavlink.MAV_CMD_REQUEST_MESSAGE, (float(msg_id),))
 
     async def read_param(self, name: str, timeout_s: float = 1.0, retries: int = 3) -> float:
         sys_id, comp_id = self.target
@@ -381,7 +356,7 @@ class VehicleSession:
         """PARAM_SET until the autopilot echoes the parameter (PARAM_VALUE), re-sent up to
         ``retries`` times; returns the value it now has. ParamError when it kept another
         value (out of range, read-only), TimeoutError when it never answered."""
-        ptype = MAV_PARAM_TYPE_INT32 if integer else MAV_PARAM_TYPE_REAL32
+        ptype = mavlink.MAV_PARAM_TYPE_INT32 if integer else mavlink.MAV_PARAM_TYPE_REAL32
         wire = self._encode_param(value, ptype)
         sys_id, comp_id = self.target
         for _ in range(retries):
@@ -400,20 +375,23 @@ class VehicleSession:
 
     def _decode_param(self, value: float, ptype: int) -> float:
         # PX4 sends integers byte-wise in the float field; ArduPilot casts them.
-        if ptype == MAV_PARAM_TYPE_INT32 and self.status.flavor is Flavor.PX4:
+        if ptype == mavlink.MAV_PARAM_TYPE_INT32 and self.status.flavor is Flavor.PX4:
             return float(struct.unpack("<i", struct.pack("<f", value))[0])
         return float(value)
 
     def _encode_param(self, value: float, ptype: int) -> float:
-        if ptype == MAV_PARAM_TYPE_INT32 and self.status.flavor is Flavor.PX4:
+        if ptype == mavlink.MAV_PARAM_TYPE_INT32 and self.status.flavor is Flavor.PX4:
             return struct.unpack("<f", struct.pack("<i", int(round(value))))[0]
         return float(value)
 
     def send_rates_thrust(self, time_boot_ms: int, rates_rad_s: Vec3, thrust: float) -> None:
         """SET_ATTITUDE_TARGET with body rates + collective thrust, attitude ignored."""
         sys_id, comp_id = self.target
+        # type_mask: attitude ignored, body rates and thrust used (PX4 mavlink_receiver.cpp:
+        # rates when neither roll- nor pitch-rate ignore bit is set)
         self.send(self.mav.set_attitude_target_encode(
-            time_boot_ms & 0xFFFFFFFF, sys_id, comp_id, ATTITUDE_IGNORE, [1.0, 0.0, 0.0, 0.0],
+            time_boot_ms & 0xFFFFFFFF, sys_id, comp_id,
+            mavlink.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE, [1.0, 0.0, 0.0, 0.0],
             rates_rad_s[0], rates_rad_s[1], rates_rad_s[2], thrust))
 
 

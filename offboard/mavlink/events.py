@@ -22,6 +22,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from offboard.mavlink.px4_events import ENUM_TYPES, EVENTS
 
+# EVENT is in MAVLink's common.xml but not in pymavlink 2.4.x's dialects: typed in here.
 MAVLINK_MSG_ID_EVENT = 410
 EVENT_CRC_EXTRA = 160
 PX4_COMPONENT_NAMESPACE = 1  # PX4's events: id >> 24 == 1 (events::ID)

@@ -39,6 +39,8 @@ import time
 from collections.abc import Callable, Sequence
 from typing import Any, NamedTuple
 
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
 from offboard.mavlink.codec import FrameCodec, LinkCounters, SigningConfig
 from offboard.mavlink.url import LinkUrl, LinkUrlError, Scheme, parse_url
 
@@ -47,12 +49,11 @@ MessageHandler = Callable[[Any, "Peer"], None]
 PeerHandler = Callable[["Peer"], None]
 
 DEFAULT_SYSTEM_ID = 255  # a ground station / companion until told otherwise
-DEFAULT_COMPONENT_ID = 191  # MAV_COMP_ID_ONBOARD_COMPUTER
+DEFAULT_COMPONENT_ID = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER
 MAX_WRITE_BUFFER_B = 1 << 20  # a stream peer that does not read loses messages, not memory
 RELOCK_SILENCE_S = 0.05
 """The accepted peer silent this long (s; an autopilot streams at 100-250 Hz) before
 another address may take its place (``Link.accept_only``)."""
-MSG_ID_HEARTBEAT = 0
 MAX_UDP_PEERS = 32  # udpin: the least recently heard learnt peer is forgotten beyond this
 CONNECT_TIMEOUT_S = 5.0
 MAX_DATAGRAM_B = 65535
@@ -185,7 +186,7 @@ class Link:
     def _holds_identity(self, msgs: list) -> bool:
         """A HEARTBEAT of the accepted identity among ``msgs``, signed if the link signs
         (one that lets unsigned HEARTBEATs in must not let them move the lock)."""
-        return any(m.get_msgId() == MSG_ID_HEARTBEAT
+        return any(m.get_msgId() == mavlink.MAVLINK_MSG_ID_HEARTBEAT
                    and (m.get_srcSystem(), m.get_srcComponent()) == self._identity
                    and (self.signing is None or m.get_signed())
                    for m in msgs)

@@ -43,48 +43,33 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
 from offboard.config.schema import ConfigError
 
-# MAV_FRAME (common.xml)
-MAV_FRAME_GLOBAL = 0
-MAV_FRAME_LOCAL_NED = 1
-MAV_FRAME_MISSION = 2
-MAV_FRAME_GLOBAL_RELATIVE_ALT = 3
-MAV_FRAME_LOCAL_ENU = 4
-MAV_FRAME_GLOBAL_INT = 5
-MAV_FRAME_GLOBAL_RELATIVE_ALT_INT = 6
-MAV_FRAME_LOCAL_OFFSET_NED = 7
-MAV_FRAME_BODY_NED = 8
-MAV_FRAME_BODY_OFFSET_NED = 9
-MAV_FRAME_GLOBAL_TERRAIN_ALT = 10
-MAV_FRAME_GLOBAL_TERRAIN_ALT_INT = 11
+GLOBAL_FRAMES = frozenset({
+    mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT, mavlink.MAV_FRAME_GLOBAL_INT,
+    mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT,
+    mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT})
+RELATIVE_ALT_FRAMES = frozenset({mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT,
+                                 mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT})
+ABSOLUTE_ALT_FRAMES = frozenset({mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_FRAME_GLOBAL_INT})
+TERRAIN_FRAMES = frozenset({mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT,
+                            mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT})
+LOCAL_FRAMES = frozenset({
+    mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_LOCAL_ENU, mavlink.MAV_FRAME_LOCAL_OFFSET_NED,
+    mavlink.MAV_FRAME_BODY_NED, mavlink.MAV_FRAME_BODY_OFFSET_NED})
+KNOWN_FRAMES = GLOBAL_FRAMES | LOCAL_FRAMES | {mavlink.MAV_FRAME_MISSION}
+FRAME_NAMES = {f: mavlink.enums["MAV_FRAME"][f].name.removeprefix("MAV_FRAME_")
+               for f in sorted(KNOWN_FRAMES | TERRAIN_FRAMES)}
 
-GLOBAL_FRAMES = frozenset({MAV_FRAME_GLOBAL, MAV_FRAME_GLOBAL_RELATIVE_ALT, MAV_FRAME_GLOBAL_INT,
-                           MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, MAV_FRAME_GLOBAL_TERRAIN_ALT,
-                           MAV_FRAME_GLOBAL_TERRAIN_ALT_INT})
-RELATIVE_ALT_FRAMES = frozenset({MAV_FRAME_GLOBAL_RELATIVE_ALT, MAV_FRAME_GLOBAL_RELATIVE_ALT_INT})
-ABSOLUTE_ALT_FRAMES = frozenset({MAV_FRAME_GLOBAL, MAV_FRAME_GLOBAL_INT})
-TERRAIN_FRAMES = frozenset({MAV_FRAME_GLOBAL_TERRAIN_ALT, MAV_FRAME_GLOBAL_TERRAIN_ALT_INT})
-LOCAL_FRAMES = frozenset({MAV_FRAME_LOCAL_NED, MAV_FRAME_LOCAL_ENU, MAV_FRAME_LOCAL_OFFSET_NED,
-                          MAV_FRAME_BODY_NED, MAV_FRAME_BODY_OFFSET_NED})
-KNOWN_FRAMES = GLOBAL_FRAMES | LOCAL_FRAMES | {MAV_FRAME_MISSION}
-FRAME_NAMES = {0: "GLOBAL", 1: "LOCAL_NED", 2: "MISSION", 3: "GLOBAL_RELATIVE_ALT", 4: "LOCAL_ENU",
-               5: "GLOBAL_INT", 6: "GLOBAL_RELATIVE_ALT_INT", 7: "LOCAL_OFFSET_NED",
-               8: "BODY_NED", 9: "BODY_OFFSET_NED", 10: "GLOBAL_TERRAIN_ALT",
-               11: "GLOBAL_TERRAIN_ALT_INT"}
-
-# MAV_CMD (common.xml)
-MAV_CMD_NAV_WAYPOINT = 16
-MAV_CMD_NAV_LOITER_UNLIM = 17
-MAV_CMD_NAV_RETURN_TO_LAUNCH = 20
-MAV_CMD_NAV_LAND = 21
-MAV_CMD_NAV_TAKEOFF = 22
-MAV_CMD_DO_CHANGE_SPEED = 178
-MAV_CMD_NAV_LAST = 95  # NAV commands (with a location) are below this
-COMMAND_NAMES = {16: "NAV_WAYPOINT", 17: "NAV_LOITER_UNLIM", 20: "NAV_RETURN_TO_LAUNCH",
-                 21: "NAV_LAND", 22: "NAV_TAKEOFF", 178: "DO_CHANGE_SPEED"}
-SUPPORTED_COMMANDS = frozenset({MAV_CMD_NAV_WAYPOINT, MAV_CMD_NAV_TAKEOFF, MAV_CMD_NAV_LAND,
-                                MAV_CMD_NAV_RETURN_TO_LAUNCH, MAV_CMD_DO_CHANGE_SPEED})
+COMMAND_NAMES = {c: mavlink.enums["MAV_CMD"][c].name.removeprefix("MAV_CMD_") for c in (
+    mavlink.MAV_CMD_NAV_WAYPOINT, mavlink.MAV_CMD_NAV_LOITER_UNLIM,
+    mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH, mavlink.MAV_CMD_NAV_LAND, mavlink.MAV_CMD_NAV_TAKEOFF,
+    mavlink.MAV_CMD_DO_CHANGE_SPEED)}
+SUPPORTED_COMMANDS = frozenset({
+    mavlink.MAV_CMD_NAV_WAYPOINT, mavlink.MAV_CMD_NAV_TAKEOFF, mavlink.MAV_CMD_NAV_LAND,
+    mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH, mavlink.MAV_CMD_DO_CHANGE_SPEED})
 """Commands :func:`to_ned` turns into a path; other items are carried but refused there."""
 
 DEG_E7 = 1e7  # global x/y in MISSION_ITEM_INT: degrees * 1e7
@@ -116,11 +101,11 @@ class MissionItem:
     x: int = 0
     y: int = 0
     z: float = 0.0
-    mission_type: int = 0
+    mission_type: int = mavlink.MAV_MISSION_TYPE_MISSION
 
     @property
     def has_location(self) -> bool:
-        return self.command < MAV_CMD_NAV_LAST
+        return self.command < mavlink.MAV_CMD_NAV_LAST
 
     @property
     def is_global(self) -> bool:
@@ -145,18 +130,18 @@ class MissionItem:
 
 def encode_xy(frame: int, command: int, x: float, y: float) -> tuple[int, int]:
     """File/MISSION_ITEM values (degrees or metres) into MISSION_ITEM_INT's int32 x, y."""
-    if command < MAV_CMD_NAV_LAST and frame in GLOBAL_FRAMES:
+    if command < mavlink.MAV_CMD_NAV_LAST and frame in GLOBAL_FRAMES:
         return round(x * DEG_E7), round(y * DEG_E7)
-    if command < MAV_CMD_NAV_LAST and frame in LOCAL_FRAMES:
+    if command < mavlink.MAV_CMD_NAV_LAST and frame in LOCAL_FRAMES:
         return round(x * LOCAL_E4), round(y * LOCAL_E4)
     return int(x), int(y)
 
 
 def decode_xy(frame: int, command: int, x: int, y: int) -> tuple[float, float]:
     """Inverse of :func:`encode_xy`."""
-    if command < MAV_CMD_NAV_LAST and frame in GLOBAL_FRAMES:
+    if command < mavlink.MAV_CMD_NAV_LAST and frame in GLOBAL_FRAMES:
         return x / DEG_E7, y / DEG_E7
-    if command < MAV_CMD_NAV_LAST and frame in LOCAL_FRAMES:
+    if command < mavlink.MAV_CMD_NAV_LAST and frame in LOCAL_FRAMES:
         return x / LOCAL_E4, y / LOCAL_E4
     return float(x), float(y)
 
@@ -198,7 +183,7 @@ class Waypoint:
     down_m: float
     speed_m_s: float | None
     seq: int
-    command: int = MAV_CMD_NAV_WAYPOINT
+    command: int = mavlink.MAV_CMD_NAV_WAYPOINT
 
 
 @dataclass(frozen=True, slots=True)
@@ -280,7 +265,7 @@ def to_ned(items: Sequence[MissionItem], home: GeoPoint | None = None,
             raise PlanError(file, f"{where}: command {name} is not supported (supported: "
                             + ", ".join(COMMAND_NAMES[c] for c in sorted(SUPPORTED_COMMANDS))
                             + ")", f"{where}.command")
-        if item.command == MAV_CMD_DO_CHANGE_SPEED:
+        if item.command == mavlink.MAV_CMD_DO_CHANGE_SPEED:
             value = item.param2
             if value == -2.0:
                 speed = None
@@ -292,11 +277,11 @@ def to_ned(items: Sequence[MissionItem], home: GeoPoint | None = None,
             else:
                 speed = value
             continue
-        if item.command == MAV_CMD_NAV_RETURN_TO_LAUNCH:
+        if item.command == mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH:
             position = (start[0], start[1], position[2])
         else:
             position = _item_ned(item, origin, home_alt, position, file)
-            if item.command == MAV_CMD_NAV_LAND:
+            if item.command == mavlink.MAV_CMD_NAV_LAND:
                 position = (position[0], position[1], start[2])
         points.append(Waypoint(*position, speed, item.seq, item.command))
     return NedPath(home, tuple(points))
@@ -317,7 +302,7 @@ def trajectory_spec(path: NedPath, default_speed_m_s: float, yaw_mode: str = "ve
     speeds: list[float] = []
     for w in path.waypoints[1:]:
         p = (w.north_m, w.east_m, w.down_m)
-        if w.command == MAV_CMD_NAV_LAND and points:
+        if w.command == mavlink.MAV_CMD_NAV_LAND and points:
             p = (w.north_m, w.east_m, points[-1][2])
         if points and math.dist(points[-1], p) < 1e-3:
             continue
@@ -343,15 +328,16 @@ def _item_ned(item: MissionItem, origin: GeoPoint, home_alt_amsl_m: float,
               previous: tuple[float, float, float], file: str) -> tuple[float, float, float]:
     """NED of ``item`` relative to ``origin``; relative altitudes above ``home_alt_amsl_m``."""
     where = f"item {item.seq}"
-    if item.frame in TERRAIN_FRAMES or item.frame not in GLOBAL_FRAMES | {MAV_FRAME_LOCAL_NED}:
+    if item.frame in TERRAIN_FRAMES or \
+            item.frame not in GLOBAL_FRAMES | {mavlink.MAV_FRAME_LOCAL_NED}:
         raise PlanError(file, f"{where}: frame {FRAME_NAMES.get(item.frame, item.frame)} is not "
                         "supported (global, relative-altitude or LOCAL_NED frames)",
                         f"{where}.frame")
-    if item.frame == MAV_FRAME_LOCAL_NED:
+    if item.frame == mavlink.MAV_FRAME_LOCAL_NED:
         x, y = decode_xy(item.frame, item.command, item.x, item.y)
         return x, y, item.z
     if item.x == 0 and item.y == 0:
-        if item.command != MAV_CMD_NAV_TAKEOFF:
+        if item.command != mavlink.MAV_CMD_NAV_TAKEOFF:
             raise PlanError(file, f"{where}: missing coordinates (latitude and longitude are 0)",
                             f"{where}.x")
         north, east = previous[0], previous[1]  # vertical takeoff from where it is
@@ -461,8 +447,9 @@ def parse_plan(text: str, file: str = "<plan>") -> Mission:
     _check_position(file, f"{where}", (lat, lon, alt), True, (f"{where}[0]", f"{where}[1]",
                                                                f"{where}[2]"))
     home = GeoPoint(lat, lon, alt)
-    items = [MissionItem(0, MAV_FRAME_GLOBAL, MAV_CMD_NAV_WAYPOINT, 0, 1, 0.0, 0.0, 0.0, 0.0,
-                         *encode_xy(MAV_FRAME_GLOBAL, MAV_CMD_NAV_WAYPOINT, lat, lon), alt)]
+    home_item = (mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_CMD_NAV_WAYPOINT)
+    items = [MissionItem(0, *home_item, 0, 1, 0.0, 0.0, 0.0, 0.0,
+                         *encode_xy(*home_item, lat, lon), alt)]
     raw_items = mission.get("items")
     if not isinstance(raw_items, list) or not raw_items:
         raise PlanError(file, "mission.items must be a non-empty list", "mission.items")
@@ -507,9 +494,9 @@ def _make_item(file: str, where: str, seq: int, *, frame: int, command: int,
     if not 0 <= command <= 65535:
         raise PlanError(file, f"{where}: command {command} is out of range (0 .. 65535)",
                         f"{where}.command")
-    has_location = command < MAV_CMD_NAV_LAST
+    has_location = command < mavlink.MAV_CMD_NAV_LAST
     if has_location and frame in GLOBAL_FRAMES:
-        _check_position(file, where, position, command != MAV_CMD_NAV_TAKEOFF, names)
+        _check_position(file, where, position, command != mavlink.MAV_CMD_NAV_TAKEOFF, names)
     x, y = encode_xy(frame, command, position[0], position[1])
     if not (-2**31 <= x < 2**31 and -2**31 <= y < 2**31):
         raise PlanError(file, f"{where}: x/y out of the int32 range", names[0])

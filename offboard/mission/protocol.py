@@ -62,10 +62,11 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from offboard.mission.plan_import import MissionItem, encode_xy
 
-MAV_MISSION_TYPE_MISSION = 0
-MAV_MISSION_TYPE_FENCE = 1
-MAV_MISSION_TYPE_RALLY = 2
-MAV_MISSION_TYPE_ALL = 255
+# re-exported: the mission modules and their tests use these names
+MAV_MISSION_TYPE_MISSION = mavlink.MAV_MISSION_TYPE_MISSION
+MAV_MISSION_TYPE_FENCE = mavlink.MAV_MISSION_TYPE_FENCE
+MAV_MISSION_TYPE_RALLY = mavlink.MAV_MISSION_TYPE_RALLY
+MAV_MISSION_TYPE_ALL = mavlink.MAV_MISSION_TYPE_ALL
 TYPE_NAMES = {MAV_MISSION_TYPE_MISSION: "mission", MAV_MISSION_TYPE_FENCE: "fence",
               MAV_MISSION_TYPE_RALLY: "rally"}
 SERVED = frozenset({"MISSION_COUNT", "MISSION_ITEM_INT", "MISSION_ITEM", "MISSION_ACK",
@@ -78,22 +79,22 @@ log = logging.getLogger(__name__)
 class MissionResult(IntEnum):
     """MAV_MISSION_RESULT (common.xml)."""
 
-    ACCEPTED = 0
-    ERROR = 1
-    UNSUPPORTED_FRAME = 2
-    UNSUPPORTED = 3
-    NO_SPACE = 4
-    INVALID = 5
-    INVALID_PARAM1 = 6
-    INVALID_PARAM2 = 7
-    INVALID_PARAM3 = 8
-    INVALID_PARAM4 = 9
-    INVALID_PARAM5_X = 10
-    INVALID_PARAM6_Y = 11
-    INVALID_PARAM7 = 12
-    INVALID_SEQUENCE = 13
-    DENIED = 14
-    OPERATION_CANCELLED = 15
+    ACCEPTED = mavlink.MAV_MISSION_ACCEPTED
+    ERROR = mavlink.MAV_MISSION_ERROR
+    UNSUPPORTED_FRAME = mavlink.MAV_MISSION_UNSUPPORTED_FRAME
+    UNSUPPORTED = mavlink.MAV_MISSION_UNSUPPORTED
+    NO_SPACE = mavlink.MAV_MISSION_NO_SPACE
+    INVALID = mavlink.MAV_MISSION_INVALID
+    INVALID_PARAM1 = mavlink.MAV_MISSION_INVALID_PARAM1
+    INVALID_PARAM2 = mavlink.MAV_MISSION_INVALID_PARAM2
+    INVALID_PARAM3 = mavlink.MAV_MISSION_INVALID_PARAM3
+    INVALID_PARAM4 = mavlink.MAV_MISSION_INVALID_PARAM4
+    INVALID_PARAM5_X = mavlink.MAV_MISSION_INVALID_PARAM5_X
+    INVALID_PARAM6_Y = mavlink.MAV_MISSION_INVALID_PARAM6_Y
+    INVALID_PARAM7 = mavlink.MAV_MISSION_INVALID_PARAM7
+    INVALID_SEQUENCE = mavlink.MAV_MISSION_INVALID_SEQUENCE
+    DENIED = mavlink.MAV_MISSION_DENIED
+    OPERATION_CANCELLED = mavlink.MAV_MISSION_OPERATION_CANCELLED
 
     @classmethod
     def name_of(cls, code: int) -> str:
@@ -124,7 +125,7 @@ def item_from_message(msg: Any) -> MissionItem:
         x, y = int(msg.x), int(msg.y)
     return MissionItem(msg.seq, msg.frame, msg.command, msg.current, msg.autocontinue,
                        msg.param1, msg.param2, msg.param3, msg.param4, x, y, msg.z,
-                       getattr(msg, "mission_type", 0))
+                       getattr(msg, "mission_type", MAV_MISSION_TYPE_MISSION))
 
 
 def item_to_message(item: MissionItem, target_system: int, target_component: int):

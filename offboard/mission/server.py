@@ -60,14 +60,7 @@ from offboard.mission.protocol import (
     Validator,
 )
 
-MAV_COMP_ID_ONBOARD_COMPUTER = 191
-MAV_CMD_MISSION_START = 300
-MAV_RESULT_ACCEPTED = 0
-MAV_RESULT_DENIED = 2
-MAV_SEVERITY_ERROR = 3
-MAV_SEVERITY_WARNING = 4
-MAV_SEVERITY_INFO = 6
-STATUSTEXT_LEN = 50
+STATUSTEXT_LEN = 50  # STATUSTEXT.text is char[50]: a field length, no generated constant
 GCS_SYSTEM_ID = 255  # QGC's and MAVProxy's default system id
 log = logging.getLogger(__name__)
 
@@ -80,7 +73,7 @@ class MissionServerConfig:
     """How the companion serves missions (times in s)."""
 
     system_id: int = 1  # the vehicle's system id (ours, as the companion)
-    component_id: int = MAV_COMP_ID_ONBOARD_COMPUTER
+    component_id: int = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER
     allowed_systems: frozenset[int] = frozenset({GCS_SYSTEM_ID})  # ground stations
     require_signed: bool = False  # only signed MAVLink 2 frames may change the mission
     allow_upload_in_flight: bool = False
@@ -341,7 +334,7 @@ class MissionServer:
         if (getattr(msg, "target_system", None) != self.config.system_id
                 or getattr(msg, "target_component", None) != self.config.component_id):
             return False
-        if command and msg.command != MAV_CMD_MISSION_START:
+        if command and msg.command != mavlink.MAV_CMD_MISSION_START:
             return False
         try:
             if command:
@@ -369,10 +362,10 @@ class MissionServer:
         reason = self._refusal(msg, "start")
         if reason is None and not self.mission:
             reason = "mission start denied: no mission"
-        result = MAV_RESULT_ACCEPTED if reason is None else MAV_RESULT_DENIED
+        result = mavlink.MAV_RESULT_ACCEPTED if reason is None else mavlink.MAV_RESULT_DENIED
         if reason is not None:
-            self._statustext(peer, reason, MAV_SEVERITY_WARNING)
-        self.send(mavlink.MAVLink_command_ack_message(MAV_CMD_MISSION_START, result, 0, 0,
+            self._statustext(peer, reason, mavlink.MAV_SEVERITY_WARNING)
+        self.send(mavlink.MAVLink_command_ack_message(mavlink.MAV_CMD_MISSION_START, result, 0, 0,
                                                       sender[0], sender[1]), peer)
         if reason is not None:
             return
@@ -388,7 +381,7 @@ class MissionServer:
     def _accepted(self, peer: Any, items: Items) -> None:
         self.accepted_count += 1
         self._statustext(peer, f"mission accepted: {len(items)} items",
-                         MAV_SEVERITY_INFO)
+                         mavlink.MAV_SEVERITY_INFO)
         self._notify()
         if self.on_accepted is not None:
             self.on_accepted(items)
@@ -396,7 +389,7 @@ class MissionServer:
     def _reject(self, peer: Any, code: int, reason: str) -> None:
         """STATUSTEXT with the reason first, so the ground station has it with the ACK."""
         log.warning("mission: %s (%s)", reason, MissionResult.name_of(code))
-        self._statustext(peer, reason, MAV_SEVERITY_ERROR)
+        self._statustext(peer, reason, mavlink.MAV_SEVERITY_ERROR)
 
     def _arm_timer(self) -> None:
         """One event-loop timer at the protocol's next deadline (none without one)."""

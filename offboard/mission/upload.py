@@ -29,10 +29,8 @@ from offboard.mission.protocol import (
     item_from_message,
     item_to_message,
 )
-from offboard.mission.server import MAV_CMD_MISSION_START, MAV_COMP_ID_ONBOARD_COMPUTER
 
 GCS_SYSTEM_ID = 255
-MAV_COMP_ID_MISSIONPLANNER = 190
 DEFAULT_TIMEOUT_S = 1.5  # spec: default timeout before re-sending
 DEFAULT_RETRIES = 5  # spec: maximum re-sends
 Progress = Callable[[int, int], None]
@@ -99,7 +97,7 @@ class MissionClient:
     this reads the link's queue)."""
 
     def __init__(self, link: Any, target_system: int = 1,
-                 target_component: int = MAV_COMP_ID_ONBOARD_COMPUTER, *,
+                 target_component: int = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER, *,
                  timeout_s: float = DEFAULT_TIMEOUT_S, retries: int = DEFAULT_RETRIES) -> None:
         self.link = link
         self.target = (target_system, target_component)
@@ -186,7 +184,7 @@ class MissionClient:
                 deadline = time.monotonic() + self.timeout_s
                 continue
             kind = msg.get_type()
-            if getattr(msg, "mission_type", 0) != MAV_MISSION_TYPE_MISSION:
+            if getattr(msg, "mission_type", MAV_MISSION_TYPE_MISSION) != MAV_MISSION_TYPE_MISSION:
                 continue
             if kind in ("MISSION_REQUEST_INT", "MISSION_REQUEST"):
                 if not 0 <= msg.seq < n:
@@ -243,12 +241,12 @@ class MissionClient:
         await self.wait_peer()
 
         def ack(msg: Any) -> int | None:
-            if msg.get_type() == "COMMAND_ACK" and msg.command == MAV_CMD_MISSION_START:
+            if msg.get_type() == "COMMAND_ACK" and msg.command == mavlink.MAV_CMD_MISSION_START:
                 return int(msg.result)
             return None
 
         command = mavlink.MAVLink_command_long_message(
-            *self.target, MAV_CMD_MISSION_START, 0, first, last, 0, 0, 0, 0, 0)
+            *self.target, mavlink.MAV_CMD_MISSION_START, 0, first, last, 0, 0, 0, 0, 0)
         return await self._exchange(command, ack, "mission start")
 
     @staticmethod
@@ -263,9 +261,9 @@ def _fields(item: MissionItem) -> tuple:
 
 
 async def upload(url: str, items: Sequence[MissionItem], target_system: int = 1,
-                 target_component: int = MAV_COMP_ID_ONBOARD_COMPUTER,
+                 target_component: int = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER,
                  progress: Progress | None = None, *, system_id: int = GCS_SYSTEM_ID,
-                 component_id: int = MAV_COMP_ID_MISSIONPLANNER, signing: Any = None,
+                 component_id: int = mavlink.MAV_COMP_ID_MISSIONPLANNER, signing: Any = None,
                  timeout_s: float = DEFAULT_TIMEOUT_S,
                  retries: int = DEFAULT_RETRIES) -> UploadResult:
     """Open ``url`` as a ground station, upload ``items``, close; the upload's result.

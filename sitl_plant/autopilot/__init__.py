@@ -9,7 +9,6 @@ from offboard.control.cascade import ControllerConfig
 from offboard.mavlink.dialect import Flavor, Mode
 from sitl_plant.autopilot.ardupilot import FAST_STARTUP, ArduPilotAutopilot, Startup
 from sitl_plant.autopilot.base import (
-    CMD_DO_SET_MODE,
     ESTIMATOR_INIT_S,
     HOME_ALT_AMSL_M,
     PLANT_DT_S,
@@ -50,8 +49,8 @@ def make_autopilot(flavor: Flavor | str, vehicle: VehicleParams, cfg: Controller
 
 
 __all__ = [
-    "AUTOPILOTS", "CMD_DO_SET_MODE", "ESTIMATOR_INIT_S", "FAST_PX4_STARTUP", "HOME_ALT_AMSL_M",
-    "PLANT_DT_S", "Px4Startup",
+    "AUTOPILOTS", "ESTIMATOR_INIT_S", "FAST_PX4_STARTUP", "HOME_ALT_AMSL_M", "PLANT_DT_S",
+    "Px4Startup",
     "RESULT_ACCEPTED", "RESULT_DENIED", "RESULT_FAILED", "RESULT_TEMPORARILY_REJECTED",
     "RESULT_UNSUPPORTED", "ArduPilotAutopilot", "Autopilot", "CommandResult", "Flavor",
     "Mode", "ParamSpec", "Px4Autopilot", "make_autopilot",

@@ -14,15 +14,21 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
 from offboard.control.rotation import q_body_z, q_conj, q_mul, q_normalize, q_rotate_inv
 from offboard.mavlink.dialect import APM_MODES, Flavor, Mode
 from offboard.types import ZERO3, Quat, Vec3
 from sitl_plant.autopilot.base import (
+    ATTITUDE_IGNORE,
     NAN4,
     OUTER_EVERY,
     PLANT_DT_S,
+    RATES_IGNORE,
     RESULT_DENIED,
+    RESULT_FAILED,
     RESULT_UNSUPPORTED,
+    THRUST_IGNORE,
     AttitudeTargetEcho,
     Autopilot,
     CommandResult,
@@ -49,7 +55,6 @@ ACCEL_Y_CONTROLLER_MAX = math.radians(120.0)
 ARMING_DELAY_S = 2.0
 """ArduCopter's ARMING_DELAY_SEC: the motors stay stopped this long after arming, whatever
 is commanded (measured on SITL: outputs at 1000 us for 2.0 s with thrust 0.5 in GUIDED)."""
-ARM_FAILED = 4  # MAV_RESULT_FAILED: ArduPilot's answer to an arm its checks refuse
 
 
 @dataclass(frozen=True, slots=True)
@@ -326,7 +331,7 @@ class GuidedSetpoint:
     thrust_normalized: float | None
     t_s: float
     attitude_q: Quat | None = None  # body FRD -> NED, unit; rates are feed-forward then
-    type_mask: int = 128
+    type_mask: int = ATTITUDE_IGNORE
     thrust_field: float = math.nan  # the message's thrust field as received
 
 
@@ -375,7 +380,8 @@ class ArduPilotAutopilot(Autopilot):
 
     @property
     def gps_fix_type(self) -> int:
-        return 6 if self.t_s >= self.startup.gps_fix_s else 0  # SITL reports RTK fixed
+        return (mavlink.GPS_FIX_TYPE_RTK_FIXED  # what SITL reports
+                if self.t_s >= self.startup.gps_fix_s else mavlink.GPS_FIX_TYPE_NO_GPS)
 
     estimator_message = "EKF_STATUS_REPORT"
 
@@ -386,7 +392,7 @@ class ArduPilotAutopilot(Autopilot):
         until the position estimate, then 831 (adds relative/absolute horizontal
         position and their predictions)."""
         if self.booting:
-            return 1024
+            return mavlink.EKF_UNINITIALIZED
         return 831 if self.position_valid else 167
 
     @classmethod
@@ -461,23 +467,24 @@ class ArduPilotAutopilot(Autopilot):
         hold, 1 climb at WPNAV_SPEED_UP, 0 descend at WPNAV_SPEED_DN) unless
         GUID_OPTIONS bit 3 (8) makes it thrust.
         """
-        use_att = not type_mask & 128
-        if self.mode is not Mode.OFFBOARD or type_mask & 64 or (use_att and q is None):
+        use_att = not type_mask & ATTITUDE_IGNORE
+        if self.mode is not Mode.OFFBOARD or type_mask & THRUST_IGNORE or (use_att and q is None):
             return False
         if not all(math.isfinite(v) for v in (*rates, thrust, *(q if use_att else ()))):
             return False
         q_d: Quat | None = None
         if use_att:
             if abs(sum(c * c for c in q) - 1.0) >= UNIT_Q_TOL:
-                self._note(4, "Guided: attitude quaternion not unit length, ignored")
+                self._note(mavlink.MAV_SEVERITY_WARNING,
+                           "Guided: attitude quaternion not unit length, ignored")
                 return False
             q_d = q_normalize(tuple(float(c) for c in q))
-        ignored = type_mask & 0b111
-        if ignored and ignored != 0b111:
+        ignored = type_mask & RATES_IGNORE
+        if ignored and ignored != RATES_IGNORE:
             self._attitude_sp = None
             self._hold_here()
             return False
-        if ignored == 0b111:
+        if ignored == RATES_IGNORE:
             rates = ZERO3
         use_thrust = bool(int(self.params["GUID_OPTIONS"]) & 8)
         if use_thrust:
@@ -542,7 +549,7 @@ class ArduPilotAutopilot(Autopilot):
 
     # -- inner loop (RateController), start-up rules --------------------------------------
 
-    no_position_result = ARM_FAILED
+    no_position_result = RESULT_FAILED  # ArduPilot's answer to an arm its checks refuse
     no_position_text = "Arm: Need Position Estimate"
 
     def _rate_control(self, meas: Measurement) -> Vec3:
@@ -580,13 +587,13 @@ class ArduPilotAutopilot(Autopilot):
             self._booted = True
             if self.mode is not self.initial_mode:
                 self.mode = self.initial_mode
-            self._note(6, "ArduPilot Ready")
+            self._note(mavlink.MAV_SEVERITY_INFO, "ArduPilot Ready")
         if self.origin_valid and not self._origin_announced:
             self._origin_announced = True
-            self._note(6, "EKF3 IMU0 origin set")
+            self._note(mavlink.MAV_SEVERITY_INFO, "EKF3 IMU0 origin set")
         if self.position_valid and not self._position_announced:
             self._position_announced = True
-            self._note(6, "EKF3 IMU0 is using GPS")
+            self._note(mavlink.MAV_SEVERITY_INFO, "EKF3 IMU0 is using GPS")
 
     def angle_boost(self, meas: Measurement) -> float:
         """``get_throttle_boosted``'s factor: ``clamp(10 c, 0, 1) / clamp(c, 0.1, 1)`` with

@@ -43,6 +43,8 @@ from collections import deque
 from dataclasses import dataclass
 from typing import Any, ClassVar, NamedTuple
 
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
 from offboard.config.faults import FaultEvent, FaultKind, FaultLogEntry
 from offboard.control.cascade import ControllerConfig
 from offboard.mavlink.dialect import Flavor, Mode
@@ -65,44 +67,36 @@ PLANT_DT_S = 0.001
 OUTER_EVERY = 4
 """The built-in position controller runs every 4th step (250 Hz)."""
 
-# MAV_RESULT values (common.xml), kept local so this module needs no pymavlink.
-RESULT_ACCEPTED = 0
-RESULT_TEMPORARILY_REJECTED = 1
-RESULT_DENIED = 2
-RESULT_UNSUPPORTED = 3
-RESULT_FAILED = 4
+# MAV_RESULT under the names the package exports (the link and the tests use them).
+RESULT_ACCEPTED = mavlink.MAV_RESULT_ACCEPTED
+RESULT_TEMPORARILY_REJECTED = mavlink.MAV_RESULT_TEMPORARILY_REJECTED
+RESULT_DENIED = mavlink.MAV_RESULT_DENIED
+RESULT_UNSUPPORTED = mavlink.MAV_RESULT_UNSUPPORTED
+RESULT_FAILED = mavlink.MAV_RESULT_FAILED
 
-# MAV_CMD ids handled here.
-CMD_NAV_RETURN_TO_LAUNCH = 20
-CMD_NAV_LAND = 21
-CMD_NAV_TAKEOFF = 22
-CMD_DO_SET_MODE = 176
-CMD_COMPONENT_ARM_DISARM = 400
-CMD_RUN_PREARM_CHECKS = 401
-ARM_FORCE_MAGIC = 21196  # param2 that forces arm/disarm (PX4 and ArduPilot)
+ARM_FORCE_MAGIC = 21196  # param2 forcing arm/disarm: in the MAV_CMD's text only, no enum
 
-# MAV_STATE and MAV_MODE_FLAG (common.xml)
-MAV_STATE_UNINIT = 0
-MAV_STATE_BOOT = 1
-MAV_STATE_STANDBY = 3
-MAV_STATE_ACTIVE = 4
-MAV_STATE_CRITICAL = 5
-MODE_FLAG_CUSTOM = 1
-MODE_FLAG_AUTO = 4
-MODE_FLAG_GUIDED = 8
-MODE_FLAG_STABILIZE = 16
-MODE_FLAG_MANUAL_INPUT = 64
-MODE_FLAG_SAFETY_ARMED = 128
+# type_mask bits: SET_ATTITUDE_TARGET's (ATTITUDE_TARGET_TYPEMASK) and
+# SET_POSITION_TARGET_LOCAL_NED's (POSITION_TARGET_TYPEMASK)
+ROLL_PITCH_RATE_IGNORE = (mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE
+                          | mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_PITCH_RATE_IGNORE)
+YAW_RATE_IGNORE = mavlink.ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE
+RATES_IGNORE = ROLL_PITCH_RATE_IGNORE | YAW_RATE_IGNORE
+THRUST_IGNORE = mavlink.ATTITUDE_TARGET_TYPEMASK_THROTTLE_IGNORE
+ATTITUDE_IGNORE = mavlink.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE
+_POSITION_IGNORE = (mavlink.POSITION_TARGET_TYPEMASK_X_IGNORE
+                    | mavlink.POSITION_TARGET_TYPEMASK_Y_IGNORE
+                    | mavlink.POSITION_TARGET_TYPEMASK_Z_IGNORE)
+_VELOCITY_IGNORE = (mavlink.POSITION_TARGET_TYPEMASK_VX_IGNORE
+                    | mavlink.POSITION_TARGET_TYPEMASK_VY_IGNORE
+                    | mavlink.POSITION_TARGET_TYPEMASK_VZ_IGNORE)
+_ACCELERATION_IGNORE = (mavlink.POSITION_TARGET_TYPEMASK_AX_IGNORE
+                        | mavlink.POSITION_TARGET_TYPEMASK_AY_IGNORE
+                        | mavlink.POSITION_TARGET_TYPEMASK_AZ_IGNORE)
 
 ESTIMATE_GATED = frozenset({"LOCAL_POSITION_NED", "ODOMETRY", "GLOBAL_POSITION_INT"})
 """Messages the default :meth:`Autopilot.telemetry_available` holds back until the
 estimator has a position."""
-
-# MAV_LANDED_STATE
-LANDED_ON_GROUND = 1
-LANDED_IN_AIR = 2
-LANDED_TAKEOFF = 3
-LANDED_LANDING = 4
 
 TAKEOFF_CLIMB_M_S = 1.5  # PX4 MPC_TKO_SPEED default
 DEFAULT_TAKEOFF_ALT_M = 2.5  # PX4 MIS_TAKEOFF_ALT default, used when param7 is NaN
@@ -343,12 +337,12 @@ class Autopilot:
     @property
     def landed_state(self) -> int:
         if not self.airborne:
-            return LANDED_ON_GROUND
+            return mavlink.MAV_LANDED_STATE_ON_GROUND
         if self.mode is Mode.LAND or (self.mode is Mode.RTL and self._ref_vz > 0.0):
-            return LANDED_LANDING
+            return mavlink.MAV_LANDED_STATE_LANDING
         if self.mode is Mode.TAKEOFF:
-            return LANDED_TAKEOFF
-        return LANDED_IN_AIR
+            return mavlink.MAV_LANDED_STATE_TAKEOFF
+        return mavlink.MAV_LANDED_STATE_IN_AIR
 
     @property
     def attitude_target(self) -> AttitudeTargetEcho | None:
@@ -387,18 +381,18 @@ class Autopilot:
     def command(self, command_id: int, params: tuple[float, ...]) -> CommandResult:
         """COMMAND_LONG/COMMAND_INT ``command_id`` with ``params`` (7 floats)."""
         p = (tuple(params) + (0.0,) * 7)[:7]
-        if command_id == CMD_COMPONENT_ARM_DISARM:
+        if command_id == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
             force = int(p[1]) == ARM_FORCE_MAGIC
             return self.arm(force) if p[0] >= 0.5 else self.disarm(force)
-        if command_id == CMD_DO_SET_MODE:
-            if not int(p[0]) & 1:  # MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+        if command_id == mavlink.MAV_CMD_DO_SET_MODE:
+            if not int(p[0]) & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
                 return self._refuse(RESULT_UNSUPPORTED, "only custom modes are supported")
             return self.set_custom_mode(self._custom_mode_of_command(p))
-        if command_id == CMD_NAV_TAKEOFF:
+        if command_id == mavlink.MAV_CMD_NAV_TAKEOFF:
             return self.takeoff(p[6])
-        if command_id == CMD_NAV_LAND:
+        if command_id == mavlink.MAV_CMD_NAV_LAND:
             return self.set_mode(Mode.LAND)
-        if command_id == CMD_NAV_RETURN_TO_LAUNCH:
+        if command_id == mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH:
             return self.set_mode(Mode.RTL)
         return CommandResult(RESULT_UNSUPPORTED, f"command {command_id} not supported")
 
@@ -417,7 +411,7 @@ class Autopilot:
         self.armed_at_s = self.t_s
         self._landed_since = self.t_s
         self._apply_motor_efficiency()
-        self._note(6, "Armed")
+        self._note(mavlink.MAV_SEVERITY_INFO, "Armed")
         return CommandResult(RESULT_ACCEPTED)
 
     def disarm(self, force: bool = False) -> CommandResult:
@@ -491,9 +485,9 @@ class Autopilot:
         feed-forward (position: hold the current one). Returns False when not taken.
         """
         values = (*position_m, *velocity_m_s, *acceleration_m_s2)
-        use_pos = not type_mask & 0b111
-        use_vel = not type_mask & 0b111000
-        use_acc = not type_mask & 0b111000000
+        use_pos = not type_mask & _POSITION_IGNORE
+        use_vel = not type_mask & _VELOCITY_IGNORE
+        use_acc = not type_mask & _ACCELERATION_IGNORE
         given = (values[0:3] if use_pos else ()) + (values[3:6] if use_vel else ()) + (
             values[6:9] if use_acc else ())
         if not given or not all(math.isfinite(v) for v in given):
@@ -501,9 +495,10 @@ class Autopilot:
         if not self._accept_position_target():
             return False
         t = self.t_s
-        yaw = yaw_rad if not type_mask & 1024 and math.isfinite(yaw_rad) else None
-        rate = yaw_rate_rad_s if not type_mask & 2048 and math.isfinite(yaw_rate_rad_s) \
-            else 0.0
+        use_yaw = not type_mask & mavlink.POSITION_TARGET_TYPEMASK_YAW_IGNORE
+        use_rate = not type_mask & mavlink.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
+        yaw = yaw_rad if use_yaw and math.isfinite(yaw_rad) else None
+        rate = yaw_rate_rad_s if use_rate and math.isfinite(yaw_rate_rad_s) else 0.0
         self._position_sp = PositionTarget(
             tuple(position_m) if use_pos else None,
             tuple(velocity_m_s) if use_vel else ZERO3,
@@ -515,7 +510,7 @@ class Autopilot:
             t, type_mask, tuple(position_m) if use_pos else NAN3,
             tuple(velocity_m_s) if use_vel else NAN3,
             tuple(acceleration_m_s2) if use_acc else NAN3,
-            math.nan if yaw is None else yaw, rate if not type_mask & 2048 else math.nan)
+            math.nan if yaw is None else yaw, rate if use_rate else math.nan)
         return True
 
     # -- parameters ----------------------------------------------------------------------
@@ -530,7 +525,7 @@ class Autopilot:
             return False
         v = min(spec.maximum, max(spec.minimum, value))
         if v != value:
-            self._note(4, f"{name} clamped to {v:g}")
+            self._note(mavlink.MAV_SEVERITY_WARNING, f"{name} clamped to {v:g}")
         self.params[name] = float(round(v)) if spec.is_int else v
         self._pos_ctrl = self._make_pos_ctrl()
         return True
@@ -572,7 +567,7 @@ class Autopilot:
 
     @property
     def gps_fix_type(self) -> int:
-        return 3  # GPS_FIX_TYPE_3D_FIX
+        return mavlink.GPS_FIX_TYPE_3D_FIX
 
     estimator_message: ClassVar[str] = "ESTIMATOR_STATUS"
     """The message that carries ``estimator_flags`` (PX4 ESTIMATOR_STATUS, ArduPilot
@@ -590,14 +585,15 @@ class Autopilot:
         """HEARTBEAT ``system_status`` (MAV_STATE): BOOT while booting, ACTIVE armed,
         STANDBY otherwise (ArduPilot's rule; PX4's is its own, ``px4.py``)."""
         if self.booting:
-            return MAV_STATE_BOOT
-        return MAV_STATE_ACTIVE if self.armed else MAV_STATE_STANDBY
+            return mavlink.MAV_STATE_BOOT
+        return mavlink.MAV_STATE_ACTIVE if self.armed else mavlink.MAV_STATE_STANDBY
 
     @property
     def base_mode(self) -> int:
         """HEARTBEAT ``base_mode``: MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, SAFETY_ARMED when
         armed (the flavours may add the mode's flags)."""
-        return MODE_FLAG_CUSTOM | (MODE_FLAG_SAFETY_ARMED if self.armed else 0)
+        armed = mavlink.MAV_MODE_FLAG_SAFETY_ARMED if self.armed else 0
+        return mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | armed
 
     @property
     def sys_status_sensors(self) -> tuple[int, int, int] | None:
@@ -713,7 +709,7 @@ class Autopilot:
         self.status_texts.append((severity, text))
 
     def _refuse(self, result: int, reason: str) -> CommandResult:
-        self._note(4, reason)  # MAV_SEVERITY_WARNING
+        self._note(mavlink.MAV_SEVERITY_WARNING, reason)
         return CommandResult(result, reason)
 
     def _disarm(self, why: str) -> None:
@@ -725,7 +721,7 @@ class Autopilot:
         self._pos_echo = None
         self._apply_motor_efficiency()
         self.mode = self._mode_after_disarm()
-        self._note(6, why)
+        self._note(mavlink.MAV_SEVERITY_INFO, why)
 
     def _start_flying(self) -> None:
         self.airborne = True
@@ -834,7 +830,8 @@ class Autopilot:
     def _log_fault(self, phase: str, event: FaultEvent) -> None:
         text = f"Fault {phase}: {event.describe()}"
         self.fault_log.append(FaultLogEntry(self.t_s, phase, event, text))
-        self._note(4 if phase == "start" else 5, text)  # MAV_SEVERITY_WARNING / NOTICE
+        self._note(mavlink.MAV_SEVERITY_WARNING if phase == "start"
+                   else mavlink.MAV_SEVERITY_NOTICE, text)
 
     def _spiked(self, m: Measurement) -> Measurement:
         assert self._spike is not None
@@ -879,7 +876,7 @@ class Autopilot:
             self._takeoff_target_z = None
             self._ref_vz = 0.0
             self.mode = self._mode_after_takeoff()
-            self._note(6, "Takeoff complete")
+            self._note(mavlink.MAV_SEVERITY_INFO, "Takeoff complete")
         # RTL: over home -> descend.
         if self.mode is Mode.RTL and self._ref_vz == 0.0 and math.hypot(
                 meas.position_m[0], meas.position_m[1]) < RTL_ARRIVED_M:
@@ -891,7 +888,7 @@ class Autopilot:
                 self._landed_since = t
                 if self.airborne:
                     self.airborne = False
-                    self._note(6, "Landing detected")
+                    self._note(mavlink.MAV_SEVERITY_INFO, "Landing detected")
             wait = self.land_disarm_s if descending else 10.0  # COM_DISARM_PRFLT
             if 0.0 < wait <= t - self._landed_since:
                 self._disarm("Disarmed: landed")

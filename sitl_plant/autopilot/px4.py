@@ -33,25 +33,22 @@ import math
 from dataclasses import dataclass
 from typing import ClassVar
 
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
 from offboard.control.rotation import q_normalize
 from offboard.mavlink.dialect import PX4_MODES, Flavor, Mode, px4_custom_mode
 from offboard.types import Quat, Vec3
 from sitl_plant.autopilot.base import (
-    CMD_RUN_PREARM_CHECKS,
-    MAV_STATE_ACTIVE,
-    MAV_STATE_CRITICAL,
-    MAV_STATE_STANDBY,
-    MAV_STATE_UNINIT,
-    MODE_FLAG_AUTO,
-    MODE_FLAG_GUIDED,
-    MODE_FLAG_MANUAL_INPUT,
-    MODE_FLAG_STABILIZE,
+    ATTITUDE_IGNORE,
     NAN4,
     OUTER_EVERY,
     PLANT_DT_S,
     RESULT_ACCEPTED,
     RESULT_TEMPORARILY_REJECTED,
     RESULT_UNSUPPORTED,
+    ROLL_PITCH_RATE_IGNORE,
+    THRUST_IGNORE,
+    YAW_RATE_IGNORE,
     AttitudeTargetEcho,
     Autopilot,
     CommandResult,
@@ -67,7 +64,7 @@ from sitl_plant.physics import Measurement, VehicleParams
 
 _MODES: dict[Mode, int] = {m: px4_custom_mode(*ms) for m, ms in PX4_MODES.items()}
 _BY_NUMBER = {v: k for k, v in _MODES.items()}
-_MAIN_ONLY = {1: Mode.MANUAL, 2: Mode.ALTCTL, 3: Mode.POSCTL, 6: Mode.OFFBOARD}
+_MAIN_ONLY = {1: Mode.MANUAL, 2: Mode.ALTCTL, 3: Mode.POSCTL, 6: Mode.OFFBOARD}  # px4_custom_mode.h
 
 # COM_OBL_RC_ACT: 0 position, 1 altitude, 2 manual, 3 return, 4 land, 5 hold,
 # 6 terminate, 7 disarm (commander_params.c). None = disarm.
@@ -294,7 +291,7 @@ class RateSetpoint:
     thrust_normalized: float
     t_s: float
     attitude_q: Quat | None = None  # body FRD -> NED, unit
-    type_mask: int = 128
+    type_mask: int = ATTITUDE_IGNORE
 
 
 
@@ -368,7 +365,6 @@ EST_FLAGS_BOOT = 0x480
 EST_FLAGS_VERTICAL = 0xA4
 EST_FLAGS_ATTITUDE = 0xE5
 EST_FLAGS_POSITION = 0x3FF
-EST_CONST_POS_MODE = 0x80
 AT_REST_AFTER_DISARM_S = 2.2
 """EKF2's vehicle_at_rest comes back this long after a disarm on the ground: the land
 detector's at_rest is "landed and no IMU vibration for 1 s" (LandDetector.cpp
@@ -384,8 +380,7 @@ UpdateVehicleAtRest), and SIH's IMU noise drops only once its motors' thrust has
 SYS_SENSORS_BOOT = (0x0, 0x0, 0x321C83F)
 SYS_SENSORS_ATTITUDE = (0x300400F, 0x301400F, 0x320883F)
 SYS_SENSORS_POSITION = (0x300402F, 0x301402F, 0x320C83F)
-SYS_PREARM_CHECK = 0x10000000
-SYS_LOGGING = 0x1000000
+SYS_LOGGING = mavlink.MAV_SYS_STATUS_LOGGING
 """The logger stops at the first disarm after an arm (``logger`` "closed logfile"): the
 LOGGING bit leaves present and enabled then (measured)."""
 
@@ -464,8 +459,9 @@ class Px4Autopilot(Autopilot):
         """``streams/HEARTBEAT.hpp``: ACTIVE armed (CRITICAL with a failsafe), STANDBY only
         while the pre-flight checks pass, otherwise UNINIT: no BOOT state."""
         if self.armed:
-            return MAV_STATE_CRITICAL if self.failsafe else MAV_STATE_ACTIVE
-        return MAV_STATE_STANDBY if self.pre_flight_checks_pass else MAV_STATE_UNINIT
+            return mavlink.MAV_STATE_CRITICAL if self.failsafe else mavlink.MAV_STATE_ACTIVE
+        return (mavlink.MAV_STATE_STANDBY if self.pre_flight_checks_pass
+                else mavlink.MAV_STATE_UNINIT)
 
     @property
     def base_mode(self) -> int:
@@ -473,13 +469,15 @@ class Px4Autopilot(Autopilot):
         (measured: AUTO modes 29, POSCTL 81, OFFBOARD 17 with a position or attitude
         setpoint, 1 without or with rates; + 128 armed)."""
         flags = super().base_mode
+        stabilize = mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED
         if self.mode in _AUTO_MODES:
-            flags |= MODE_FLAG_AUTO | MODE_FLAG_GUIDED | MODE_FLAG_STABILIZE
+            flags |= (mavlink.MAV_MODE_FLAG_AUTO_ENABLED | mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
+                      | stabilize)
         elif self.mode in _MANUAL_MODES:
-            flags |= MODE_FLAG_MANUAL_INPUT | MODE_FLAG_STABILIZE
+            flags |= mavlink.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED | stabilize
         elif self._position_sp is not None or (
                 self._attitude_sp is not None and self._attitude_sp.attitude_q is not None):
-            flags |= MODE_FLAG_STABILIZE  # OFFBOARD flying position or attitude
+            flags |= stabilize  # OFFBOARD flying position or attitude
         return flags
 
     @property
@@ -499,7 +497,7 @@ class Px4Autopilot(Autopilot):
         if t < st.position_s:
             return EST_FLAGS_ATTITUDE
         return EST_FLAGS_POSITION if self.vehicle_at_rest else \
-            EST_FLAGS_POSITION & ~EST_CONST_POS_MODE
+            EST_FLAGS_POSITION & ~mavlink.ESTIMATOR_CONST_POS_MODE
 
     @property
     def sys_status_sensors(self) -> tuple[int, int, int]:
@@ -513,7 +511,7 @@ class Px4Autopilot(Autopilot):
         if self._was_armed and not self.armed:
             present, enabled = present & ~SYS_LOGGING, enabled & ~SYS_LOGGING
         if self.pre_flight_checks_pass:
-            health |= SYS_PREARM_CHECK  # health_report.can_arm_mode_flags of the mode
+            health |= mavlink.MAV_SYS_STATUS_PREARM_CHECK  # health_report.can_arm_mode_flags
         return present, enabled, health
 
     def telemetry_available(self, name: str) -> bool:
@@ -536,7 +534,7 @@ class Px4Autopilot(Autopilot):
     # -- commander --------------------------------------------------------------------------
 
     def command(self, command_id: int, params: tuple[float, ...]) -> CommandResult:
-        if command_id == CMD_RUN_PREARM_CHECKS:
+        if command_id == mavlink.MAV_CMD_RUN_PREARM_CHECKS:
             # Commander.cpp: _health_and_arming_checks.update(true), ACCEPTED; PX4 reports
             # the failing checks as events (EVENT, 410), none as STATUSTEXT (measured:
             # three requests during boot, in OFFBOARD without a signal, after a landing)
@@ -676,8 +674,9 @@ class Px4Autopilot(Autopilot):
         (PR 27627). The attitude loop is PX4's P law (:func:`attitude_control`, MC_*_P
         4.0/4.0/2.8, MC_YAW_WEIGHT 0.4) into the rate loop.
         """
-        use_att = not type_mask & 128
-        if type_mask & 64 or (use_att and q is None) or (not use_att and type_mask & 0b11):
+        use_att = not type_mask & ATTITUDE_IGNORE
+        if type_mask & THRUST_IGNORE or (use_att and q is None) or (
+                not use_att and type_mask & ROLL_PITCH_RATE_IGNORE):
             return False
         values = (*body_rates_rad_s, thrust, *(q if use_att else ()))
         if not all(math.isfinite(v) for v in values):
@@ -690,10 +689,10 @@ class Px4Autopilot(Autopilot):
             if math.sqrt(sum(c * c for c in q)) < 1e-6:
                 return False
             q_d = q_normalize(tuple(float(c) for c in q))
-            rates = (0.0, 0.0, 0.0 if type_mask & 4 else float(body_rates_rad_s[2]))
+            rates = (0.0, 0.0, 0.0 if type_mask & YAW_RATE_IGNORE else float(body_rates_rad_s[2]))
         else:
             rates = body_rates_rad_s
-            if type_mask & 4:
+            if type_mask & YAW_RATE_IGNORE:
                 rates = (rates[0], rates[1], 0.0)
         t = self.t_s
         self._last_sp_s = t
@@ -701,7 +700,7 @@ class Px4Autopilot(Autopilot):
         self._attitude_sp = RateSetpoint(rates, u, t, q_d, type_mask)
         self._position_sp = None
         if use_att:
-            echo_rates = (math.nan, math.nan, math.nan if type_mask & 4 else rates[2])
+            echo_rates = (math.nan, math.nan, math.nan if type_mask & YAW_RATE_IGNORE else rates[2])
         else:
             echo_rates = rates
         if self.mode is Mode.OFFBOARD:  # streamed before the switch: not applied yet
@@ -760,7 +759,7 @@ class Px4Autopilot(Autopilot):
         if self.armed and self.mode is Mode.OFFBOARD and (
                 self._last_sp_s is None or t - self._last_sp_s > self.params["COM_OF_LOSS_T"]):
             action = _LOSS_ACTION[int(self.params["COM_OBL_RC_ACT"])]
-            self._note(4, "Offboard signal lost: failsafe")
+            self._note(mavlink.MAV_SEVERITY_WARNING, "Offboard signal lost: failsafe")
             # the user's intention stays OFFBOARD (UserModeIntention): the mode after a
             # disarm, as measured (PX4 SITL came back to OFFBOARD, UNINIT, after the
             # failsafe's landing)
