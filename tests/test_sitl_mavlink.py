@@ -412,7 +412,9 @@ def test_udp_offboard_refused_without_setpoint_then_accepted(px4):
     # WHEN one SET_ATTITUDE_TARGET (rates + thrust, type_mask 128) has arrived
     px4.send(mavlink.MAVLink_set_attitude_target_message(
         0, 1, 1, 128, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, 0.0))
-    px4.wait_for("HEARTBEAT")  # the plant has read it
+    # (the plant reads it within a step; waiting for its next 1 Hz HEARTBEAT instead let
+    # the setpoint age past COM_OF_LOSS_T's 1 s on a loaded machine: refused, seen in CI)
+    time.sleep(0.1)
     # THEN OFFBOARD is accepted and, while setpoints go on, the HEARTBEAT says so
     assert px4.command(176, 1, 6, 0) == RESULT_ACCEPTED
     deadline = time.monotonic() + 5.0
