@@ -37,6 +37,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--speed", type=float, default=1.0,
                    help="simulated seconds per wall second (default 1: real time)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--lockstep", type=float, default=0.0, metavar="S",
+                   help="while a companion streams setpoints, simulated time runs at most S "
+                        "s past the last one and waits (up to 40 ms of wall time) for the "
+                        "next, so a delayed companion gets the physics of an idle one "
+                        "(0.001 .. 1; default 0: real time)")
     p.add_argument("--mavlink", action="append", default=[], metavar="URL",
                    help="udpin://HOST:PORT to bind the UDP socket, udpout://HOST:PORT to "
                         "add a peer to it, tcpin://HOST:PORT a TCP server (ArduPilot SITL: "
@@ -102,7 +107,9 @@ def _status_line(server: MavlinkServer) -> str:
     return (f"t={ap.t_s:7.1f}s {ap.flavor.value} mode={ap.mode.value} "
             f"{'ARMED' if ap.armed else 'disarmed'} pos=({x:.1f},{y:.1f},{z:.1f})m "
             f"links={len(server.links)} rx={st.received} tx={st.sent} bad={st.bad_data} "
-            f"overruns={st.overruns}")
+            f"overruns={st.overruns}"
+            + (f" lockstep waits={st.lockstep_waits} ({st.lockstep_wait_s:.2f} s wall, "
+               f"{st.lockstep_timeouts} ran out)" if server.lockstep_s is not None else ""))
 
 
 def _startup(ekf_delay_s: float | None, flavor: str) -> Startup | Px4Startup | None:
@@ -155,7 +162,8 @@ async def _run(args: argparse.Namespace) -> int:
     for fault in faults:
         ap.schedule_fault(fault)
         print(f"sitl-plant: fault scheduled: {fault.describe()}", flush=True)
-    server = MavlinkServer(ap, config, args.speed, clock_skew=args.clock_skew)
+    server = MavlinkServer(ap, config, args.speed, clock_skew=args.clock_skew,
+                           lockstep_s=args.lockstep or None)
     try:
         await server.start()
     except (OSError, ValueError) as error:  # ConnectionError is an OSError
@@ -344,6 +352,9 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if not 0.0 < args.speed <= 1000.0:
         print("sitl-plant: --speed must be in (0, 1000]", file=sys.stderr)
+        return 2
+    if args.lockstep and not 0.001 <= args.lockstep <= 1.0:
+        print("sitl-plant: --lockstep must be 0 (off) or in [0.001, 1] s", file=sys.stderr)
         return 2
     try:
         if args.bench:

@@ -31,6 +31,16 @@ on PX4 SITL's 4 ms lockstep tick: a stream is sent when its uORB topic has a new
 its interval less 0.45 ms (30 % of the 1.5 ms main-loop delay) has passed since it was last
 "sent"; that mark moves on by one interval while the gap is under 1.5 intervals, else to
 now.
+
+Lockstep (``lockstep_s``, off by default): while a companion streams setpoints
+(SET_ATTITUDE_TARGET, SET_POSITION_TARGET_LOCAL_NED), simulated time runs at most
+``lockstep_s`` past the last one received and then waits for the next, as PX4 SITL's
+lockstep waits for its simulator: a companion that a busy computer delays gets the same
+physics as on an idle one (the delay its setpoints see is bounded by ``lockstep_s``), the
+whole simulation slowing down instead. The wait is bounded (:data:`LOCKSTEP_WAIT_S`):
+a companion that stopped streaming, or paused for longer, finds the plant running on in
+real time, telemetry arriving as from a real autopilot. For tests whose subject is not
+timing; the ones about timing (watchdogs, late ticks, rates) run in real time.
 """
 
 from __future__ import annotations
@@ -121,6 +131,11 @@ DEFAULT_RATES_HZ: dict[Flavor, dict[int, float]] = {
                  SYS_STATUS: 5.0, SYSTEM_TIME: 1.0, VFR_HUD: 10.0},
     Flavor.ARDUPILOT: {HEARTBEAT: 1.0},
 }
+
+LOCKSTEP_WAIT_S = 0.04
+"""Wall seconds a lockstep plant waits for a setpoint past ``lockstep_s`` before it runs on
+in real time (until the next setpoint): it sends no telemetry meanwhile, and the
+companion's stale-telemetry watchdog is 0.1 s."""
 
 # command -> how many leading params must be finite (the rest: NaN -> 0, param7 kept)
 _REQUIRED_PARAMS = {mavlink.MAV_CMD_DO_SET_MODE: 2, mavlink.MAV_CMD_COMPONENT_ARM_DISARM: 1,
@@ -236,15 +251,21 @@ class LinkStats:
     bad_data: int = 0  # bad CRC, bad signature, garbage, unknown ids, truncated frames
     rejected: int = 0  # decoded but not usable (NaN fields, wrong target, unsupported)
     overruns: int = 0  # times the scheduler fell > 0.2 s (wall) behind and skipped ahead
+    lockstep_waits: int = 0  # times simulated time waited for a setpoint (lockstep)
+    lockstep_wait_s: float = 0.0  # wall seconds of those waits
+    lockstep_timeouts: int = 0  # waits that ran out (LOCKSTEP_WAIT_S): on in real time
 
 
 class MavlinkServer:
     """The autopilot's MAVLink endpoints (see the module docstring)."""
 
     def __init__(self, autopilot: Autopilot, config: LinkConfig | None = None,
-                 speed: float = 1.0, clock_skew: float = 0.0) -> None:
+                 speed: float = 1.0, clock_skew: float = 0.0,
+                 lockstep_s: float | None = None) -> None:
         if not 0.0 < speed <= 1000.0:
             raise ValueError(f"speed = {speed} is out of range (0 .. 1000)")
+        if lockstep_s is not None and not 0.001 <= lockstep_s <= 1.0:
+            raise ValueError(f"lockstep_s = {lockstep_s} is out of range (0.001 .. 1)")
         if not -0.5 <= clock_skew <= 0.5:
             raise ValueError(f"clock_skew = {clock_skew} is out of range (-0.5 .. 0.5)")
         self.ap = autopilot
@@ -259,6 +280,13 @@ class MavlinkServer:
                                                 MISSION_PROTOCOL)
         self.rejected = 0
         self.overruns = 0
+        self.lockstep_s = lockstep_s
+        self.lockstep_waits = 0
+        self.lockstep_wait_s = 0.0
+        self.lockstep_timeouts = 0
+        self._setpoint_sim_s: float | None = None  # when the last setpoint came (simulated)
+        self._lock_released = False  # a wait ran out: real time until the next setpoint
+        self._setpoint_came = asyncio.Event()
         self._mav = mavlink.MAVLink(None, self.config.system_id, self.config.component_id)
         self._autopilot_type = (mavlink.MAV_AUTOPILOT_PX4 if autopilot.flavor is Flavor.PX4
                                 else mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA)
@@ -298,7 +326,8 @@ class MavlinkServer:
         for t in self.transports:
             c = t.counters
             rx, tx, bad = rx + c.msgs_rx, tx + c.msgs_tx, bad + c.errors
-        return LinkStats(rx, tx, bad, self.rejected, self.overruns)
+        return LinkStats(rx, tx, bad, self.rejected, self.overruns, self.lockstep_waits,
+                         self.lockstep_wait_s, self.lockstep_timeouts)
 
     # -- lifecycle -------------------------------------------------------------------------
 
@@ -345,9 +374,17 @@ class MavlinkServer:
                 self.overruns += 1
                 t0 += (due - done - max_batch) * wall_step
                 due = done + max_batch
+            held = False
             while done < due:
+                if self._lockstep_holds():
+                    held = True
+                    break
                 self.step()
                 done += 1
+            if held:
+                await self._wait_for_setpoint()
+                t0 = time.monotonic() - done * wall_step  # simulated time waited
+                continue
             self._drain_status_texts()
             self._announce_origin()
             self.mission_protocol.poll()
@@ -357,6 +394,28 @@ class MavlinkServer:
             # Wake every ~2 ms of wall time, scheduled against the deadline, not a sum.
             deadline = t0 + (done + max(1, int(0.002 / wall_step))) * wall_step
             await asyncio.sleep(max(0.0, deadline - time.monotonic()))
+
+    def _lockstep_holds(self) -> bool:
+        """Lockstep: simulated time is ``lockstep_s`` past the last setpoint and waits."""
+        return (self.lockstep_s is not None and self._setpoint_sim_s is not None
+                and not self._lock_released
+                and self.ap.t_s - self._setpoint_sim_s >= self.lockstep_s)
+
+    async def _wait_for_setpoint(self) -> None:
+        self._setpoint_came.clear()  # (no message is handled between the check and here)
+        self.lockstep_waits += 1
+        t = time.monotonic()
+        try:
+            await asyncio.wait_for(self._setpoint_came.wait(), LOCKSTEP_WAIT_S)
+        except TimeoutError:
+            self.lockstep_timeouts += 1
+            self._lock_released = True
+        self.lockstep_wait_s += time.monotonic() - t
+
+    def _setpoint_received(self) -> None:
+        self._setpoint_sim_s = self.ap.t_s
+        self._lock_released = False
+        self._setpoint_came.set()
 
     def step(self) -> None:
         """One autopilot step (1 ms simulated) and, on the autopilot's scheduler tick, the
@@ -426,11 +485,13 @@ class MavlinkServer:
                 result = RESULT_UNSUPPORTED
             self._ack(link, msg, mavlink.MAV_CMD_DO_SET_MODE, result)
         elif kind == "SET_ATTITUDE_TARGET":
+            self._setpoint_received()
             rates = (msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate)
             if not self.ap.set_attitude_target(msg.type_mask, rates, msg.thrust,
                                                q=tuple(msg.q)):
                 self.rejected += 1
         elif kind == "SET_POSITION_TARGET_LOCAL_NED":
+            self._setpoint_received()
             if msg.coordinate_frame != mavlink.MAV_FRAME_LOCAL_NED or not \
                     self.ap.set_position_target(
                         msg.type_mask, (msg.x, msg.y, msg.z), (msg.vx, msg.vy, msg.vz),

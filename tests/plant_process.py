@@ -41,6 +41,16 @@ The guard itself, at the inner loop's own limits, is tested by
 keep those limits."""
 
 
+PLANT_LOCKSTEP_S = 0.015
+"""The plant's ``--lockstep`` in flights whose subject is not timing: simulated time runs
+at most 15 ms past the companion's last setpoint (its ticks come every 4-8 ms: 250 Hz asked,
+LOCAL_POSITION_NED's 125 Hz on the PX4 flavour), so the delay its setpoints see stays
+under the 30 ms the inner loop flies with (``offboard.companion.tick.LATE_LIMIT_S``)
+however busy the two cores are (a run with the suite's other worker beside it flew the
+1 g drag test at 0.24 m RMSE in z against 0.03 idle). Tests about timing (watchdogs,
+late ticks, rates, pauses) pass ``lockstep=False``."""
+
+
 EKF_DELAY = ("--ekf-delay-s", "2")
 """ArduPilot's EKF start-up, compressed from the measured 41.7 s: the companion's wait for
 the estimator runs in every ArduPilot end-to-end test."""
@@ -83,13 +93,15 @@ def autopilot_priority() -> None:
 
 
 class Plant:
-    def __init__(self, flavor: str, tmp_path, extra: tuple[str, ...] = ()) -> None:
+    def __init__(self, flavor: str, tmp_path, extra: tuple[str, ...] = (),
+                 lockstep: bool = True) -> None:
         self.flavor = flavor
         self.plant_port, self.companion_port = free_udp_port(), free_udp_port()
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "sitl_plant.cli", "--flavor", flavor, "--mavlink",
              f"udpin://127.0.0.1:{self.plant_port}", "--mavlink",
              f"udpout://127.0.0.1:{self.companion_port}",
+             *(("--lockstep", f"{PLANT_LOCKSTEP_S:g}") if lockstep else ()),
              *(EKF_DELAY if flavor == "ardupilot" else ()), *FAST_LANDING[flavor], *extra],
             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, preexec_fn=autopilot_priority)
         try:

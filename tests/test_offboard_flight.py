@@ -116,7 +116,7 @@ def test_plant_killed_mid_flight(px4_plant):
         assert sum(1 for _ in f) > 100
 
 
-def test_a_pause_of_the_companion_is_not_taken_for_stale_telemetry(px4_plant):
+def test_a_pause_of_the_companion_is_not_taken_for_stale_telemetry(tmp_path):
     # GIVEN a flight in TRACK, the plant streaming telemetry all along
     # WHEN the companion's own process stops for 0.2 s (a loaded computer, a full garbage
     #      collection: the event loop blocked), twice the 100 ms staleness limit and below
@@ -124,6 +124,8 @@ def test_a_pause_of_the_companion_is_not_taken_for_stale_telemetry(px4_plant):
     #      those 0.2 s waits in its socket
     # THEN the watchdog judges the telemetry after reading what waited, finds it fresh,
     #      and the flight goes on to DONE.
+    px4_plant = Plant("px4", tmp_path, lockstep=False)  # a real autopilot streams on
+
     async def scenario():
         task = asyncio.create_task(fly(px4_plant.args(), log=px4_plant.log))
         await _when(px4_plant, "phase track", task=task)
@@ -131,7 +133,10 @@ def test_a_pause_of_the_companion_is_not_taken_for_stale_telemetry(px4_plant):
         time.sleep(0.2)  # noqa: ASYNC251 - blocks the event loop: nothing of ours runs
         return await task
 
-    s = _run(scenario())
+    try:
+        s = _run(scenario())
+    finally:
+        px4_plant.stop()
     assert s["result"] == "done", (s["transitions"][-1], px4_plant.lines[-5:])
 
 
@@ -141,7 +146,7 @@ def test_telemetry_dropout_triggers_hold_then_land(tmp_path):
     # WHEN the companion flies
     # THEN its watchdog sees telemetry older than 100 ms, stops streaming, commands the
     #      autopilot's hold then land, and the flight ends in FAILSAFE (not "done").
-    plant = Plant("px4", tmp_path, ("--fault", "dropout@12+0.5"))
+    plant = Plant("px4", tmp_path, ("--fault", "dropout@12+0.5"), lockstep=False)
     plant.profile.write_text(PROFILE.replace("duration_s = 3.0", "duration_s = 8.0"))
     try:
         s = _run(fly(plant.args(), log=plant.log))
@@ -248,7 +253,8 @@ def test_serial_link_at_921600_flies_at_250_hz_and_57600_is_refused(tmp_path):
     for baud in (921600, 57600):
         (tmp_path / str(baud)).mkdir()
         with SerialRelay(baud) as line:
-            plant = Plant("px4", tmp_path / str(baud), ("--mavlink", f"serial://{line.a}:{baud}"))
+            plant = Plant("px4", tmp_path / str(baud), ("--mavlink", f"serial://{line.a}:{baud}"),
+                          lockstep=False)
             try:
                 results[baud] = _run(fly(dataclasses.replace(
                     plant.args(), connect=f"serial://{line.b}:{baud}"), log=plant.log))
@@ -279,7 +285,7 @@ def test_a_computer_too_slow_to_fly_ends_in_the_autopilots_hold(tmp_path, monkey
         asyncio.get_running_loop().call_later(0.045, handle, self, msg, rx_s)
 
     monkeypatch.setattr(VehicleSession, "handle", late)
-    plant = Plant("px4", tmp_path)
+    plant = Plant("px4", tmp_path, lockstep=False)  # an autopilot that does not wait
     try:
         s = _run(fly(plant.args(late_limit_s=None), log=plant.log))  # the guard's own
     finally:
@@ -298,7 +304,7 @@ def test_telemetry_timeout_option_rides_through_a_shorter_dropout(tmp_path):
     # WHEN the companion flies with --telemetry-timeout-s 0.3 (a simulator whose clock
     #       stalls on a shared computer)
     # THEN no watchdog failsafe: the flight ends DONE, the gap logged nowhere as stale.
-    plant = Plant("px4", tmp_path, ("--fault", "dropout@12+0.2"))
+    plant = Plant("px4", tmp_path, ("--fault", "dropout@12+0.2"), lockstep=False)
     plant.profile.write_text(PROFILE.replace("duration_s = 3.0", "duration_s = 8.0"))
     try:
         s = _run(fly(plant.args(telemetry_timeout_s=0.3), log=plant.log))

@@ -24,6 +24,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from offboard.config.controller import load_controller_config
 from offboard.mavlink import FrameCodec, SigningConfig
+from sitl_plant import mavlink_link
 from sitl_plant.autopilot import RESULT_ACCEPTED, RESULT_TEMPORARILY_REJECTED, Mode, make_autopilot
 from sitl_plant.mavlink_link import (
     MISSION_RETRIES,
@@ -45,11 +46,11 @@ class Plant:
     """The server (UDP socket + a TCP server) on its own event-loop thread."""
 
     def __init__(self, flavor: str = "px4", speed: float = 1.0,
-                 signing: SigningConfig | None = None) -> None:
+                 signing: SigningConfig | None = None, lockstep_s: float | None = None) -> None:
         self.ap = make_autopilot(flavor, VEHICLE, CFG, seed=0)
         cfg = LinkConfig(("127.0.0.1", 0), (), urls=("tcpin://127.0.0.1:0",),
                          signing=signing)
-        self.server = MavlinkServer(self.ap, cfg, speed)
+        self.server = MavlinkServer(self.ap, cfg, speed, lockstep_s=lockstep_s)
         self._loop = asyncio.new_event_loop()
         self._ready = threading.Event()
         self._thread = threading.Thread(target=self._serve, daemon=True)
@@ -151,6 +152,64 @@ def px4():
 
 
 # -- several links at once ------------------------------------------------------------------
+
+# -- lockstep -------------------------------------------------------------------------------
+
+def _setpoint():
+    """A companion's SET_ATTITUDE_TARGET (level, no rates, no thrust)."""
+    return mavlink.MAVLink_set_attitude_target_message(0, 1, 1, 0, [1.0, 0.0, 0.0, 0.0],
+                                                       0.0, 0.0, 0.0, 0.0)
+
+
+def test_lockstep_holds_simulated_time_15_ms_past_the_last_setpoint(monkeypatch):
+    # GIVEN a plant in lockstep at 15 ms whose wait for a late setpoint is made 10 s long
+    monkeypatch.setattr(mavlink_link, "LOCKSTEP_WAIT_S", 10.0)
+    plant = Plant("px4", lockstep_s=0.015)
+    client = Client.udp(plant.udp_address)
+    try:
+        # WHEN a companion sends one setpoint and then nothing for 0.5 s of wall time
+        client.send(_setpoint())
+        time.sleep(0.3)
+        held_s = plant.ap.t_s
+        time.sleep(0.2)
+        # THEN simulated time stopped 15 ms (one 1 ms step either way) past that setpoint
+        assert plant.ap.t_s == held_s
+        assert held_s - plant.server._setpoint_sim_s == pytest.approx(0.015, abs=0.0011)
+        # WHEN the next setpoint comes: the next 15 ms run, and time stops again
+        client.send(_setpoint())
+        time.sleep(0.3)
+        assert plant.ap.t_s - held_s == pytest.approx(0.015, abs=0.0011)
+        assert plant.server.stats.lockstep_timeouts == 0
+    finally:
+        client.close()
+        plant.close()
+
+
+def test_lockstep_runs_on_in_real_time_once_the_setpoints_stop():
+    # GIVEN a plant in lockstep at 15 ms (its wait for a late setpoint: LOCKSTEP_WAIT_S)
+    plant = Plant("px4", lockstep_s=0.015)
+    client = Client.udp(plant.udp_address)
+    try:
+        # WHEN a companion sends one setpoint and stops (a flight ended, a companion died)
+        client.send(_setpoint())
+        time.sleep(1.0)
+        # THEN the plant waited once, LOCKSTEP_WAIT_S of wall time, and ran on in real
+        #      time (over half of the second since: the rest is the wait and scheduling)
+        st = plant.server.stats
+        assert (st.lockstep_waits, st.lockstep_timeouts) == (1, 1)
+        assert st.lockstep_wait_s == pytest.approx(mavlink_link.LOCKSTEP_WAIT_S, abs=0.03)
+        assert plant.ap.t_s - plant.server._setpoint_sim_s > 0.5
+    finally:
+        client.close()
+        plant.close()
+
+
+def test_lockstep_out_of_range_is_refused():
+    with pytest.raises(ValueError, match="lockstep_s = 2"):
+        MavlinkServer(make_autopilot("px4", VEHICLE, CFG, seed=0), lockstep_s=2.0)
+    from sitl_plant.cli import main
+    assert main(["--lockstep", "5"]) == 2
+
 
 def test_tcp_client_arms_and_sets_param_while_udp_client_connected():
     # GIVEN the ArduPilot flavour with a TCP client (like SITL's 5760) and a UDP client
