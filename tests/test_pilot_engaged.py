@@ -14,11 +14,18 @@ import os
 import signal
 import subprocess
 import sys
+import time
+import types
 from pathlib import Path
 
 import pytest
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from offboard.companion.app import fly
+from offboard.companion.engage import LANDED_STATE_WAIT_S, PilotEngaged
+from offboard.companion.phases import Phase
+from offboard.companion.vehicle import AutopilotStatus
+from offboard.mavlink.dialect import Flavor, Mode
 from tests.plant_process import Plant, _run, _when
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -183,3 +190,75 @@ def test_a_switch_on_the_ground_is_not_taken(plant, pilot):
     phases = [p for _, p, _ in s["transitions"]]
     assert "transfer" not in phases and s["result"] == "aborted", s["transitions"]
     assert pilot.do("state")["altitude_m"] < 0.5
+
+
+class _Intake:
+    def state(self):
+        return None
+
+    def age_s(self, _now: float) -> float:
+        return 0.0  # fresh telemetry
+
+
+class _Waiting(PilotEngaged):
+    """Only what ENGAGE's wait reads: the autopilot's status, a clock, a log."""
+
+    def __init__(self, status: AutopilotStatus) -> None:
+        self.session = types.SimpleNamespace(status=status, intake=_Intake())
+        self.phase = Phase.ENGAGE
+        self._land_requested = False
+        self.opt = types.SimpleNamespace(stale_s=0.1)
+        self.lines: list[str] = []
+        self.said = asyncio.Event()
+        self.clock = time.monotonic
+
+    def log(self, line: str) -> None:
+        self.lines.append(line)
+        self.said.set()
+
+
+def test_a_switch_is_judged_on_the_landed_state_sent_after_it():
+    # GIVEN ArduPilot in BRAKE after the pilot's GUIDED take-off, the last landed state
+    #       the companion has still TAKEOFF (EXTENDED_SYS_STATE comes at 5 Hz)
+    st = AutopilotStatus(flavor=Flavor.ARDUPILOT, mode=None, armed=True,
+                         landed_state=mavlink.MAV_LANDED_STATE_TAKEOFF,
+                         landed_state_s=time.monotonic())
+    waiting = _Waiting(st)
+
+    async def scenario():
+        task = asyncio.create_task(waiting._await_pilot())
+        await asyncio.sleep(0.05)
+        # WHEN the pilot switches to GUIDED, and IN_AIR arrives 0.2 s later
+        st.mode = Mode.OFFBOARD
+        await asyncio.sleep(0.2)
+        st.landed_state, st.landed_state_s = mavlink.MAV_LANDED_STATE_IN_AIR, time.monotonic()
+        return await asyncio.wait_for(task, 2.0)
+
+    # THEN the flight engages, judged on IN_AIR, saying nothing about the ground
+    assert asyncio.run(scenario()) is True
+    assert not any("on the ground" in line for line in waiting.lines), waiting.lines
+
+
+def test_a_switch_with_no_newer_landed_state_is_judged_on_the_last_after_the_wait():
+    # GIVEN ArduPilot on the ground, disarmed, in LOITER; WHEN the pilot switches to GUIDED
+    #       and no landed state comes after it
+    st = AutopilotStatus(flavor=Flavor.ARDUPILOT, mode=None, armed=False,
+                         landed_state=mavlink.MAV_LANDED_STATE_ON_GROUND,
+                         landed_state_s=time.monotonic())
+    waiting = _Waiting(st)
+
+    async def scenario():
+        task = asyncio.create_task(waiting._await_pilot())
+        await asyncio.sleep(0.05)
+        st.mode = Mode.OFFBOARD
+        switched = time.monotonic()
+        await asyncio.wait_for(waiting.said.wait(), 2.0)
+        said_after = time.monotonic() - switched
+        waiting.phase = Phase.ABORTED
+        return said_after, await asyncio.wait_for(task, 2.0)
+
+    # THEN after LANDED_STATE_WAIT_S it says the switch on the ground is not taken
+    said_after, engaged = asyncio.run(scenario())
+    assert engaged is False
+    assert "GUIDED on the ground" in waiting.lines[0]
+    assert said_after >= LANDED_STATE_WAIT_S - 0.02

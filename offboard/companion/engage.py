@@ -15,10 +15,10 @@ or a ground station, from where the vehicle is.
   holds its position at entry by itself, and ArduCopter takes SET_ATTITUDE_TARGET in any
   GUIDED sub-mode (``ModeGuided::set_angle`` leaves the one it is in), so a stream would
   take over a pilot's GUIDED take-off. The flight engages on a switch *into*
-  the mode seen while armed and in the air (EXTENDED_SYS_STATE IN_AIR) with fresh
-  telemetry: a vehicle already in OFFBOARD / GUIDED when the companion starts (an
-  ArduPilot GUIDED take-off) must be switched out and back; a switch on the ground is
-  said and not taken.
+  the mode seen while armed and in the air (EXTENDED_SYS_STATE IN_AIR, sent after the
+  switch: :data:`LANDED_STATE_WAIT_S`) with fresh telemetry: a vehicle already in
+  OFFBOARD / GUIDED when the companion starts (an ArduPilot GUIDED take-off) must be
+  switched out and back; a switch on the ground is said and not taken.
 - TRANSFER: brake from the vehicle's velocity, fly to where the track goes on (its start
   the first time), hover 1 s; the controller starts afresh. Its cruise measures the drag
   for the track's feasibility, as the take-off transfer does.
@@ -55,6 +55,13 @@ from offboard.trajectory.transfer import Brake, Chain, Transfer
 from offboard.types import Reference, VehicleState
 
 PILOT_LEGS = (Phase.TRANSFER, Phase.TRACK, Phase.HOVER)
+LANDED_STATE_WAIT_S = 0.5
+"""How long (s) a switch into our mode waits for a landed state sent after it (the
+EXTENDED_SYS_STATE asked at 5 Hz) before it is judged on the last one: on ArduCopter SITL
+a pilot's GUIDED take-off, BRAKE, GUIDED within a second was judged on the TAKEOFF state
+sent before the BRAKE (said "on the ground", never engaged); GUIDED entered from BRAKE
+is IN_AIR (ArduCopter ``GCS_MAVLINK_Copter::landed_state``: taking off only in GUIDED's
+take-off sub-mode, which its entry leaves)."""
 """Where a switch away is the pilot taking over (back to ENGAGE), when ``_pilot_leg``."""
 
 
@@ -210,6 +217,7 @@ class PilotEngaged:
             self.log(f"the vehicle is in {self._our_mode_name()} already: switch to another "
                      f"mode and back to start the flight")
         said_ground = said_stale = False
+        switch_seen_s = None  # when the switch into our mode was seen
         while True:
             if self.phase is not Phase.ENGAGE:
                 return False
@@ -224,15 +232,21 @@ class PilotEngaged:
                     self._launch_m = state.position_m
             if st.mode is not Mode.OFFBOARD:
                 switched_out, said_ground, said_stale = True, False, False
+                switch_seen_s = None
             elif switched_out:
                 now = self.clock()
-                if not (st.armed and st.landed_state == mavlink.MAV_LANDED_STATE_IN_AIR):
+                if switch_seen_s is None:
+                    switch_seen_s = now
+                if st.landed_state_s < switch_seen_s and \
+                        now - switch_seen_s < LANDED_STATE_WAIT_S:
+                    pass  # the landed state from before the switch: wait for a newer one
+                elif not (st.armed and st.landed_state == mavlink.MAV_LANDED_STATE_IN_AIR):
                     if not said_ground:
                         self.log(f"{self._our_mode_name()} on the ground (landed state "
                                  f"{st.landed_state}): the companion engages in the air "
                                  "only; take off in another mode and switch again")
                         said_ground = True
-                    switched_out = False
+                    switched_out, switch_seen_s = False, None
                 elif s.intake.age_s(now) > self.opt.stale_s:
                     if not said_stale:
                         self.log("switched, but the telemetry is stale: not engaging yet")

@@ -329,8 +329,9 @@ class MavsdkSession:
         raise CommandError(mavlink.MAV_CMD_RUN_PREARM_CHECKS, mavlink.MAV_RESULT_UNSUPPORTED,
                            "not available through MAVSDK")
 
-    def _on_landed_state(self, ls, _rx_s: float) -> None:
+    def _on_landed_state(self, ls, rx_s: float) -> None:
         self.status.landed_state = int(ls)
+        self.status.landed_state_s = rx_s
 
     # -- commands ------------------------------------------------------------------------------
 

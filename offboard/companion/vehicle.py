@@ -115,6 +115,7 @@ class AutopilotStatus:
     mode: Mode | None = None
     armed: bool = False
     landed_state: int = mavlink.MAV_LANDED_STATE_UNDEFINED
+    landed_state_s: float = -math.inf  # when that landed state arrived (EXTENDED_SYS_STATE)
     last_heartbeat_s: float = -math.inf
     system_status: int = mavlink.MAV_STATE_UNINIT  # HEARTBEAT MAV_STATE
     sensors_present: int | None = None  # SYS_STATUS onboard_control_sensors_* bits
@@ -178,6 +179,7 @@ class VehicleSession:
                     st.system_status = msg.system_status
         elif kind == "EXTENDED_SYS_STATE":
             st.landed_state = msg.landed_state
+            st.landed_state_s = rx_s
         elif kind == "SYS_STATUS":
             st.sensors_present = msg.onboard_control_sensors_present
             st.sensors_enabled = msg.onboard_control_sensors_enabled
