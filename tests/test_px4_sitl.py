@@ -48,6 +48,7 @@ from tests.px4_sitl import (
     PX4_RTL,
     Px4Gcs,
     Px4Sitl,
+    sitl_script,
 )
 
 pytestmark = pytest.mark.px4_sitl
@@ -695,3 +696,24 @@ def test_check_started_while_px4_boots(px4, tmp_path):
     assert s["result"] == "checked", (s.get("error"), log[-5:])
     assert any("PX4 pre-flight checks failing" in line for line in log), log[:10]
     assert "arm" not in [p for _, p, _ in s["transitions"]]
+
+
+README_PX4_LINK = {"MAV_1_MODE": (2, "Onboard"), "MAV_1_FORWARD": (1, "Enabled")}
+"""The README's PX4 link set-up (On a Raspberry Pi, step 3) that the SITL build carries;
+MAV_1_CONFIG and SER_TEL2_BAUD exist only on a board with serial ports."""
+
+
+def test_the_readmes_px4_link_parameters_are_the_binarys():
+    # GIVEN the parameter metadata PX4 SITL was built with (etc/extras/parameters.json.xz)
+    import lzma
+
+    path = sitl_script().parent / "etc" / "extras" / "parameters.json.xz"
+    with lzma.open(path) as f:
+        meta = json.load(f)
+    params = {p["name"]: p for p in meta["parameters"]}
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    # THEN each value the README gives means there what the README says it means
+    for name, (value, meaning) in README_PX4_LINK.items():
+        values = {v["value"]: v["description"] for v in params[name]["values"]}
+        assert values[value] == meaning, (name, values)
+        assert f"`{name}` {value} ({meaning}" in readme.replace("\n   ", " "), name
