@@ -185,6 +185,20 @@ async def press_ctrl_c(task: asyncio.Task) -> tuple[float, dict]:
     return pressed, await task
 
 
+def check_taken_over_and_resumed(s: dict, rmse_limit_m: float) -> None:
+    """A pilot-engaged flight the pilot took over in the track (a switch away for 2 s,
+    about 3 s into it) and handed back: ENGAGE, TRANSFER, TRACK, back to ENGAGE at the
+    switch away, TRANSFER and TRACK again from where the track was left (3-5.5 s into it),
+    the final hover and DONE, each horizontal axis within ``rmse_limit_m`` (m)."""
+    phases = [p for _, p, _ in s["transitions"]]
+    assert s["result"] == "done", (s.get("error"), s.get("transitions", [])[-3:])
+    assert phases == ["checks", "engage", "transfer", "track", "engage", "transfer",
+                      "track", "hover", "done"], s["transitions"]
+    resumed = [w for _, p, w in s["transitions"] if p == "track"][1]
+    assert 3.0 <= float(resumed.split()[1]) <= 5.5, resumed
+    assert max(s["rmse_m"][a] for a in "xy") < rmse_limit_m, s["rmse_m"]
+
+
 def check_stopped_before_lift_off(s: dict, pressed: float, after_arm: bool) -> list[str]:
     """A Ctrl-C before lift-off: the flight ended ABORTED within 0.5 s of the press (just
     after the ARM command: 1.5 s, the arm's and the disarm's round trips), nothing took

@@ -33,10 +33,12 @@ from offboard.mavlink import open_link
 from offboard.mission.upload import upload_file
 from tests.ardupilot_sitl import ArduPilotSitl, ground_hits, hit_speed_m_s
 from tests.plant_process import (
+    PLANT_LOCKSTEP_S,
     ROUNDED_S,
     SITL_TELEMETRY_TIMEOUT_S,
     _run,
     check_stopped_before_lift_off,
+    check_taken_over_and_resumed,
     horizontal_rmse_m,
     press_ctrl_c,
     when_logged,
@@ -140,7 +142,7 @@ def test_started_before_boot_flies_the_half_g_circle_on_default_parameters(sitl_
     assert any("waiting for the autopilot:" in line and "LOCAL_POSITION_NED" in line
                for line in log)
     # AND flew the circle stable: completed, nothing changed, no crash
-    assert s["result"] == "done", s.get("error")
+    assert s["result"] == "done", (s.get("error"), s.get("transitions", [])[-3:])
     assert s["params_changed"] == []
     assert s["max_error_m"] < 2.0
     _no_hard_ground_contact(sitl_process, s)
@@ -150,7 +152,7 @@ def test_half_g_circle_with_configure_within_8_cm(sitl, tmp_path):
     s = _fly(sitl, "circle_05g", tmp_path, [], configure=True, restore_params=True)
     _report("0.5 g circle, --configure", s)
     REAL_RMSE[("circle_05g", True)] = s.get("rmse_m")
-    assert s["result"] == "done", s.get("error")
+    assert s["result"] == "done", (s.get("error"), s.get("transitions", [])[-3:])
     assert {c["name"] for c in s["params_changed"]} == {
         "GUID_TIMEOUT", "ATC_ANGLE_BOOST", "ATC_ACCEL_R_MAX", "ATC_ACCEL_P_MAX"}
     assert s["params_restored"] is True
@@ -190,7 +192,7 @@ def test_one_g_circle_with_configure_within_12_cm(sitl, tmp_path):
     s = _fly(sitl, "circle_1g", tmp_path, [], configure=True, restore_params=True)
     _report("1 g circle, --configure", s)
     REAL_RMSE[("circle_1g", True)] = s.get("rmse_m")
-    assert s["result"] == "done", s.get("error")
+    assert s["result"] == "done", (s.get("error"), s.get("transitions", [])[-3:])
     assert s["rmse_m"]["x"] <= 0.12 and s["rmse_m"]["y"] <= 0.12
     _no_hard_ground_contact(sitl, s)
 
@@ -304,13 +306,7 @@ def test_the_pilot_engages_takes_over_and_resumes(sitl, tmp_path):
     # THEN the flight went ENGAGE, TRANSFER, TRACK, back to ENGAGE at the switch away,
     #      TRANSFER and TRACK again from where the track was left, the final hover and DONE
     #      in ArduPilot's LOITER, tracking as a companion-started flight does (0.08 m)
-    phases = [p for _, p, _ in s["transitions"]]
-    assert s["result"] == "done", s.get("error")
-    assert phases == ["checks", "engage", "transfer", "track", "engage", "transfer",
-                      "track", "hover", "done"], s["transitions"]
-    resumed = [w for _, p, w in s["transitions"] if p == "track"][1]
-    assert 3.0 <= float(resumed.split()[1]) <= 5.5, resumed
-    assert max(s["rmse_m"][a] for a in "xy") < 0.08, s["rmse_m"]
+    check_taken_over_and_resumed(s, 0.08)
     with _gcs(sitl.gcs_port) as m:
         # ... handed back in LOITER (5), which the pilot flies (SITL's throttle, low, sinks
         #     it) and lands
@@ -572,6 +568,7 @@ def test_bundled_plant_agrees_with_real_sitl(sitl, tmp_path, profile, configure)
     port = free_tcp_port()
     plant = subprocess.Popen(
         [sys.executable, "-m", "sitl_plant.cli", *PLANT_ARGS, "--status-period", "0",
+         "--lockstep", f"{PLANT_LOCKSTEP_S:g}",
          "--profile", str(PROFILES / f"{profile}.toml"),
          "--mavlink", f"tcpin://127.0.0.1:{port}"],
         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
@@ -583,7 +580,7 @@ def test_bundled_plant_agrees_with_real_sitl(sitl, tmp_path, profile, configure)
     finally:
         plant.terminate()
         plant.wait(10)
-    assert s["result"] == "done", s.get("error")
+    assert s["result"] == "done", (s.get("error"), s["transitions"][-3:])
     ratios = {a: s["rmse_m"][a] / real[a] for a in "xy"}
     # one flight on each side: the horizontal RMSE (both axes, the same circle a quarter
     # lap apart) carries less of each flight's own spread than either axis alone

@@ -512,6 +512,58 @@ def test_a_datagram_that_waited_in_the_socket_is_stamped_when_it_arrived():
     run(scenario())
 
 
+@pytest.mark.parametrize("kind", ["tcp", "serial"])
+def test_a_streams_drain_delivers_what_waited_in_the_kernel_while_the_loop_was_held(kind):
+    # GIVEN a stream link (TCP client, serial over a pty) with a message callback
+    import time
+
+    master, slave = os.openpty()
+    tty.setraw(master)
+
+    async def scenario():
+        got = []
+        first = asyncio.Event()
+
+        def on_message(msg, peer):
+            got.append(msg)
+            first.set()
+
+        server = await open_link("tcpin://127.0.0.1:0", system_id=1, component_id=1)
+        host, port = server.local_address
+        url = f"tcp://{host}:{port}" if kind == "tcp" else f"serial://{os.ttyname(slave)}:115200"
+        link = await open_link(url, on_message=on_message)
+        try:
+            if kind == "tcp":
+                await asyncio.sleep(0.05)  # the server's accept
+                send = lambda m: server.send(m)  # noqa: E731
+            else:
+                codec = FrameCodec(1, 1)
+                send = lambda m: os.write(master, codec.pack(m))  # noqa: E731
+            send(_cmd(1))
+            await asyncio.wait_for(first.wait(), WAIT_S)
+            # WHEN three messages arrive while this process holds its event loop
+            for c in (2, 3, 4):
+                send(_cmd(c))
+            if kind == "tcp":
+                await asyncio.sleep(0)  # the server's transport writes them
+            time.sleep(0.1)  # noqa: ASYNC251 - the loop is held: nothing is read
+            assert [m.command for m in got] == [1]
+            # THEN the drain delivers them now, in order, and says it read something
+            assert link.drain() >= 1
+            assert [m.command for m in got] == [1, 2, 3, 4]
+            # and a drain with nothing waiting reads nothing
+            assert link.drain() == 0
+        finally:
+            link.close()
+            server.close()
+
+    try:
+        run(scenario())
+    finally:
+        os.close(master)
+        os.close(slave)
+
+
 def test_accept_only_drops_every_other_source_before_decoding_and_counts_it():
     # GIVEN a udpin link that has heard from two senders, then accepts only the first
     async def scenario():

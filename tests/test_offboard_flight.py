@@ -477,7 +477,7 @@ def test_noisy_estimate_on_arducopters_default_shaping_does_not_limit_cycle(tmp_
         s = _run(fly(args, log=lambda _line: None))
     finally:
         p.stop()
-    assert s["result"] == "done", s.get("error")
+    assert s["result"] == "done", (s.get("error"), s.get("transitions", [])[-3:])
     # THEN it does not limit-cycle: the tilt's RMS stays under 15 deg and no sample passes
     # 40 deg (the limit cycle: +-45-68 deg, std 44-48 deg), and the position holds within
     # 0.2 m. Measured with the low-pass: RMS 4-10 deg, peaks 10-16 deg on an idle machine,

@@ -133,7 +133,7 @@ def test_the_pilot_engages_takes_over_and_resumes(plant, pilot):
     phases = [p for _, p, _ in s["transitions"]]
     print(f"\n{plant.flavor}: rmse {s['rmse_m']}; e2e {s['e2e_latency_us']}; " + "; ".join(
         f"{t:.1f} {p}: {w}" for t, p, w in s["transitions"]))
-    assert s["result"] == "done", s.get("error")
+    assert s["result"] == "done", (s.get("error"), s.get("transitions", [])[-3:])
     assert phases == ["checks", "engage", "transfer", "track", "engage", "transfer",
                       "track", "hover", "done"], s["transitions"]
     state = pilot.do("state")

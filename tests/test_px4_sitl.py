@@ -31,10 +31,12 @@ from offboard.companion.app import FlyArgs, fly, free_udp_port
 from offboard.companion.flight import unexpected_steps
 from offboard.mission.upload import upload_file
 from tests.plant_process import (
+    PLANT_LOCKSTEP_S,
     ROUNDED_S,
     SITL_TELEMETRY_TIMEOUT_S,
     _run,
     check_stopped_before_lift_off,
+    check_taken_over_and_resumed,
     horizontal_rmse_m,
     press_ctrl_c,
     when_logged,
@@ -251,7 +253,7 @@ def test_px4s_own_controller_is_40_times_worse(px4, tmp_path):
         px4.url, str(PROFILES / "circle_05g.toml"), log_dir=str(tmp_path / "anchor"),
         log=lambda _line: None), FLIGHT_TIMEOUT_S))
     _report("0.5 g circle, PX4's own position controller", s)
-    assert s["result"] == "done", s.get("error")
+    assert s["result"] == "done", (s.get("error"), s.get("transitions", [])[-3:])
     assert s["params_restored"] is True, s["params_changed"]
     ratio = {a: s["rmse_m"][a] / ours[a] for a in "xy"}
     print(f"PX4's own controller / offboard fly: x {ratio['x']:.0f}, y {ratio['y']:.0f}")
@@ -426,13 +428,7 @@ def test_the_pilot_engages_takes_over_and_resumes(px4, tmp_path):
         # THEN the flight went ENGAGE, TRANSFER, TRACK, back to ENGAGE at the switch away,
         #      TRANSFER and TRACK again from where the track was left, the final hover and
         #      DONE in PX4's Hold, tracking as a companion-started flight does (0.03 m)
-        phases = [p for _, p, _ in s["transitions"]]
-        assert s["result"] == "done", s.get("error")
-        assert phases == ["checks", "engage", "transfer", "track", "engage", "transfer",
-                          "track", "hover", "done"], s["transitions"]
-        resumed = [w for _, p, w in s["transitions"] if p == "track"][1]
-        assert 3.0 <= float(resumed.split()[1]) <= 5.5, resumed
-        assert max(s["rmse_m"][a] for a in "xy") < 0.03, s["rmse_m"]
+        check_taken_over_and_resumed(s, 0.03)
         hb = gcs.heartbeat_msg()
         assert hb.custom_mode == PX4_HOLD and hb.base_mode & MAV_MODE_FLAG_SAFETY_ARMED, hb
     finally:  # the pilot lands; --configure's parameters back (refused while armed)
@@ -646,6 +642,7 @@ def test_bundled_plant_agrees_with_real_px4(px4, tmp_path, profile):
     port = free_udp_port()
     plant = subprocess.Popen(
         [sys.executable, "-m", "sitl_plant.cli", *PLANT_ARGS, "--status-period", "0",
+         "--lockstep", f"{PLANT_LOCKSTEP_S:g}",
          "--profile", str(PROFILES / f"{profile}.toml"),
          "--mavlink", f"udpin://127.0.0.1:{free_udp_port()}",
          "--mavlink", f"udpout://127.0.0.1:{port}"],
@@ -657,7 +654,7 @@ def test_bundled_plant_agrees_with_real_px4(px4, tmp_path, profile):
     finally:
         plant.terminate()
         plant.wait(10)
-    assert s["result"] == "done", s.get("error")
+    assert s["result"] == "done", (s.get("error"), s.get("transitions", [])[-3:])
     ratios = {a: s["rmse_m"][a] / real[a] for a in "xy"}
     # one flight on each side: the horizontal RMSE (both axes, the same circle a quarter
     # lap apart) carries less of each flight's own spread than either axis alone

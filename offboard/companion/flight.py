@@ -789,13 +789,12 @@ class FlightManager(OperatorCommands, PilotEngaged, ControlTick):
                 self._ours_seen_s = s.status.last_heartbeat_s
             elif self.phase is not Phase.OFFBOARD:
                 self._unscore_since(self._ours_seen_s)
+                name = mode.value if mode else f"custom mode {s.status.custom_mode}"
                 if self._pilot_leg and self.phase in PILOT_LEGS:
-                    self._pilot_took_over(mode.value if mode
-                                          else f"custom mode {s.status.custom_mode}")
+                    self._pilot_took_over(name)
                     return
                 self._stop_streaming()
-                self._enter(Phase.YIELDED, f"mode changed to "
-                            f"{mode.value if mode else s.status.custom_mode} by someone else")
+                self._enter(Phase.YIELDED, f"mode changed to {name} by someone else")
                 return
         age = s.intake.age_s(now)
         imu_age = s.intake.imu_age_s(now)

@@ -33,6 +33,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import os
 import socket
 import struct
 import time
@@ -61,6 +62,8 @@ SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)  # (Linux's value; Python
 STAMP_BUFFER_B = socket.CMSG_SPACE(16) if hasattr(socket, "CMSG_SPACE") else 64
 _TIMESPEC = struct.Struct("@qq")  # struct timespec on 64-bit Linux: seconds, nanoseconds
 MAX_DRAIN_DATAGRAMS = 4096  # one drain: a 2 MiB receive buffer of telemetry, bounded
+MAX_DRAIN_BYTES = 2 << 20  # one drain of a stream, bounded the same way
+STREAM_READ_B = 65536
 log = logging.getLogger(__name__)
 
 
@@ -163,10 +166,41 @@ class Link:
 
     def drain(self) -> int:
         """Deliver what is waiting in the operating system's buffers now, before a
-        staleness judgement; returns how many datagrams. UDP reads its socket here; a
-        stream (TCP, serial) has nothing to add: asyncio hands it every byte available in
-        one callback."""
+        staleness judgement; returns how many datagrams (a stream: reads that brought
+        bytes). Whatever came while this process was not scheduled, or while a callback
+        held the event loop, is still in the kernel: asyncio reads it only at the loop's
+        next poll, after the judgement that wants it."""
         return 0
+
+    def _drain_streams(self) -> int:
+        """:meth:`drain` for TCP and serial: read each peer's descriptor as the
+        transport's own reader would (non-blocking, in order, the same protocol)."""
+        n = 0
+        for peer in list(self.peers):
+            t = peer.transport
+            if t is None or not peer.connected or t.is_closing():
+                continue
+            if not _is_reading(t):
+                continue  # paused on purpose: leave it to the transport
+            read = _stream_reader(t)
+            if read is None:
+                continue
+            got = 0
+            while got < MAX_DRAIN_BYTES:
+                try:
+                    data = read()
+                except (BlockingIOError, InterruptedError):
+                    break
+                except OSError:
+                    break  # a reset: the transport's own reader reports it
+                if not data:
+                    break  # nothing more (or EOF: the transport's reader closes it)
+                got += len(data)
+                n += 1
+                self._deliver(peer, data, datagram=False)
+                if not peer.connected:
+                    break
+        return n
 
     def accept_only(self, peer: Peer, identity: tuple[int, int] | None = None,
                     on_relock: Callable[[Peer, Peer], None] | None = None) -> None:
@@ -305,6 +339,25 @@ class Link:
 
     def _close_transport(self) -> None:
         pass
+
+
+def _is_reading(transport: asyncio.BaseTransport) -> bool:
+    try:
+        return transport.is_reading()
+    except (AttributeError, NotImplementedError):  # pyserial-asyncio does not say
+        return True
+
+
+def _stream_reader(transport: asyncio.BaseTransport) -> Callable[[], bytes] | None:
+    """A non-blocking read of what ``transport`` has waiting (None: not readable here)."""
+    sock = transport.get_extra_info("socket")
+    if sock is not None:
+        fd = sock.fileno()
+        return lambda: os.read(fd, STREAM_READ_B)
+    port = transport.get_extra_info("serial")  # pyserial-asyncio: its timeout is 0
+    if port is not None:
+        return lambda: port.read(STREAM_READ_B)
+    return None
 
 
 class _StreamProtocol(asyncio.Protocol):
@@ -484,6 +537,9 @@ class TcpClientLink(Link):
             raise ConnectionError(f"{self.url}: cannot connect: {error}") from None
         self.local_address = tuple(self._transport.get_extra_info("sockname")[:2])
 
+    def drain(self) -> int:
+        return self._drain_streams()
+
     def _write(self, peer: Peer, data: bytes) -> bool:
         return self._write_stream(peer, data)
 
@@ -516,6 +572,9 @@ class TcpServerLink(Link):
                           f"{self._local[1]}: {error.strerror}") from None
         self.local_address = tuple(self._server.sockets[0].getsockname()[:2])
 
+    def drain(self) -> int:
+        return self._drain_streams()
+
     def _write(self, peer: Peer, data: bytes) -> bool:
         return self._write_stream(peer, data)
 
@@ -547,6 +606,9 @@ class SerialLink(Link):
                 baudrate=self._baud)
         except (OSError, serial.SerialException) as error:
             raise ConnectionError(f"{self.url}: cannot open {self._device}: {error}") from None
+
+    def drain(self) -> int:
+        return self._drain_streams()
 
     def _write(self, peer: Peer, data: bytes) -> bool:
         return self._write_stream(peer, data)
