@@ -40,6 +40,9 @@ speed_m_s = 4.0
 ramp_s = 1.0
 cruise_s = 14.0''')
 RADIUS_M, CENTRE_XY_M, SPEED_M_S = 4.0, (-4.0, 0.0), 4.0
+STOP_S = 1.46 + 0.04
+"""The pause's stop and the continue's ramp (35/16 x 4 m/s / 6 m/s^2, s, the vehicle's
+clock), and a row's worth of margin."""
 
 
 class GroundStation:
@@ -111,9 +114,11 @@ def test_ground_station_pauses_continues_and_returns_to_launch(tmp_path):
             #      launch
             marks["pause"] = time.monotonic()
             answers["pause"] = await gcs.command(MAV_CMD_DO_PAUSE_CONTINUE, 0, flight=task)
+            marks["pause_acked"] = time.monotonic()
             await asyncio.sleep(1.46 + 2.5)  # the 1.46 s stop (35/16 x 4 / 6), then held
             marks["continue"] = time.monotonic()
             answers["continue"] = await gcs.command(MAV_CMD_DO_PAUSE_CONTINUE, 1, flight=task)
+            marks["continue_acked"] = time.monotonic()
             await asyncio.sleep(2.0)
             answers["rtl"] = await gcs.command(MAV_CMD_NAV_RETURN_TO_LAUNCH, flight=task)
             return await task
@@ -153,15 +158,25 @@ def test_ground_station_pauses_continues_and_returns_to_launch(tmp_path):
         assert math.hypot(r["ref_x_m"] - CENTRE_XY_M[0],
                           r["ref_y_m"] - CENTRE_XY_M[1]) == _approx(RADIUS_M)
     # paused: from the stop (1.46 s after the command) to the continue the reference is
-    # still and the vehicle comes to rest by the end of it
-    held = [r for r in track if marks["pause"] + 1.6 < r["t_s"] < marks["continue"]]
+    # still and the vehicle comes to rest by the end of it. The stop runs on the vehicle's
+    # clock, from when the companion took the command (before its ACK came back): in
+    # lockstep on a loaded machine that clock runs slower than this one (a window
+    # 1.6 s after the command on the local clock caught the stop's last 1 mm/s)
+    stopped = _vehicle_time_at(track, marks["pause_acked"]) + STOP_S
+    held = [r for r in track if r["autopilot_t_s"] > stopped and r["t_s"] < marks["continue"]]
     assert len(held) > 200
     assert max(math.hypot(r["ref_vx_m_s"], r["ref_vy_m_s"]) for r in held) < 1e-6
     assert math.hypot(held[-1]["vx_m_s"], held[-1]["vy_m_s"]) < 0.3, held[-1]
     # continued: back to the circle's speed within the 1.46 s ramp
-    after = [r for r in track if r["t_s"] > marks["continue"] + 1.6]
+    resumed = _vehicle_time_at(track, marks["continue_acked"]) + STOP_S
+    after = [r for r in track if r["autopilot_t_s"] > resumed]
     assert after and math.hypot(after[0]["ref_vx_m_s"], after[0]["ref_vy_m_s"]) == \
         _approx(SPEED_M_S)
+
+
+def _vehicle_time_at(rows: list[dict], local_s: float) -> float:
+    """The vehicle's clock (s) in the first row at or after local time ``local_s``."""
+    return next(r["autopilot_t_s"] for r in rows if r["t_s"] >= local_s)
 
 
 def _approx(x: float, rel: float = 1e-3):
