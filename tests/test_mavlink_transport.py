@@ -308,10 +308,20 @@ def test_udpin_bind_conflict_names_url():
     run(scenario())
 
 
-def test_serial_over_pty_pair_with_callback():
+@pytest.fixture
+def pty_pair():
+    """A raw pseudo-terminal: (the master's descriptor, the slave's device name)."""
     master, slave = os.openpty()
     tty.setraw(master)
-    name = os.ttyname(slave)
+    try:
+        yield master, os.ttyname(slave)
+    finally:
+        os.close(master)
+        os.close(slave)
+
+
+def test_serial_over_pty_pair_with_callback(pty_pair):
+    master, name = pty_pair
 
     async def scenario():
         got = []
@@ -341,11 +351,7 @@ def test_serial_over_pty_pair_with_callback():
         finally:
             link.close()
 
-    try:
-        run(scenario())
-    finally:
-        os.close(master)
-        os.close(slave)
+    run(scenario())
 
 
 def test_signed_link_end_to_end_over_udp():
@@ -513,12 +519,12 @@ def test_a_datagram_that_waited_in_the_socket_is_stamped_when_it_arrived():
 
 
 @pytest.mark.parametrize("kind", ["tcp", "serial"])
-def test_a_streams_drain_delivers_what_waited_in_the_kernel_while_the_loop_was_held(kind):
+def test_a_streams_drain_delivers_what_waited_in_the_kernel_while_the_loop_was_held(
+        kind, pty_pair):
     # GIVEN a stream link (TCP client, serial over a pty) with a message callback
     import time
 
-    master, slave = os.openpty()
-    tty.setraw(master)
+    master, name = pty_pair
 
     async def scenario():
         got = []
@@ -528,24 +534,27 @@ def test_a_streams_drain_delivers_what_waited_in_the_kernel_while_the_loop_was_h
             got.append(msg)
             first.set()
 
-        server = await open_link("tcpin://127.0.0.1:0", system_id=1, component_id=1)
-        host, port = server.local_address
-        url = f"tcp://{host}:{port}" if kind == "tcp" else f"serial://{os.ttyname(slave)}:115200"
-        link = await open_link(url, on_message=on_message)
+        server = None
+        if kind == "tcp":
+            accepted = asyncio.Event()
+            server = await open_link("tcpin://127.0.0.1:0", system_id=1, component_id=1,
+                                     on_peer=lambda peer: accepted.set())
+            host, port = server.local_address
+            link = await open_link(f"tcp://{host}:{port}", on_message=on_message)
+            await asyncio.wait_for(accepted.wait(), WAIT_S)
+            send = server.send
+        else:
+            link = await open_link(f"serial://{name}:115200", on_message=on_message)
+            codec = FrameCodec(1, 1)
+
+            def send(msg):
+                os.write(master, codec.pack(msg))
         try:
-            if kind == "tcp":
-                await asyncio.sleep(0.05)  # the server's accept
-                send = lambda m: server.send(m)  # noqa: E731
-            else:
-                codec = FrameCodec(1, 1)
-                send = lambda m: os.write(master, codec.pack(m))  # noqa: E731
             send(_cmd(1))
             await asyncio.wait_for(first.wait(), WAIT_S)
             # WHEN three messages arrive while this process holds its event loop
             for c in (2, 3, 4):
                 send(_cmd(c))
-            if kind == "tcp":
-                await asyncio.sleep(0)  # the server's transport writes them
             time.sleep(0.1)  # noqa: ASYNC251 - the loop is held: nothing is read
             assert [m.command for m in got] == [1]
             # THEN the drain delivers them now, in order, and says it read something
@@ -555,13 +564,10 @@ def test_a_streams_drain_delivers_what_waited_in_the_kernel_while_the_loop_was_h
             assert link.drain() == 0
         finally:
             link.close()
-            server.close()
+            if server is not None:
+                server.close()
 
-    try:
-        run(scenario())
-    finally:
-        os.close(master)
-        os.close(slave)
+    run(scenario())
 
 
 def test_accept_only_drops_every_other_source_before_decoding_and_counts_it():

@@ -166,27 +166,20 @@ class Link:
 
     def drain(self) -> int:
         """Deliver what is waiting in the operating system's buffers now, before a
-        staleness judgement; returns how many datagrams (a stream: reads that brought
-        bytes). Whatever came while this process was not scheduled, or while a callback
-        held the event loop, is still in the kernel: asyncio reads it only at the loop's
-        next poll, after the judgement that wants it."""
-        return 0
-
-    def _drain_streams(self) -> int:
-        """:meth:`drain` for TCP and serial: read each peer's descriptor as the
-        transport's own reader would (non-blocking, in order, the same protocol)."""
+        staleness judgement; returns how many reads brought data. Whatever came while this
+        process was not scheduled, or while a callback held the event loop, is still in the
+        kernel: asyncio reads it only at the loop's next poll, after the judgement that
+        wants it. Here, for TCP and serial: each peer's descriptor is read as its
+        transport's own reader would (non-blocking, in order, the same protocol); UDP
+        overrides it (every datagram, with the kernel's arrival stamp)."""
         n = 0
         for peer in list(self.peers):
             t = peer.transport
-            if t is None or not peer.connected or t.is_closing():
-                continue
-            if not _is_reading(t):
-                continue  # paused on purpose: leave it to the transport
+            if t is None or not peer.connected or t.is_closing() or not _is_reading(t):
+                continue  # no descriptor (inproc), gone, or paused on purpose
             read = _stream_reader(t)
-            if read is None:
-                continue
             got = 0
-            while got < MAX_DRAIN_BYTES:
+            while read is not None and got < MAX_DRAIN_BYTES and peer.connected:
                 try:
                     data = read()
                 except (BlockingIOError, InterruptedError):
@@ -198,8 +191,6 @@ class Link:
                 got += len(data)
                 n += 1
                 self._deliver(peer, data, datagram=False)
-                if not peer.connected:
-                    break
         return n
 
     def accept_only(self, peer: Peer, identity: tuple[int, int] | None = None,
@@ -537,9 +528,6 @@ class TcpClientLink(Link):
             raise ConnectionError(f"{self.url}: cannot connect: {error}") from None
         self.local_address = tuple(self._transport.get_extra_info("sockname")[:2])
 
-    def drain(self) -> int:
-        return self._drain_streams()
-
     def _write(self, peer: Peer, data: bytes) -> bool:
         return self._write_stream(peer, data)
 
@@ -572,9 +560,6 @@ class TcpServerLink(Link):
                           f"{self._local[1]}: {error.strerror}") from None
         self.local_address = tuple(self._server.sockets[0].getsockname()[:2])
 
-    def drain(self) -> int:
-        return self._drain_streams()
-
     def _write(self, peer: Peer, data: bytes) -> bool:
         return self._write_stream(peer, data)
 
@@ -606,9 +591,6 @@ class SerialLink(Link):
                 baudrate=self._baud)
         except (OSError, serial.SerialException) as error:
             raise ConnectionError(f"{self.url}: cannot open {self._device}: {error}") from None
-
-    def drain(self) -> int:
-        return self._drain_streams()
 
     def _write(self, peer: Peer, data: bytes) -> bool:
         return self._write_stream(peer, data)
