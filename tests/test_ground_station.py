@@ -40,9 +40,13 @@ speed_m_s = 4.0
 ramp_s = 1.0
 cruise_s = 14.0''')
 RADIUS_M, CENTRE_XY_M, SPEED_M_S = 4.0, (-4.0, 0.0), 4.0
-STOP_S = 1.46 + 0.04
-"""The pause's stop and the continue's ramp (35/16 x 4 m/s / 6 m/s^2, s, the vehicle's
-clock), and a row's worth of margin."""
+STOP_S = 35 / 16 * SPEED_M_S / 6.0
+"""The pause's stop and the continue's ramp (35/16 x 4 m/s / 6 m/s^2: 1.46 s on the
+vehicle's clock)."""
+COMMAND_LAG_S = 0.3
+"""How far (s) a command's ramp may sit from its send in the trace: the ground station's
+datagram, the companion's loop, the last sample it flew, and the rows' mapped sample times
+against this process's clock (measured on slow runs: 90 ms, 165 ms)."""
 
 
 class GroundStation:
@@ -114,11 +118,9 @@ def test_ground_station_pauses_continues_and_returns_to_launch(tmp_path):
             #      launch
             marks["pause"] = time.monotonic()
             answers["pause"] = await gcs.command(MAV_CMD_DO_PAUSE_CONTINUE, 0, flight=task)
-            marks["pause_acked"] = time.monotonic()
-            await asyncio.sleep(1.46 + 2.5)  # the 1.46 s stop (35/16 x 4 / 6), then held
+            await asyncio.sleep(STOP_S + 2.5)  # the stop, then held
             marks["continue"] = time.monotonic()
             answers["continue"] = await gcs.command(MAV_CMD_DO_PAUSE_CONTINUE, 1, flight=task)
-            marks["continue_acked"] = time.monotonic()
             await asyncio.sleep(2.0)
             answers["rtl"] = await gcs.command(MAV_CMD_NAV_RETURN_TO_LAUNCH, flight=task)
             return await task
@@ -157,21 +159,38 @@ def test_ground_station_pauses_continues_and_returns_to_launch(tmp_path):
     for r in track:
         assert math.hypot(r["ref_x_m"] - CENTRE_XY_M[0],
                           r["ref_y_m"] - CENTRE_XY_M[1]) == _approx(RADIUS_M)
-    # paused: from the stop (1.46 s after the command) to the continue the reference is
-    # still and the vehicle comes to rest by the end of it. The stop runs on the vehicle's
-    # clock, from when the companion took the command (before its ACK came back): in
-    # lockstep on a loaded machine that clock runs slower than this one (a window
-    # 1.6 s after the command on the local clock caught the stop's last 1 mm/s)
-    stopped = _vehicle_time_at(track, marks["pause_acked"]) + STOP_S
-    held = [r for r in track if r["autopilot_t_s"] > stopped and r["t_s"] < marks["continue"]]
+    # paused: the reference stops within the 1.46 s stop of the command (both on the
+    # vehicle's clock: the ramps run on it), stays still until the continue, and the
+    # vehicle comes to rest by the end of it. A row's t_s is its sample's time mapped
+    # from the vehicle's clock (never after the arrival, earlier when that clock slows, as
+    # the lockstep plant's does on a busy machine) and a ramp starts from the last sample
+    # flown: against the local time of a command, a row may sit up to COMMAND_LAG_S off
+    stop = _from_first(track, marks["pause"], lambda r: _ref_speed(r) < 1e-6)
+    assert stop, "the reference never stopped"
+    assert stop[0]["autopilot_t_s"] - _vehicle_time_at(track, marks["pause"]) \
+        < STOP_S + COMMAND_LAG_S, stop[0]
+    moving = _from_first(stop, stop[0]["t_s"], lambda r: _ref_speed(r) >= 1e-6)
+    assert moving and moving[0]["t_s"] > marks["continue"] - COMMAND_LAG_S, \
+        (moving[:1], marks["continue"])
+    held = stop[:len(stop) - len(moving)]
     assert len(held) > 200
-    assert max(math.hypot(r["ref_vx_m_s"], r["ref_vy_m_s"]) for r in held) < 1e-6
     assert math.hypot(held[-1]["vx_m_s"], held[-1]["vy_m_s"]) < 0.3, held[-1]
     # continued: back to the circle's speed within the 1.46 s ramp
-    resumed = _vehicle_time_at(track, marks["continue_acked"]) + STOP_S
-    after = [r for r in track if r["autopilot_t_s"] > resumed]
-    assert after and math.hypot(after[0]["ref_vx_m_s"], after[0]["ref_vy_m_s"]) == \
-        _approx(SPEED_M_S)
+    after = _from_first(track, marks["continue"],
+                        lambda r: _ref_speed(r) == _approx(SPEED_M_S))
+    assert after, "the reference never came back to speed"
+    assert after[0]["autopilot_t_s"] - _vehicle_time_at(track, marks["continue"]) \
+        < STOP_S + COMMAND_LAG_S, after[0]
+
+
+def _ref_speed(row: dict) -> float:
+    return math.hypot(row["ref_vx_m_s"], row["ref_vy_m_s"])
+
+
+def _from_first(rows: list[dict], local_s: float, holds) -> list[dict]:
+    """``rows`` from the first one at or after local time ``local_s`` where ``holds``."""
+    i = next((i for i, r in enumerate(rows) if r["t_s"] >= local_s and holds(r)), len(rows))
+    return rows[i:]
 
 
 def _vehicle_time_at(rows: list[dict], local_s: float) -> float:
