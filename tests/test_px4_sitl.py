@@ -73,9 +73,15 @@ SIH_RATE_TUNE = {
     "MC_ROLLRATE_D": 0.006, "MC_PITCHRATE_D": 0.006,
 }
 TEST_PARAMS = {
-    # Test convenience, not flight behaviour: land at 1.2 m/s below MPC_LAND_ALT2 (default
-    # 0.7 m/s), so each landing from 10 m takes about 10 s, not 14 s.
-    "MPC_LAND_SPEED": 1.2, "COM_DISARM_LAND": 1.0,  # and disarm 1 s after touch-down, not 2
+    # Test convenience, not flight behaviour: PX4's LAND from 10 m descends at 3 m/s down to
+    # 4 m (MPC_Z_V_AUTO_DN, capped by MPC_Z_VEL_MAX_DN; defaults 1.5), slows to 1.2 m/s by
+    # 1.5 m (MPC_LAND_ALT1/ALT2, defaults 10/5 m; MPC_LAND_SPEED, default 0.7 m/s), its
+    # land detector triggers in 0.3 s stages (LNDMC_TRIG_TIME, default 1 s) and it disarms
+    # 1 s after touch-down (default 2 s): LAND to disarmed measured 9.5 s, not 14.4 s
+    # (1.2 m/s and 1 s alone), about 20 landings in `make test-px4`.
+    "MPC_Z_VEL_MAX_DN": 3.0, "MPC_Z_V_AUTO_DN": 3.0,
+    "MPC_LAND_ALT1": 4.0, "MPC_LAND_ALT2": 1.5, "MPC_LAND_SPEED": 1.2,
+    "LNDMC_TRIG_TIME": 0.3, "COM_DISARM_LAND": 1.0,
     # ... and Return flies home at the altitude it is at (10 m) and descends there, where
     # PX4's defaults climb to 30 m first (RTL_DESCEND_ALT 30, RTL_RETURN_ALT 60 within
     # RTL_CONE_ANG's cone): 170 s for the Return test, not about 50 s.
