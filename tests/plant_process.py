@@ -185,13 +185,19 @@ async def press_ctrl_c(task: asyncio.Task) -> tuple[float, dict]:
     return pressed, await task
 
 
+def assert_done(s: dict, *context) -> None:
+    """The flight ended ``done``; if not, the failure shows its error, its last three
+    transitions and any ``context`` the test adds (log lines, the plant's output)."""
+    assert s["result"] == "done", (s.get("error"), s.get("transitions", [])[-3:], *context)
+
+
 def check_taken_over_and_resumed(s: dict, rmse_limit_m: float) -> None:
     """A pilot-engaged flight the pilot took over in the track (a switch away for 2 s,
     about 3 s into it) and handed back: ENGAGE, TRANSFER, TRACK, back to ENGAGE at the
     switch away, TRANSFER and TRACK again from where the track was left (3-5.5 s into it),
     the final hover and DONE, each horizontal axis within ``rmse_limit_m`` (m)."""
     phases = [p for _, p, _ in s["transitions"]]
-    assert s["result"] == "done", (s.get("error"), s.get("transitions", [])[-3:])
+    assert_done(s)
     assert phases == ["checks", "engage", "transfer", "track", "engage", "transfer",
                       "track", "hover", "done"], s["transitions"]
     resumed = [w for _, p, w in s["transitions"] if p == "track"][1]

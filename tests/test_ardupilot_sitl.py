@@ -37,6 +37,7 @@ from tests.plant_process import (
     ROUNDED_S,
     SITL_TELEMETRY_TIMEOUT_S,
     _run,
+    assert_done,
     check_stopped_before_lift_off,
     check_taken_over_and_resumed,
     horizontal_rmse_m,
@@ -142,7 +143,7 @@ def test_started_before_boot_flies_the_half_g_circle_on_default_parameters(sitl_
     assert any("waiting for the autopilot:" in line and "LOCAL_POSITION_NED" in line
                for line in log)
     # AND flew the circle stable: completed, nothing changed, no crash
-    assert s["result"] == "done", (s.get("error"), s.get("transitions", [])[-3:])
+    assert_done(s)
     assert s["params_changed"] == []
     assert s["max_error_m"] < 2.0
     _no_hard_ground_contact(sitl_process, s)
@@ -152,7 +153,7 @@ def test_half_g_circle_with_configure_within_8_cm(sitl, tmp_path):
     s = _fly(sitl, "circle_05g", tmp_path, [], configure=True, restore_params=True)
     _report("0.5 g circle, --configure", s)
     REAL_RMSE[("circle_05g", True)] = s.get("rmse_m")
-    assert s["result"] == "done", (s.get("error"), s.get("transitions", [])[-3:])
+    assert_done(s)
     assert {c["name"] for c in s["params_changed"]} == {
         "GUID_TIMEOUT", "ATC_ANGLE_BOOST", "ATC_ACCEL_R_MAX", "ATC_ACCEL_P_MAX"}
     assert s["params_restored"] is True
@@ -183,7 +184,7 @@ def test_half_g_circle_over_a_serial_line_at_921600_baud(tmp_path):
     _report("0.5 g circle over a 921600 baud serial line", s)
     # THEN the link budget fits every stream at 250 Hz, and it flies as over TCP
     assert any("serial link at 921600 baud: streams at 250 Hz" in x for x in log), log
-    assert s["result"] == "done", (s.get("error"), s["transitions"][-3:])
+    assert_done(s)
     assert s["rmse_m"]["x"] <= 0.08 and s["rmse_m"]["y"] <= 0.08
     assert s["setpoint_rate_hz"] > 150.0
 
@@ -192,7 +193,7 @@ def test_one_g_circle_with_configure_within_12_cm(sitl, tmp_path):
     s = _fly(sitl, "circle_1g", tmp_path, [], configure=True, restore_params=True)
     _report("1 g circle, --configure", s)
     REAL_RMSE[("circle_1g", True)] = s.get("rmse_m")
-    assert s["result"] == "done", (s.get("error"), s.get("transitions", [])[-3:])
+    assert_done(s)
     assert s["rmse_m"]["x"] <= 0.12 and s["rmse_m"]["y"] <= 0.12
     _no_hard_ground_contact(sitl, s)
 
@@ -226,7 +227,7 @@ def test_two_g_circle_without_a_drag_is_flown_slower_with_the_drag_measured(sitl
     #      (0.849 v + 0.0768 v^2 N: 5.5 N at 4.6 m/s), the track was flown slower along
     #      the same circle (measured Dec 21: 1.12 x, 12.8 m/s), and it landed softly
     assert any("feasibility: assumed drag" in line for line in log)
-    assert s["result"] == "done", (s.get("error"), s["transitions"][-3:])
+    assert_done(s)
     assert "measured drag" in s["drag"], s["drag"]
     detail = s["drag"].split("(")[1]
     drag_n, speed = float(detail.split(" N at ")[0]), float(detail.split(" at ")[1].split()[0])
@@ -339,7 +340,7 @@ def test_ctrl_c_brakes_hovers_and_lands(sitl, tmp_path, marker, after_s):
     phases = [p for _, p, _ in s["transitions"]]
     # THEN within 0.5 s the leg ends and the vehicle brakes to rest from where it is,
     # hovers, and ArduPilot lands it: DONE, no hard ground contact
-    assert s["result"] == "done", s["transitions"]
+    assert_done(s)
     assert phases[-3:] == ["hover", "land", "done"]
     stop = next((t, p, w) for t, p, w in s["transitions"] if t >= pressed - ROUNDED_S)
     assert stop[2].startswith("operator stop: braking from"), stop
@@ -389,7 +390,7 @@ def test_ground_station_through_ardupilot_pauses_continues_and_returns(sitl, tmp
     # THEN each is acknowledged ACCEPTED by the companion with a STATUSTEXT
     for result, texts in answers:
         assert result == 0 and texts, answers
-    assert s["result"] == "done", s["transitions"]
+    assert_done(s)
     assert any(w.startswith("return to launch") for _, _, w in s["transitions"])
     with open(s["trace"]) as f:
         rows = [{k: (v if k == "phase" else float(v)) for k, v in r.items()}
@@ -489,7 +490,7 @@ def test_uploaded_plan_is_flown_where_it_is_on_the_map(sitl, tmp_path):
 
     s = asyncio.run(asyncio.wait_for(scenario(), FLIGHT_TIMEOUT_S))
     _report("uploaded .plan", s)
-    assert s["result"] == "done", (s.get("error"), log[-5:])
+    assert_done(s, log[-5:])
     # THEN the companion used ArduPilot's own origin (CMAC) and the vehicle passed within
     # 0.5 m of every waypoint at its place on the map (the plan's home would put them
     # 64-84 m south-west)
@@ -536,7 +537,7 @@ def test_the_mission_uploaded_to_arducopter_is_read_and_flown(sitl, tmp_path):
     # THEN it read the mission over its own link, flew it as one trajectory within 0.5 m
     #      of every waypoint at its place on the map, and ArduCopter's mission is unchanged
     #      (but item 0, the home ArduPilot keeps there)
-    assert s["result"] == "done", (s.get("error"), log[-5:])
+    assert_done(s, log[-5:])
     assert any("the autopilot's mission:" in line for line in log), log
     with open(s["trace"]) as f:
         pos = [(float(r["x_m"]), float(r["y_m"]), float(r["z_m"])) for r in csv.DictReader(f)]
@@ -580,7 +581,7 @@ def test_bundled_plant_agrees_with_real_sitl(sitl, tmp_path, profile, configure)
     finally:
         plant.terminate()
         plant.wait(10)
-    assert s["result"] == "done", (s.get("error"), s["transitions"][-3:])
+    assert_done(s)
     ratios = {a: s["rmse_m"][a] / real[a] for a in "xy"}
     # one flight on each side: the horizontal RMSE (both axes, the same circle a quarter
     # lap apart) carries less of each flight's own spread than either axis alone

@@ -13,7 +13,7 @@ from offboard.companion.drag import MIN_SAMPLES, DragModel, TransferDrag, assume
 from offboard.trajectory import Circle, Limits, check_feasibility
 from offboard.trajectory.feasibility import G_M_S2
 from offboard.trajectory.slowed import Slowed, ThrustEnvelope
-from tests.plant_process import Plant, _run
+from tests.plant_process import Plant, _run, assert_done
 
 CIRCLE = Circle((0.0, 0.0, -10.0), 10.0, 9.9, ramp_s=3.0, cruise_s=4.0)  # about 1 g
 LOOSE = Limits(max_speed_m_s=30.0, max_accel_m_s2=40.0, max_tilt_deg=85.0)
@@ -133,7 +133,7 @@ def test_without_an_observer_the_assumed_drag_stands(tmp_path):
     # THEN nothing is measured in the transfer (and nothing fails in the receive path for
     #      it: a PID tick carries no d_f), the track is checked with the assumed drag, and
     #      flown at full speed as that allows
-    assert s["result"] == "done", s["transitions"][-3:]
+    assert_done(s)
     assert s["drag"].startswith("assumed drag"), s["drag"]
     assert s["track_speed_factor"] == 1.0
 
@@ -152,7 +152,7 @@ def test_a_drag_nobody_gave_is_measured_in_the_transfer_and_the_track_slowed_to_
     # THEN CHECKS assumed a conservative drag (and let the track fit at full speed), the
     #      take-off transfer measured the drag, the track was flown slower along the same
     #      circle, and the flight completed
-    assert s["result"] == "done", s["transitions"][-3:]
+    assert_done(s)
     assert plant.saw("feasibility: assumed drag 0.07 N s^2/m^2"), plant.lines
     assert plant.saw("the track fits at full speed; re-checked with the drag measured")
     said = next(line for line in plant.lines if "x slower (same path)" in line)

@@ -19,7 +19,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from offboard.cli import main as offboard_main
 from offboard.companion.app import fly, free_udp_port
 from offboard.mavlink import open_link
-from tests.plant_process import PROFILE, Plant, _run, _when
+from tests.plant_process import PROFILE, Plant, _run, _when, assert_done
 
 MAV_CMD_NAV_RETURN_TO_LAUNCH = 20
 MAV_CMD_NAV_LAND = 21
@@ -141,7 +141,7 @@ def test_ground_station_pauses_continues_and_returns_to_launch(tmp_path):
         assert answers[name][0] == ACCEPTED and answers[name][1], (name, answers[name])
     assert plant.saw("ground station 255: command 193: offboard: paused")
     # and the flight ends by landing at the launch point, after a return leg
-    assert s["result"] == "done", s
+    assert_done(s)
     assert any(w.startswith("return to launch") for _, _, w in s["transitions"]), s
     rows = _rows(s["trace"])
     last = rows[-1]
@@ -323,7 +323,7 @@ def test_a_flood_from_another_address_is_dropped_and_the_flight_completes(tmp_pa
     # datagram was dropped before decoding and counted, none reached the estimate, and
     # the flight completed
     assert plant.saw("vehicle link: accepting only the autopilot")
-    assert s["result"] == "done", s
+    assert_done(s)
     link = s["link"]
     # (the kernel may drop a few when the socket's buffer fills on a loaded machine)
     assert 49_700 <= link["rejected_rx"] <= 50_200, link  # none decoded: no parse errors

@@ -18,7 +18,7 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
 from offboard.companion.app import fly, free_udp_port
-from tests.plant_process import PROFILE, ROUNDED_S, Plant, _run, _when
+from tests.plant_process import PROFILE, ROUNDED_S, Plant, _run, _when, assert_done
 from tests.serial_relay import SerialRelay
 
 
@@ -50,7 +50,7 @@ def test_full_flight(plant):
     #      streams at >= 99 % of 250 Hz... (rate reported, asserted loosely here: the
     #      benchmark measures it), and leaves a tlog pymavlink reads and a trace.
     s = _run(fly(plant.args(prime_s=0.3), log=plant.log))
-    assert s["result"] == "done", s
+    assert_done(s)
     # PX4 checks the offboard signal (offboardCheck.cpp: a setpoint newer than
     # COM_OF_LOSS_T; no "proof of life" history, whatever the docs say): accepted at the
     # first request
@@ -310,7 +310,7 @@ def test_telemetry_timeout_option_rides_through_a_shorter_dropout(tmp_path):
         s = _run(fly(plant.args(telemetry_timeout_s=0.3), log=plant.log))
     finally:
         plant.stop()
-    assert s["result"] == "done", s["transitions"]
+    assert_done(s)
     assert not any("stale" in why for _t, _phase, why in s["transitions"])
 
 
@@ -477,7 +477,7 @@ def test_noisy_estimate_on_arducopters_default_shaping_does_not_limit_cycle(tmp_
         s = _run(fly(args, log=lambda _line: None))
     finally:
         p.stop()
-    assert s["result"] == "done", (s.get("error"), s.get("transitions", [])[-3:])
+    assert_done(s)
     # THEN it does not limit-cycle: the tilt's RMS stays under 15 deg and no sample passes
     # 40 deg (the limit cycle: +-45-68 deg, std 44-48 deg), and the position holds within
     # 0.2 m. Measured with the low-pass: RMS 4-10 deg, peaks 10-16 deg on an idle machine,

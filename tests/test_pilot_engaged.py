@@ -26,7 +26,7 @@ from offboard.companion.engage import LANDED_STATE_WAIT_S, PilotEngaged
 from offboard.companion.phases import Phase
 from offboard.companion.vehicle import AutopilotStatus
 from offboard.mavlink.dialect import Flavor, Mode
-from tests.plant_process import Plant, _run, _when
+from tests.plant_process import Plant, _run, _when, assert_done
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -133,7 +133,7 @@ def test_the_pilot_engages_takes_over_and_resumes(plant, pilot):
     phases = [p for _, p, _ in s["transitions"]]
     print(f"\n{plant.flavor}: rmse {s['rmse_m']}; e2e {s['e2e_latency_us']}; " + "; ".join(
         f"{t:.1f} {p}: {w}" for t, p, w in s["transitions"]))
-    assert s["result"] == "done", (s.get("error"), s.get("transitions", [])[-3:])
+    assert_done(s)
     assert phases == ["checks", "engage", "transfer", "track", "engage", "transfer",
                       "track", "hover", "done"], s["transitions"]
     state = pilot.do("state")

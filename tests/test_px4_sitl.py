@@ -35,6 +35,7 @@ from tests.plant_process import (
     ROUNDED_S,
     SITL_TELEMETRY_TIMEOUT_S,
     _run,
+    assert_done,
     check_stopped_before_lift_off,
     check_taken_over_and_resumed,
     horizontal_rmse_m,
@@ -218,7 +219,7 @@ def test_started_before_boot_flies_the_half_g_circle_on_px4_defaults(px4_process
     # saying for what, and flew the circle to the end: PX4's CONST_POS_MODE on the ground
     # did not hold it, the 1.5 % slower PX4 clock raised no stale-telemetry failsafe
     assert any("HEARTBEAT" in line for line in log)
-    assert s["result"] == "done", (s.get("error"), s["transitions"])
+    assert_done(s)
     assert s["params_changed"] == []
     # (PX4's default rate tune on SIH rings at 1.5 Hz: RMSE 0.17 m, worst 1.0 m measured)
     assert s["max_error_m"] < 2.0
@@ -229,7 +230,7 @@ def test_half_g_circle_with_configure_within_3_cm(px4, tmp_path):
     s = _fly(px4, "circle_05g", tmp_path, configure=True, restore_params=True)
     _report("0.5 g circle, --configure", s)
     REAL_RMSE["circle_05g"] = s.get("rmse_m")
-    assert s["result"] == "done", (s.get("error"), s["transitions"])
+    assert_done(s)
     assert {c["name"] for c in s["params_changed"]} == set(CONFIGURED)
     assert s["params_restored"] is True
     assert s["rmse_m"]["x"] <= 0.03 and s["rmse_m"]["y"] <= 0.03
@@ -240,7 +241,7 @@ def test_one_g_circle_with_configure_within_6_cm(px4, tmp_path):
     s = _fly(px4, "circle_1g", tmp_path, configure=True, restore_params=True)
     _report("1 g circle, --configure", s)
     REAL_RMSE["circle_1g"] = s.get("rmse_m")
-    assert s["result"] == "done", (s.get("error"), s["transitions"])
+    assert_done(s)
     assert s["rmse_m"]["x"] <= 0.06 and s["rmse_m"]["y"] <= 0.06
     _landed_softly(s)
 
@@ -259,7 +260,7 @@ def test_px4s_own_controller_is_40_times_worse(px4, tmp_path):
         px4.url, str(PROFILES / "circle_05g.toml"), log_dir=str(tmp_path / "anchor"),
         log=lambda _line: None), FLIGHT_TIMEOUT_S))
     _report("0.5 g circle, PX4's own position controller", s)
-    assert s["result"] == "done", (s.get("error"), s.get("transitions", [])[-3:])
+    assert_done(s)
     assert s["params_restored"] is True, s["params_changed"]
     ratio = {a: s["rmse_m"][a] / ours[a] for a in "xy"}
     print(f"PX4's own controller / offboard fly: x {ratio['x']:.0f}, y {ratio['y']:.0f}")
@@ -274,7 +275,7 @@ def test_comparators_fly_the_half_g_circle(px4, tmp_path, controller):
              restore_params=True)
     _report(f"0.5 g circle, {controller}, --configure", s)
     REAL_RMSE[f"circle_05g/{controller}"] = s.get("rmse_m")
-    assert s["result"] == "done", (s.get("error"), s["transitions"])
+    assert_done(s)
     assert s["max_error_m"] < 2.0
     _landed_softly(s)
 
@@ -458,7 +459,7 @@ def test_ctrl_c_brakes_hovers_and_lands(px4, tmp_path, marker, after_s):
     phases = [p for _, p, _ in s["transitions"]]
     # THEN within 0.5 s the leg ends and the vehicle brakes to rest from where it is,
     # hovers, and PX4 lands it
-    assert s["result"] == "done", s["transitions"]
+    assert_done(s)
     assert phases[-3:] == ["hover", "land", "done"]
     stop = next((t, p, w) for t, p, w in s["transitions"] if t >= pressed - ROUNDED_S)
     assert stop[2].startswith("operator stop: braking from"), stop
@@ -509,7 +510,7 @@ def test_ground_station_through_px4_pauses_continues_and_lands(px4, tmp_path):
     # THEN each is acknowledged ACCEPTED by the companion with a STATUSTEXT
     for result, texts in answers:
         assert result == 0 and texts, answers
-    assert s["result"] == "done", s["transitions"]
+    assert_done(s)
     with open(s["trace"]) as f:
         rows = [{k: (v if k == "phase" else float(v)) for k, v in r.items()}
                 for r in csv.DictReader(f)]
@@ -607,7 +608,7 @@ def test_uploaded_plan_is_flown_where_it_is_on_the_map(px4, tmp_path):
 
     s = asyncio.run(asyncio.wait_for(scenario(), FLIGHT_TIMEOUT_S))
     _report("uploaded .plan", s)
-    assert s["result"] == "done", (s.get("error"), log[-5:])
+    assert_done(s, log[-5:])
     # THEN the companion used EKF2's own origin (within GPS noise of SIH's home) and the
     # vehicle passed within 0.5 m of every waypoint at its place on the map, 10 m above
     # PX4's home (the plan's relative altitudes): where PX4 armed, the trace's first row,
@@ -660,7 +661,7 @@ def test_bundled_plant_agrees_with_real_px4(px4, tmp_path, profile):
     finally:
         plant.terminate()
         plant.wait(10)
-    assert s["result"] == "done", (s.get("error"), s.get("transitions", [])[-3:])
+    assert_done(s)
     ratios = {a: s["rmse_m"][a] / real[a] for a in "xy"}
     # one flight on each side: the horizontal RMSE (both axes, the same circle a quarter
     # lap apart) carries less of each flight's own spread than either axis alone
@@ -681,7 +682,7 @@ def test_mavsdk_backend_flies_real_px4(px4, tmp_path):
     _report("0.5 g circle, MAVSDK backend", s)
     # THEN it completes, tracking within the 1 g bound (MAVSDK delivers 160-200 Hz here and
     # its positions carry no stamp: receive time)
-    assert s["result"] == "done", (s.get("error"), s["transitions"])
+    assert_done(s)
     assert s["backend"] == "mavsdk"
     assert s["rmse_m"]["x"] <= 0.06 and s["rmse_m"]["y"] <= 0.06
     assert not _gcs(px4).armed()

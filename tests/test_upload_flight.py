@@ -13,7 +13,7 @@ import pytest
 from offboard.companion.app import fly, free_udp_port
 from offboard.mavlink import open_link
 from offboard.mission.upload import upload_file
-from tests.plant_process import Plant, _run, _when
+from tests.plant_process import Plant, _run, _when, assert_done
 
 DATA = Path(__file__).parent / "data"
 TOLERANCE_M = 0.5  # stated pass-through tolerance of a waypoint (m)
@@ -56,7 +56,7 @@ def test_uploaded_waypoints_are_flown_where_they_are_on_the_map(tmp_path):
         s = _run(scenario(), 120.0)
     finally:
         plant.stop()
-    assert s["result"] == "done", s
+    assert_done(s)
     with open(s["trace"]) as f:
         pos = [(float(r["x_m"]), float(r["y_m"]), float(r["z_m"])) for r in csv.DictReader(f)]
     for w in DESK_TRIANGLE_NED_M:
@@ -97,7 +97,7 @@ def test_the_autopilots_own_mission_is_read_and_flown_unchanged(tmp_path, flavor
         s, after = _run(scenario(), 120.0)
     finally:
         plant.stop()
-    assert s["result"] == "done", s
+    assert_done(s)
     assert plant.saw(f"the autopilot's mission: {len(items) + (flavor == 'px4')} items read")
     with open(s["trace"]) as f:
         pos = [(float(r["x_m"]), float(r["y_m"]), float(r["z_m"])) for r in csv.DictReader(f)]
