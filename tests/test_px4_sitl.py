@@ -75,8 +75,9 @@ SIH_RATE_TUNE = {
 }
 TEST_PARAMS = {
     # Test convenience, not flight behaviour: PX4's LAND from 10 m descends at 3 m/s down to
-    # 4 m (MPC_Z_V_AUTO_DN, capped by MPC_Z_VEL_MAX_DN; defaults 1.5), slows to 1.2 m/s by
-    # 1.5 m (MPC_LAND_ALT1/ALT2, defaults 10/5 m; MPC_LAND_SPEED, default 0.7 m/s), its
+    # 4 m (MPC_Z_VEL_MAX_DN, default 1.5; MPC_Z_V_AUTO_DN, the other auto modes' descent,
+    # raised with it), slows to 1.2 m/s by 1.5 m (MPC_LAND_ALT1/ALT2, defaults 10/5 m;
+    # MPC_LAND_SPEED, default 0.7 m/s: FlightTaskAuto::_prepareLandSetpoints), its
     # land detector triggers in 0.3 s stages (LNDMC_TRIG_TIME, default 1 s) and it disarms
     # 1 s after touch-down (default 2 s): LAND to disarmed measured 9.5 s, not 14.4 s
     # (1.2 m/s and 1 s alone), about 20 landings in `make test-px4`.
@@ -625,10 +626,13 @@ def test_uploaded_plan_is_flown_where_it_is_on_the_map(px4, tmp_path):
         assert miss < 0.5, (w, miss)
 
 
+PLANT_PARAMS = {**SIH_RATE_TUNE, **{k: TEST_PARAMS[k] for k in (
+    "MPC_Z_VEL_MAX_DN", "MPC_LAND_ALT1", "MPC_LAND_ALT2", "MPC_LAND_SPEED", "COM_DISARM_LAND")}}
 PLANT_ARGS = ("--flavor", "px4", "--vehicle", "px4_sih_quadx",
-              *(a for k, v in SIH_RATE_TUNE.items() for a in ("--param", f"{k}={v}")))
+              *(a for k, v in PLANT_PARAMS.items() for a in ("--param", f"{k}={v}")))
 """The plant's model of SIH's quad (``sitl_plant/vehicles/px4_sih_quadx.toml``) with PX4's
-rate loop at the same tune as the real one."""
+rate loop at the same tune as the real one, landing as quickly (the TEST_PARAMS the plant
+models)."""
 
 
 PLANT_AGREEMENT = {"circle_05g": (0.5, 1.5), "circle_1g": (1 / 1.5, 1.5)}

@@ -157,6 +157,41 @@ def test_lockstep_land_at_the_landing_speed_parameter(flavor, params):
     assert ap.armed is (params.get("COM_DISARM_LAND") == 0.0)
 
 
+@pytest.mark.parametrize(("params", "nine_to_five_s"), [
+    # PX4's defaults: MPC_Z_VEL_MAX_DN 1.5 m/s at MPC_LAND_ALT1 10 m, slowing linearly to
+    # MPC_LAND_SPEED 0.7 m/s at MPC_LAND_ALT2 5 m: dh/dt = -(0.7 + 0.16 (h - 5)), so from 9
+    # to 5 m ln(1.34 / 0.7) / 0.16 = 4.06 s (0.7 m/s throughout: 5.7 s)
+    ({}, 5.0 / 0.8 * math.log(1.34 / 0.7)),
+    # make test-px4's quicker landing: 3 m/s down to 4 m (1.33 s; 2.67 s if MPC_Z_VEL_MAX_DN
+    # did not bound the plant's own position controller)
+    ({"MPC_Z_VEL_MAX_DN": 3.0, "MPC_LAND_ALT1": 4.0, "MPC_LAND_ALT2": 1.5,
+      "MPC_LAND_SPEED": 1.2}, 4.0 / 3.0)], ids=["defaults", "quick"])
+def test_px4_land_slows_in_px4s_steps(params, nine_to_five_s):
+    # GIVEN the PX4 flavour holding 10 m up
+    ap = _autopilot("px4")
+    ap.run_for(1.0)
+    for name, value in params.items():
+        assert ap.set_param(name, value)
+    ap.arm()
+    ap.command(22, (0, 0, 0, 0, 0, 0, 10.0))
+    ap.run_for(12.0)
+    # WHEN it is told to land
+    assert ap.command(21, (0,) * 7).result == RESULT_ACCEPTED
+    crossed: dict[float, float] = {}
+    for k in range(30_000):
+        ap.step()
+        for h in (9.0, 5.0, 3.0):
+            if h not in crossed and -ap.plant.position_m[2] <= h:
+                crossed[h] = k * 0.001
+        if ap.plant.on_ground:
+            break
+    # THEN it descends as FlightTaskAuto's landing does (within 10 %: the position
+    # controller's lag as the descent starts), MPC_LAND_SPEED below MPC_LAND_ALT2
+    assert crossed[5.0] - crossed[9.0] == pytest.approx(nine_to_five_s, rel=0.1)
+    if not params:
+        assert crossed[3.0] - crossed[5.0] == pytest.approx(2.0 / 0.7, rel=0.05)
+
+
 def test_lockstep_offboard_entry_rule_and_loss_failsafe():
     # GIVEN a PX4 vehicle without a setpoint stream, booted, armed in its AUTO.LOITER
     ap = _autopilot("px4")

@@ -49,7 +49,7 @@ from offboard.config.faults import FaultEvent, FaultKind, FaultLogEntry
 from offboard.control.cascade import ControllerConfig
 from offboard.mavlink.dialect import Flavor, Mode
 from offboard.types import ZERO3, Quat, Vec3
-from sitl_plant.autopilot.px4_control import AttitudeSetpoint, PositionControl
+from sitl_plant.autopilot.px4_control import AttitudeSetpoint, PositionControl, PositionGains
 from sitl_plant.physics import (
     GustEvent,
     Measurement,
@@ -652,6 +652,16 @@ class Autopilot:
     def _mode_after_takeoff(self) -> Mode:
         return Mode.HOLD
 
+    def descent_speed_m_s(self, height_m: float) -> float:
+        """The descent's speed in LAND and RTL at ``height_m`` above home [m/s]: the final
+        speed all the way down, unless the flavour slows down in steps (PX4)."""
+        return self.land_speed_m_s
+
+    def _position_gains(self) -> PositionGains | None:
+        """The autopilot's own position controller's gains and limits from its
+        parameters (None: ``PositionGains``' defaults)."""
+        return None
+
     def _supervise_setpoints(self, t: float) -> None:
         """Per-step setpoint-loss rules of the flavour (before the landing rules)."""
 
@@ -661,7 +671,7 @@ class Autopilot:
         # The autopilot's own position controller (takeoff, hold, land, position targets)
         # outputs linear thrust scaled by its hover parameter, as PX4's and ArduPilot's do.
         hover, tilt = self._builtin_hover_and_tilt()
-        return PositionControl(hover, tilt)
+        return PositionControl(hover, tilt, self._position_gains())
 
     def _fly_attitude(self, sp: AttitudeSetpoint, meas: Measurement) -> Vec3:
         """The flavour's attitude law for its own controller's attitude setpoint: sets
@@ -745,6 +755,8 @@ class Autopilot:
             self._rate_cmd, self._att_cmd, self._thrust_u = ZERO3, None, 0.0
             return
         dt = OUTER_EVERY * PLANT_DT_S
+        if self._ref_vz > 0.0 and self.mode in (Mode.LAND, Mode.RTL):
+            self._ref_vz = self.descent_speed_m_s(-meas.position_m[2])
         z = self._ref_z + self._ref_vz * dt
         vz = self._ref_vz
         if self._takeoff_target_z is not None and z <= self._takeoff_target_z:

@@ -58,6 +58,7 @@ from sitl_plant.autopilot.px4_control import (
     ATTITUDE_DEFAULTS,
     FLT_EPSILON,
     AttitudeSetpoint,
+    PositionGains,
     attitude_control,
 )
 from sitl_plant.physics import Measurement, VehicleParams
@@ -606,6 +607,11 @@ class Px4Autopilot(Autopilot):
             "MPC_TILTMAX_AIR": ParamSpec(45.0, 20.0, 89.0, False, "max tilt in deg"),
             # multicopter_takeoff_land_params.c, commander_params.c
             "MPC_LAND_SPEED": ParamSpec(0.7, 0.6, 10.0, False, "landing descent rate, m/s"),
+            "MPC_LAND_ALT1": ParamSpec(10.0, 0.0, 122.0, False,
+                                       "below it the landing slows from MPC_Z_VEL_MAX_DN, m"),
+            "MPC_LAND_ALT2": ParamSpec(5.0, 0.0, 122.0, False,
+                                       "below it the landing descends at MPC_LAND_SPEED, m"),
+            "MPC_Z_VEL_MAX_DN": ParamSpec(1.5, 0.5, 4.0, False, "max descent velocity, m/s"),
             "COM_DISARM_LAND": ParamSpec(2.0, -1.0, 20.0, False,
                                          "auto-disarm after landing in s (<= 0: off)"),
             # mc_att_control_params.c: bound PX4's own attitude controller, not offboard
@@ -636,6 +642,25 @@ class Px4Autopilot(Autopilot):
     @property
     def land_speed_m_s(self) -> float:
         return self.params["MPC_LAND_SPEED"]
+
+    def descent_speed_m_s(self, height_m: float) -> float:
+        """``FlightTaskAuto::_prepareLandSetpoints``: MPC_Z_VEL_MAX_DN down to MPC_LAND_ALT1,
+        slowing linearly to MPC_LAND_SPEED at MPC_LAND_ALT2 and below (ALT1 raised to ALT2
+        if set under it, as ``updateParams`` does; no range sensor, so no crawl). Measured
+        on PX4 SITL from 10 m with 3 / 4 m / 1.5 m / 1.2 m/s: 2.4-3.0 m/s from 9 to 4 m,
+        1.7 m/s at 1.3 m."""
+        p = self.params
+        alt2 = p["MPC_LAND_ALT2"]
+        alt1 = max(p["MPC_LAND_ALT1"], alt2)
+        slow, fast = p["MPC_LAND_SPEED"], p["MPC_Z_VEL_MAX_DN"]
+        if height_m <= alt2:
+            return slow
+        if height_m >= alt1:
+            return fast
+        return slow + (fast - slow) * (height_m - alt2) / (alt1 - alt2)
+
+    def _position_gains(self) -> PositionGains:
+        return PositionGains(vel_max_down_m_s=self.params["MPC_Z_VEL_MAX_DN"])
 
     @property
     def offboard_stream_ok(self) -> bool:
