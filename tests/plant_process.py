@@ -80,6 +80,16 @@ flights, worst 75 ms, its clock 5 ms. 0.25 s is 1.85 x the worst, below the 0.3 
 setpoint timeout --configure gives both autopilots."""
 
 
+LOCKSTEP_TELEMETRY_TIMEOUT_S = SITL_TELEMETRY_TIMEOUT_S
+"""The watchdog in flights on the lockstep plant (``Plant``'s default): its clock stops when
+the host does not schedule it, as the SITLs' do. A fresh-clone make test beside two CPU
+hogs (Dec 21, 4d797d8) failed test_without_an_observer_the_assumed_drag_stands at 0.1 s:
+in its tlog the plant (nice -10) sent nothing for 90 ms of wall time although the
+companion's setpoint allowed it 15 ms more, then 3 samples at once; the companion, whose
+ticks follow the telemetry, had nothing to answer. Flights about the watchdog run the plant
+in real time (``lockstep=False``) at the default 0.1 s."""
+
+
 def autopilot_priority() -> None:
     """``preexec_fn`` of an autopilot process (the plant, PX4 SITL, ArduCopter SITL): above
     the tests' own (nice -10) where allowed. It stands for the autopilot, which has a
@@ -96,6 +106,7 @@ class Plant:
     def __init__(self, flavor: str, tmp_path, extra: tuple[str, ...] = (),
                  lockstep: bool = True) -> None:
         self.flavor = flavor
+        self.lockstep = lockstep
         self.plant_port, self.companion_port = free_udp_port(), free_udp_port()
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "sitl_plant.cli", "--flavor", flavor, "--mavlink",
@@ -119,7 +130,9 @@ class Plant:
     def args(self, **kw) -> FlyArgs:
         return FlyArgs(f"udpin://127.0.0.1:{self.companion_port}", str(self.profile),
                        log_dir=str(self.log_dir), configure=True,
-                       **{"late_limit_s": PLANT_LATE_LIMIT_S, **kw})
+                       **{"late_limit_s": PLANT_LATE_LIMIT_S,
+                          **({"telemetry_timeout_s": LOCKSTEP_TELEMETRY_TIMEOUT_S}
+                             if self.lockstep else {}), **kw})
 
     @property
     def url(self) -> str:

@@ -217,7 +217,8 @@ def test_a_router_restart_in_flight_keeps_the_vehicle_link(tmp_path):
         await router.start()
         try:
             task = asyncio.create_task(fly(dataclasses.replace(
-                plant.args(), connect=f"udpin://127.0.0.1:{companion_port}"), log=plant.log))
+                plant.args(telemetry_timeout_s=0.1),  # the default watchdog: the gap is 3 x it
+                connect=f"udpin://127.0.0.1:{companion_port}"), log=plant.log))
             await _when(plant, "phase track", task=task)
             # WHEN the router restarts in the track: 0.3 s without traffic, then it
             #      forwards from a new port
