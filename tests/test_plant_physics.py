@@ -616,7 +616,7 @@ def test_a_wandering_velocity_bias_has_its_std_and_grows_with_speed():
 
     cfg = SensorConfig(position_noise_m=0.0, velocity_noise_m_s=0.0, attitude_noise_rad=0.0,
                        gyro_noise_rad_s=0.0, accel_noise_m_s2=0.0,
-                       velocity_bias_walk_m_s=0.17, velocity_bias_tau_s=2.5,
+                       velocity_bias_walk_m_s=(0.17,) * 3, velocity_bias_tau_s=(2.5,) * 3,
                        velocity_bias_full_speed_m_s=3.0)
 
     def north_error(speed_m_s, dt_s, n):
@@ -652,7 +652,7 @@ def test_a_wandering_velocity_bias_outlasts_the_speed_that_drove_it():
 
     cfg = SensorConfig(position_noise_m=0.0, velocity_noise_m_s=0.0, attitude_noise_rad=0.0,
                        gyro_noise_rad_s=0.0, accel_noise_m_s2=0.0,
-                       velocity_bias_walk_m_s=0.17, velocity_bias_tau_s=2.5,
+                       velocity_bias_walk_m_s=(0.17,) * 3, velocity_bias_tau_s=(2.5,) * 3,
                        velocity_bias_full_speed_m_s=3.0)
     truth = SimpleNamespace(t_s=0.0, position_m=(0.0, 0.0, 0.0), velocity_m_s=(7.0, 0.0, 0.0),
                             attitude_q=(1.0, 0.0, 0.0, 0.0), body_rates_rad_s=(0.0, 0.0, 0.0),
@@ -674,6 +674,43 @@ def test_a_wandering_velocity_bias_outlasts_the_speed_that_drove_it():
     for k in (1, 25, 100):
         want = [b * math.exp(-k * 0.04 / 2.5) for b in at_stop]
         assert errors[2499 + k] == pytest.approx(want, abs=1e-12)
+
+
+def test_a_wandering_velocity_bias_is_driven_per_axis_in_the_air_only():
+    # GIVEN a noise-free estimate whose bias wanders at any speed (full_speed 0) with its own
+    #       std and correlation time per axis, as PX4 SITL's EKF2 measured (0.17 / 0.31 /
+    #       0.17 m/s, 3.6 / 7.6 / 1.9 s)
+    from types import SimpleNamespace
+
+    cfg = SensorConfig(position_noise_m=0.0, velocity_noise_m_s=0.0, attitude_noise_rad=0.0,
+                       gyro_noise_rad_s=0.0, accel_noise_m_s2=0.0,
+                       velocity_bias_walk_m_s=(0.17, 0.31, 0.17),
+                       velocity_bias_tau_s=(3.6, 7.6, 1.9), velocity_bias_full_speed_m_s=0.0)
+
+    def errors(on_ground, n):
+        truth = SimpleNamespace(t_s=0.0, position_m=(0.0, 0.0, -10.0),
+                                velocity_m_s=(0.0, 0.0, 0.0), on_ground=on_ground,
+                                attitude_q=(1.0, 0.0, 0.0, 0.0), body_rates_rad_s=(0.0, 0.0, 0.0),
+                                specific_force_body_m_s2=(0.0, 0.0, -G))
+        sensors = Sensors(cfg, seed=4, plant_dt_s=0.04)
+        out = []
+        for i in range(n):
+            truth.t_s = i * 0.04
+            sensors.record(truth)
+            out.append(sensors.measure().velocity_m_s)
+        return [list(axis) for axis in zip(*out, strict=True)]
+
+    # WHEN it sits on the ground for 40 s, and hovers (speed 0) for 4000 s at 25 Hz
+    ground = errors(True, 1_000)
+    hover = errors(False, 100_000)
+    # THEN on the ground it reads the truth exactly; in the hover each axis has its own std
+    # (526 / 1000 / 2105 correlation times: within ~6 / 5 / 3 %, 15 % allowed) and its own
+    # correlation 1 s apart (exp(-1 / tau) = 0.758 / 0.877 / 0.591)
+    assert max(abs(e) for axis in ground for e in axis) == 0.0
+    for axis, sigma, tau in zip(hover, (0.17, 0.31, 0.17), (3.6, 7.6, 1.9), strict=True):
+        assert statistics.pstdev(axis) == pytest.approx(sigma, rel=0.15)
+        assert statistics.correlation(axis[:-25], axis[25:]) == pytest.approx(
+            math.exp(-1.0 / tau), abs=0.04)
 
 
 def test_telemetry_delay_ages_what_is_reported_not_what_the_autopilot_flies_on():

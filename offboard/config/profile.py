@@ -370,13 +370,14 @@ SENSOR_FIELDS = (*(
           doc="... turned by this about NED down (north towards east)"),
     Field("velocity_bias_m_s", VEC3, (0.0, 0.0, 0.0), -1.0, 1.0, "m/s",
           doc="... plus this constant, NED"),
-    Field("velocity_bias_walk_m_s", float, 0.0, 0.0, 2.0, "m/s",
-          doc="... plus a wandering bias per axis (first-order Gauss-Markov), this std"),
-    Field("velocity_bias_tau_s", float, 2.5, 0.01, 100.0, "s",
-          doc="... with this correlation time"),
+    Field("velocity_bias_walk_m_s", VEC3, (0.0, 0.0, 0.0), 0.0, 2.0, "m/s",
+          doc="... plus a wandering bias per axis (first-order Gauss-Markov), these stds "
+              "(NED)"),
+    Field("velocity_bias_tau_s", VEC3, (2.5, 2.5, 2.5), 0.01, 100.0, "s",
+          doc="... with these correlation times (NED)"),
     Field("velocity_bias_full_speed_m_s", float, 0.0, 0.0, 50.0, "m/s",
-          doc="... driven by horizontal speed / this up to 1 (0: full at any speed), "
-              "decaying over tau when slow"),
+          doc="... driven in the air by horizontal speed / this up to 1 (0: full at any "
+              "speed; never on the ground), decaying over tau when slow"),
 )
 LIMIT_FIELDS = (
     Field("max_speed_m_s", float, 15.0, 0.1, 50.0, "m/s", doc="peak speed"),

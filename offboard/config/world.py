@@ -37,15 +37,15 @@ class SensorConfig:
     velocity_scale_error: float = 0.0
     velocity_rotation_rad: float = 0.0
     velocity_bias_m_s: Vec3 = ZERO3
-    # ... and plus a bias that wanders (a first-order Gauss-Markov process per axis, this
-    # stationary std and correlation time), driven in proportion to the horizontal speed up
-    # to velocity_bias_full_speed_m_s (0: at any speed) and decaying over its correlation
-    # time when slow: PX4 SITL's EKF2 output on a circle reads a velocity 0.1-0.3 m/s off
-    # its position's rate, correlated over 1-4 s, keeps 0.2-0.65 m/s of it into the hover
-    # after a manoeuvre, and at rest before flight its velocity is smooth to 3.4e-3 m/s
-    # (measured).
-    velocity_bias_walk_m_s: float = 0.0
-    velocity_bias_tau_s: float = 2.5
+    # ... and plus a bias that wanders (a first-order Gauss-Markov process per axis, these
+    # stationary stds and correlation times, NED), driven while off the ground, in
+    # proportion to the horizontal speed up to velocity_bias_full_speed_m_s (0: at any
+    # speed), and decaying over its correlation time when not driven: PX4 SITL's EKF2
+    # output in flight reads a velocity 0.1-0.45 m/s off its position's rate, correlated
+    # over 2-8 s, in the hovers as much as on the circle, and at rest on the ground before
+    # flight its velocity is smooth to 3.4e-3 m/s (measured).
+    velocity_bias_walk_m_s: Vec3 = ZERO3  # per axis, NED
+    velocity_bias_tau_s: Vec3 = (2.5, 2.5, 2.5)  # per axis, NED
     velocity_bias_full_speed_m_s: float = 0.0
 
     SIGNED = ("velocity_scale_error", "velocity_rotation_rad", "velocity_bias_m_s")
@@ -53,7 +53,12 @@ class SensorConfig:
     def __post_init__(self) -> None:
         for spec in fields(self):
             value = getattr(self, spec.name)
-            if spec.name not in self.SIGNED and not value >= 0.0:
+            if spec.name in ("velocity_bias_walk_m_s", "velocity_bias_tau_s"):
+                low = 0.0 if spec.name == "velocity_bias_walk_m_s" else 1e-3
+                if not (len(value) == 3 and all(v >= low for v in value)):
+                    raise ValueError(f"SensorConfig.{spec.name} = {value} must be 3 values "
+                                     f">= {low:g}")
+            elif spec.name not in self.SIGNED and not value >= 0.0:
                 raise ValueError(f"SensorConfig.{spec.name} = {value} must be >= 0")
         if not abs(self.velocity_scale_error) < 1.0:
             raise ValueError(f"SensorConfig.velocity_scale_error = {self.velocity_scale_error}"

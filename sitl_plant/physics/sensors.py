@@ -8,11 +8,11 @@ a random sign per axis, on top of the noise. An estimator whose velocity disagre
 its position (``velocity_scale_error``, ``velocity_rotation_rad``, ``velocity_bias_m_s``)
 reports ``(1 + s) R(psi) v + b`` for the horizontal velocity ``v`` (vertical: ``v_z +
 b_z``) before the noise, and ``b`` may wander (``velocity_bias_walk_m_s``: a first-order
-Gauss-Markov process per axis with that stationary std and ``velocity_bias_tau_s``,
-driven in proportion to the horizontal speed up to ``velocity_bias_full_speed_m_s``
-(full strength from there; 0: always) and decaying over ``tau`` when slow, advanced at
-each new sample time, from its own random stream ``[seed, 2]``, so the other draws are
-the same with or without it).
+Gauss-Markov process per axis with those stationary stds and ``velocity_bias_tau_s``,
+driven only while the plant is off the ground, in proportion to the horizontal speed up
+to ``velocity_bias_full_speed_m_s`` (full strength from there; 0: at any speed), and
+decaying over ``tau`` when not driven, advanced at each new sample time, from its own
+random stream ``[seed, 2]``, so the other draws are the same with or without it).
 """
 
 from __future__ import annotations
@@ -96,7 +96,7 @@ class Sensors:
         self.config = config
         self.delay_steps = round(config.delay_s / plant_dt_s)
         self.telemetry_delay_steps = round(config.telemetry_delay_s / plant_dt_s)
-        self._buffer: deque[tuple[float, Vec3, Vec3, Quat, Vec3, Vec3]] = deque(
+        self._buffer: deque[tuple[float, Vec3, Vec3, Quat, Vec3, Vec3, bool]] = deque(
             maxlen=self.delay_steps + self.telemetry_delay_steps + 1
         )
         self._rng = np.random.default_rng([seed, 1])
@@ -116,7 +116,7 @@ class Sensors:
         self._walk = [0.0, 0.0, 0.0]  # the wandering part of the bias (m/s, NED)
         self._walk_t: float | None = None
         self._walk_rng = (np.random.default_rng([seed, 2])
-                          if config.velocity_bias_walk_m_s > 0.0 else None)
+                          if any(config.velocity_bias_walk_m_s) else None)
 
     def record(self, plant: _Truth) -> None:
         """Store the plant's current truth (call once per plant step)."""
@@ -128,6 +128,7 @@ class Sensors:
                 plant.attitude_q,
                 plant.body_rates_rad_s,
                 plant.specific_force_body_m_s2,
+                getattr(plant, "on_ground", False),
             )
         )
 
@@ -147,13 +148,14 @@ class Sensors:
             self._draw_block()
         e = self._errors.pop()
         buf = self._buffer
-        t_s, (px, py, pz), (vx, vy, vz), q, (gx, gy, gz), (ax, ay, az) = buf[
+        t_s, (px, py, pz), (vx, vy, vz), q, (gx, gy, gz), (ax, ay, az), grounded = buf[
             max(0, len(buf) - 1 - age_steps)]
         c, s = self._v_gain
         bx, by, bz = self._v_bias
         if self._walk_rng is not None:
             full = self.config.velocity_bias_full_speed_m_s
-            k = 1.0 if full <= 0.0 else min(1.0, math.hypot(vx, vy) / full)
+            k = (0.0 if grounded else 1.0 if full <= 0.0
+                 else min(1.0, math.hypot(vx, vy) / full))
             w = self._wander(t_s, k)
             bx, by, bz = bx + w[0], by + w[1], bz + w[2]
         return Measurement(
@@ -168,29 +170,31 @@ class Sensors:
         )
 
     def _wander(self, t_s: float, drive: float) -> list[float]:
-        """The wandering bias at sample time ``t_s``: a first-order Gauss-Markov process
-        driven in proportion to ``drive`` (the speed's fraction of full strength), ``b <-
-        phi b + drive sigma sqrt(1 - phi^2) n``, ``phi = exp(-dt / tau)`` over the time since
-        the last new sample time, from 0. At a steady speed its std is ``drive sigma``;
-        after a deceleration what it holds decays over ``tau`` rather than vanishing.
+        """The wandering bias at sample time ``t_s``: per axis a first-order Gauss-Markov
+        process driven in proportion to ``drive`` (0 on the ground, else the speed's fraction
+        of full strength), ``b <- phi b + drive sigma sqrt(1 - phi^2) n``, ``phi = exp(-dt /
+        tau)`` over the time since the last new sample time, from 0. Driven steadily its std
+        is ``drive sigma``; what it holds when the drive stops decays over ``tau``.
 
-        PX4 SITL's EKF2 wanders so in flight down to its 8 ms samples: the velocity's
-        difference from the position's rate on three 0.5 g circles has the structure
-        function of this process with 0.17 m/s and 2.5 s (0.030 / 0.035 / 0.050 / 0.079 /
-        0.13 m/s at 40 / 100 / 200 / 500 / 1000 ms apart, the process 0.022 / 0.034 / 0.047
-        / 0.077 / 0.11); and in the hovers after a manoeuvre it keeps what it had: 0.2-0.65
-        m/s off the position's rate after the take-off transfer and after the track's brake,
-        decaying over 0.7-4 s (four 0.5 g flights, Dec 21), where scaling the bias by the
-        speed of the moment put it at zero in every hover."""
+        PX4 SITL's EKF2 output wanders so whenever it flies (Dec 22, three 0.5 g circles and
+        a 1 g circle with --configure, LOCAL_POSITION_NED's velocity minus the central
+        difference of its position over +-40 ms, take-off to landing): std 0.16-0.17 /
+        0.30-0.32 / 0.17-0.18 m/s north / east / down, the flights alike, as large in the
+        hovers before and after the track as on it (window RMS 0.2-0.46 m/s east); 1/e
+        times 3.2-3.8 / 2.6-3.1 / 1.6-1.7 s. Its structure function at 40 / 200 ms is 0.026
+        / 0.056, 0.035 / 0.071, 0.031 / 0.078 m/s: the profiles' tau matches its std and its
+        200 ms value (tau = 2 sigma^2 0.2 s / SF^2), the roughness that the control loop
+        feels. At rest on the ground before flight it is smooth (3.4e-3 m/s)."""
         w = self._walk
         if self._walk_t is None:
             self._walk_t = t_s
         elif t_s > self._walk_t:
             n = self._walk_rng.standard_normal(3)
-            phi = math.exp(-(t_s - self._walk_t) / self.config.velocity_bias_tau_s)
-            k = drive * self.config.velocity_bias_walk_m_s * math.sqrt(1.0 - phi * phi)
-            w[0], w[1], w[2] = (phi * w[0] + k * n[0], phi * w[1] + k * n[1],
-                                phi * w[2] + k * n[2])
+            dt_s = t_s - self._walk_t
+            for i, (sigma, tau) in enumerate(zip(self.config.velocity_bias_walk_m_s,
+                                                 self.config.velocity_bias_tau_s, strict=True)):
+                phi = math.exp(-dt_s / tau)
+                w[i] = phi * w[i] + drive * sigma * math.sqrt(1.0 - phi * phi) * n[i]
             self._walk_t = t_s
         return w
 
