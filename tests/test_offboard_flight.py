@@ -18,7 +18,15 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink
 
 from offboard.companion.app import fly, free_udp_port
-from tests.plant_process import PROFILE, ROUNDED_S, Plant, _run, _when, assert_done
+from tests.plant_process import (
+    PROFILE,
+    ROUNDED_S,
+    SITL_TELEMETRY_TIMEOUT_S,
+    Plant,
+    _run,
+    _when,
+    assert_done,
+)
 from tests.serial_relay import SerialRelay
 
 
@@ -257,8 +265,13 @@ def test_serial_link_at_921600_flies_at_250_hz_and_57600_is_refused(tmp_path):
             plant = Plant("px4", tmp_path / str(baud), ("--mavlink", f"serial://{line.a}:{baud}"),
                           lockstep=False)
             try:
+                # the line's budget is the subject, not the watchdog: the simulated
+                # autopilot shares this host (a real one has its own processor), so the
+                # SITLs' margin; beside two CPU hogs the real-time plant went 101 ms
+                # without a sample in PRIME (a fresh-clone make test, Dec 22)
                 results[baud] = _run(fly(dataclasses.replace(
-                    plant.args(), connect=f"serial://{line.b}:{baud}"), log=plant.log))
+                    plant.args(telemetry_timeout_s=SITL_TELEMETRY_TIMEOUT_S),
+                    connect=f"serial://{line.b}:{baud}"), log=plant.log))
             finally:
                 plant.stop()
             results[baud]["lines"] = plant.lines
