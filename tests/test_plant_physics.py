@@ -599,6 +599,7 @@ def test_an_inconsistent_estimator_reports_its_velocity_scaled_turned_and_biased
                        velocity_rotation_rad=0.01, velocity_bias_m_s=(0.02, -0.03, 0.01))
     sensors = Sensors(cfg, seed=0, plant_dt_s=0.001)
     truth = SimpleNamespace(t_s=0.0, position_m=(1.0, 2.0, -3.0), velocity_m_s=(7.0, 0.0, -1.0),
+                            on_ground=False,
                             attitude_q=(1.0, 0.0, 0.0, 0.0), body_rates_rad_s=(0.0, 0.0, 0.0),
                             specific_force_body_m_s2=(0.0, 0.0, -G))
     sensors.record(truth)
@@ -621,7 +622,7 @@ def test_a_wandering_velocity_bias_has_its_std_and_grows_with_speed():
 
     def north_error(speed_m_s, dt_s, n):
         truth = SimpleNamespace(t_s=0.0, position_m=(0.0, 0.0, 0.0),
-                                velocity_m_s=(speed_m_s, 0.0, 0.0),
+                                velocity_m_s=(speed_m_s, 0.0, 0.0), on_ground=False,
                                 attitude_q=(1.0, 0.0, 0.0, 0.0), body_rates_rad_s=(0.0, 0.0, 0.0),
                                 specific_force_body_m_s2=(0.0, 0.0, -G))
         sensors = Sensors(cfg, seed=3, plant_dt_s=dt_s)
@@ -655,6 +656,7 @@ def test_a_wandering_velocity_bias_outlasts_the_speed_that_drove_it():
                        velocity_bias_walk_m_s=(0.17,) * 3, velocity_bias_tau_s=(2.5,) * 3,
                        velocity_bias_full_speed_m_s=3.0)
     truth = SimpleNamespace(t_s=0.0, position_m=(0.0, 0.0, 0.0), velocity_m_s=(7.0, 0.0, 0.0),
+                            on_ground=False,
                             attitude_q=(1.0, 0.0, 0.0, 0.0), body_rates_rad_s=(0.0, 0.0, 0.0),
                             specific_force_body_m_s2=(0.0, 0.0, -G))
     sensors = Sensors(cfg, seed=5, plant_dt_s=0.04)

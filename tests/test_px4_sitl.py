@@ -639,7 +639,7 @@ PLANT_AGREEMENT = {"circle_05g": (0.5, 1.5), "circle_1g": (1 / 1.5, 1.5)}
 """Plant / real horizontal RMSE allowed, per profile. With EKF2's velocity bias in the
 plant's hovers too (Dec 22) the 0.5 g circle flies at 0.014-0.015 m on the plant (seeds
 0-2, horizontal) and 0.018-0.020 m on PX4 SITL (three flights): 0.70-0.83 x, per axis x
-0.59-0.71 and y 0.76-0.97 (README, what the plant does differently); 1 g 0.84-0.92 x."""
+0.59-0.80 and y 0.76-0.97 (README, what the plant does differently); 1 g 0.84-1.12 x."""
 
 
 @pytest.mark.parametrize("profile", ["circle_05g", "circle_1g"])

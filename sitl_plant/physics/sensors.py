@@ -59,6 +59,8 @@ class _Truth(Protocol):
     def body_rates_rad_s(self) -> Vec3: ...
     @property
     def specific_force_body_m_s2(self) -> Vec3: ...
+    @property
+    def on_ground(self) -> bool: ...
 
 
 def _perturb(q: Quat, rx: float, ry: float, rz: float) -> Quat:
@@ -128,7 +130,7 @@ class Sensors:
                 plant.attitude_q,
                 plant.body_rates_rad_s,
                 plant.specific_force_body_m_s2,
-                getattr(plant, "on_ground", False),
+                plant.on_ground,
             )
         )
 
