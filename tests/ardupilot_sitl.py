@@ -19,6 +19,7 @@ from pathlib import Path
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from tests.instance_lock import claim_instance
 from tests.plant_process import autopilot_priority
 
 SITL_ENV = "ARDUPILOT_SITL"
@@ -43,13 +44,9 @@ def sitl_binary() -> Path:
     return path
 
 
-def free_instance() -> int:
-    """An instance number whose serial-0 and serial-1 TCP ports are free now."""
-    for instance in range(3, 60):
-        ports = (5760 + 10 * instance, 5762 + 10 * instance)
-        if all(_port_free(p) for p in ports):
-            return instance
-    raise RuntimeError("no free ArduPilot SITL instance (ports 5790 .. 6352 in use)")
+def _ports_free(instance: int) -> bool:
+    """Instance ``instance``'s serial-0 and serial-1 TCP ports are free now."""
+    return all(_port_free(p) for p in (5760 + 10 * instance, 5762 + 10 * instance))
 
 
 def _port_free(port: int) -> bool:
@@ -72,7 +69,9 @@ class ArduPilotSitl:
         self.serial1 = serial1
         self.workdir = workdir
         workdir.mkdir(parents=True, exist_ok=True)
-        self.instance = free_instance()
+        # one instance per process on this machine while this object lives
+        self.instance, self._instance_lock = claim_instance("ardupilot-sitl", range(3, 60),
+                                                            _ports_free)
         self.port = 5760 + 10 * self.instance
         self.gcs_port = self.port + 2
         self.param_file = workdir / "test.parm"

@@ -23,10 +23,12 @@ import struct
 import subprocess
 import time
 from pathlib import Path
+from typing import IO
 
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
+from tests.instance_lock import claim_instance
 from tests.plant_process import autopilot_priority
 
 SITL_ENV = "PX4_SITL"
@@ -67,14 +69,17 @@ def _udp_free(port: int) -> bool:
     return True
 
 
-def free_instance(first: int = 4) -> int:
-    """An instance number whose ports (offboard 14540+N / 14580+N, GCS 18570+N and ours
-    14560+N, SIH display 19450+N) are free now and whose PX4 lock is not held."""
-    for n in range(first, 10):
-        ports = (14540 + n, 14580 + n, 18570 + n, 14560 + n, 19450 + n, 14280 + n, 13030 + n)
-        if all(_udp_free(p) for p in ports):
-            return n
-    raise RuntimeError("no free PX4 SITL instance among 4..9")
+def _ports_free(n: int) -> bool:
+    """Instance ``n``'s ports (offboard 14540+N / 14580+N, GCS 18570+N and ours 14560+N,
+    SIH display 19450+N, payload 14280+N, gimbal 13030+N) are free now."""
+    ports = (14540 + n, 14580 + n, 18570 + n, 14560 + n, 19450 + n, 14280 + n, 13030 + n)
+    return all(_udp_free(p) for p in ports)
+
+
+def claim_px4_instance(first: int = 4) -> tuple[int, IO[bytes]]:
+    """An instance number among ``first``..9 that no other process holds and whose ports
+    are free, and the lock that holds it (:func:`tests.instance_lock.claim_instance`)."""
+    return claim_instance("px4-sitl", range(first, 10), _ports_free)
 
 
 class Px4Sitl:
@@ -84,7 +89,10 @@ class Px4Sitl:
         self.script = sitl_script()
         self.workdir = workdir
         workdir.mkdir(parents=True, exist_ok=True)
-        self.instance = free_instance() if instance is None else instance
+        if instance is None:
+            self.instance, self._instance_lock = claim_px4_instance()
+        else:
+            self.instance, self._instance_lock = instance, None
         self.system_id = 1 + self.instance
         self.log_path = workdir / "px4.log"
         self.proc: subprocess.Popen | None = None
@@ -254,10 +262,29 @@ class Px4Gcs:
                 return hb
         return None
 
-    def armed(self) -> bool:
-        hb = self.heartbeat_msg()
-        assert hb is not None, "no HEARTBEAT from PX4"
+    def armed(self, timeout_s: float = 5.0) -> bool:
+        hb = self.heartbeat_msg(timeout_s)
+        assert hb is not None, (f"no HEARTBEAT from PX4 in {timeout_s:.0f} s: "
+                                f"{self.link_report()}")
         return bool(hb.base_mode & MAV_MODE_FLAG_SAFETY_ARMED)
+
+    def link_report(self, window_s: float = 2.0) -> str:
+        """What this link hears in the next ``window_s``: PX4's process state and the
+        messages by sender and type (for a failure message: a silent PX4, a PX4 talking to
+        another address, or a stalled host tell apart)."""
+        counts: dict[str, int] = {}
+        deadline = time.monotonic() + window_s
+        while time.monotonic() < deadline:
+            try:
+                data = self.sock.recv(65536)
+            except TimeoutError:
+                continue
+            for m in self.mav.parse_buffer(data) or []:
+                key = f"{m.get_srcSystem()}/{m.get_srcComponent()} {m.get_type()}"
+                counts[key] = counts.get(key, 0) + 1
+        heard = ", ".join(f"{k} x{v}" for k, v in sorted(counts.items())[:12]) or "nothing"
+        return (f"PX4 {'running' if self.sitl.alive() else 'exited'}; in the next "
+                f"{window_s:.0f} s this link ({self.sock.getsockname()[1]}) heard {heard}")
 
     def fresh(self, kind: str, timeout_s: float = 5.0):
         """The next ``kind`` message after what was buffered."""
