@@ -23,9 +23,8 @@ def claim_instance(kind: str, candidates: Iterable[int],
                    ports_free: Callable[[int], bool]) -> tuple[int, IO[bytes]]:
     """The first of ``candidates`` whose lock this process could take and whose ports are
     free, and the open lock file that holds it (keep it: closing it releases ``N``)."""
-    tried = []
+    candidates = list(candidates)
     for n in candidates:
-        tried.append(n)
         f = open(os.path.join(LOCK_DIR, f"aneso-{kind}-{n}.lock"), "wb")
         try:
             fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -35,6 +34,6 @@ def claim_instance(kind: str, candidates: Iterable[int],
         if ports_free(n):
             return n, f
         f.close()
-    raise RuntimeError(f"no free {kind} instance among {tried[0]}..{tried[-1]}: each is "
+    raise RuntimeError(f"no free {kind} instance among {candidates}: each is "
                        f"locked by another process ({LOCK_DIR}/aneso-{kind}-N.lock) or its "
                        "ports are in use")

@@ -23,7 +23,6 @@ import struct
 import subprocess
 import time
 from pathlib import Path
-from typing import IO
 
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
@@ -76,12 +75,6 @@ def _ports_free(n: int) -> bool:
     return all(_udp_free(p) for p in ports)
 
 
-def claim_px4_instance(first: int = 4) -> tuple[int, IO[bytes]]:
-    """An instance number among ``first``..9 that no other process holds and whose ports
-    are free, and the lock that holds it (:func:`tests.instance_lock.claim_instance`)."""
-    return claim_instance("px4-sitl", range(first, 10), _ports_free)
-
-
 class Px4Sitl:
     """One real PX4 SITL process (SIH quad X, airframe 10040), at PX4's defaults."""
 
@@ -89,10 +82,10 @@ class Px4Sitl:
         self.script = sitl_script()
         self.workdir = workdir
         workdir.mkdir(parents=True, exist_ok=True)
-        if instance is None:
-            self.instance, self._instance_lock = claim_px4_instance()
-        else:
-            self.instance, self._instance_lock = instance, None
+        # one instance per process on this machine while this object lives
+        self.instance, self._instance_lock = (
+            claim_instance("px4-sitl", range(4, 10), _ports_free) if instance is None
+            else (instance, None))
         self.system_id = 1 + self.instance
         self.log_path = workdir / "px4.log"
         self.proc: subprocess.Popen | None = None
@@ -211,14 +204,17 @@ class Px4Gcs:
             if time.monotonic() - last_hb > 1.0:
                 self.heartbeat()
                 last_hb = time.monotonic()
-            try:
-                data = self.sock.recv(65536)
-            except TimeoutError:
-                continue
-            for m in self.mav.parse_buffer(data) or []:
-                if m.get_srcSystem() == self.sitl.system_id and m.get_type() != "BAD_DATA":
-                    self._pending.append(m)
+            self._pending.extend(m for m in self._receive()
+                                 if m.get_srcSystem() == self.sitl.system_id)
         return None
+
+    def _receive(self) -> list:
+        """The messages of one datagram (none when none came within the socket's 50 ms)."""
+        try:
+            data = self.sock.recv(65536)
+        except TimeoutError:
+            return []
+        return [m for m in self.mav.parse_buffer(data) or [] if m.get_type() != "BAD_DATA"]
 
     def command(self, command: int, params: tuple[float, ...] = (), component: int = 1,
                 attempts: int = 3, wait_s: float = 2.0) -> tuple[int, list[str]]:
@@ -269,20 +265,18 @@ class Px4Gcs:
         return bool(hb.base_mode & MAV_MODE_FLAG_SAFETY_ARMED)
 
     def link_report(self, window_s: float = 2.0) -> str:
-        """What this link hears in the next ``window_s``: PX4's process state and the
-        messages by sender and type (for a failure message: a silent PX4, a PX4 talking to
-        another address, or a stalled host tell apart)."""
-        counts: dict[str, int] = {}
+        """What this link hears in the next ``window_s``: PX4's process state and, per
+        sender, the messages and HEARTBEATs (for a failure message: a silent PX4, a PX4
+        talking to another address, or a stalled host tell apart)."""
+        counts: dict[str, list[int]] = {}
         deadline = time.monotonic() + window_s
         while time.monotonic() < deadline:
-            try:
-                data = self.sock.recv(65536)
-            except TimeoutError:
-                continue
-            for m in self.mav.parse_buffer(data) or []:
-                key = f"{m.get_srcSystem()}/{m.get_srcComponent()} {m.get_type()}"
-                counts[key] = counts.get(key, 0) + 1
-        heard = ", ".join(f"{k} x{v}" for k, v in sorted(counts.items())[:12]) or "nothing"
+            for m in self._receive():
+                n = counts.setdefault(f"{m.get_srcSystem()}/{m.get_srcComponent()}", [0, 0])
+                n[0] += 1
+                n[1] += m.get_type() == "HEARTBEAT"
+        heard = ", ".join(f"{k}: {n} messages, {hb} HEARTBEAT"
+                          for k, (n, hb) in sorted(counts.items())) or "nothing"
         return (f"PX4 {'running' if self.sitl.alive() else 'exited'}; in the next "
                 f"{window_s:.0f} s this link ({self.sock.getsockname()[1]}) heard {heard}")
 
