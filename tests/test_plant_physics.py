@@ -678,11 +678,20 @@ def test_a_wandering_velocity_bias_outlasts_the_speed_that_drove_it():
         assert errors[2499 + k] == pytest.approx(want, abs=1e-12)
 
 
+def _held_truth(on_ground):
+    """A plant's truth held still and level at (0, 0, -10) m NED (its ``t_s`` to be set)."""
+    from types import SimpleNamespace
+
+    return SimpleNamespace(t_s=0.0, position_m=(0.0, 0.0, -10.0), velocity_m_s=(0.0, 0.0, 0.0),
+                           on_ground=on_ground, attitude_q=(1.0, 0.0, 0.0, 0.0),
+                           body_rates_rad_s=(0.0, 0.0, 0.0),
+                           specific_force_body_m_s2=(0.0, 0.0, -G))
+
+
 def test_a_wandering_velocity_bias_is_driven_per_axis_in_the_air_only():
     # GIVEN a noise-free estimate whose bias wanders at any speed (full_speed 0) with its own
     #       std and correlation time per axis, as PX4 SITL's EKF2 measured (0.17 / 0.31 /
     #       0.17 m/s, 3.6 / 7.6 / 1.9 s)
-    from types import SimpleNamespace
 
     cfg = SensorConfig(position_noise_m=0.0, velocity_noise_m_s=0.0, attitude_noise_rad=0.0,
                        gyro_noise_rad_s=0.0, accel_noise_m_s2=0.0,
@@ -690,10 +699,7 @@ def test_a_wandering_velocity_bias_is_driven_per_axis_in_the_air_only():
                        velocity_bias_tau_s=(3.6, 7.6, 1.9), velocity_bias_full_speed_m_s=0.0)
 
     def errors(on_ground, n):
-        truth = SimpleNamespace(t_s=0.0, position_m=(0.0, 0.0, -10.0),
-                                velocity_m_s=(0.0, 0.0, 0.0), on_ground=on_ground,
-                                attitude_q=(1.0, 0.0, 0.0, 0.0), body_rates_rad_s=(0.0, 0.0, 0.0),
-                                specific_force_body_m_s2=(0.0, 0.0, -G))
+        truth = _held_truth(on_ground)
         sensors = Sensors(cfg, seed=4, plant_dt_s=0.04)
         out = []
         for i in range(n):
@@ -713,6 +719,94 @@ def test_a_wandering_velocity_bias_is_driven_per_axis_in_the_air_only():
         assert statistics.pstdev(axis) == pytest.approx(sigma, rel=0.15)
         assert statistics.correlation(axis[:-25], axis[25:]) == pytest.approx(
             math.exp(-1.0 / tau), abs=0.04)
+
+
+PX4_WANDER = {"position_wander_m": (0.084, 0.166, 0.222),
+              "position_wander_omega_rad_s": (0.72, 0.6, 0.6)}
+"""The px4_sitl profiles' position wander (EKF2 minus SIH's truth, measured)."""
+
+
+def _hover_positions(cfg, on_ground, n, seed=6, dt_s=0.04):
+    """The position reported by ``n`` samples ``dt_s`` apart of a vehicle held at (0, 0,
+    -10) m, per sample; and its velocities."""
+
+    truth = _held_truth(on_ground)
+    sensors = Sensors(cfg, seed=seed, plant_dt_s=dt_s)
+    positions, velocities = [], []
+    for i in range(n):
+        truth.t_s = i * dt_s
+        sensors.record(truth)
+        m = sensors.measure()
+        positions.append(m.position_m)
+        velocities.append(m.velocity_m_s)
+    return positions, velocities
+
+
+def test_a_wandering_position_has_its_std_and_is_smooth_per_axis():
+    # GIVEN a noise-free estimate whose position wanders as PX4 SITL's EKF2 measured
+    #       (stds 0.084 / 0.166 / 0.222 m, natural frequencies 0.72 / 0.6 / 0.6 rad/s)
+    cfg = SensorConfig(position_noise_m=0.0, velocity_noise_m_s=0.0, attitude_noise_rad=0.0,
+                       gyro_noise_rad_s=0.0, accel_noise_m_s2=0.0, **PX4_WANDER)
+    # WHEN it hovers for 4000 s, sampled at 25 Hz, and sits on the ground for 40 s
+    hover, hover_v = _hover_positions(cfg, False, 100_000)
+    ground, _ = _hover_positions(cfg, True, 1_000)
+    # THEN in the hover each axis has its std (some 800-1000 independent stretches: within
+    # ~5 %, 15 % allowed), its correlation 1 s apart, (1 + w) exp(-w) = 0.837 / 0.878 /
+    # 0.878, and over 200 ms it moves by sigma sqrt(2 (1 - (1 + 0.2 w) exp(-0.2 w))) =
+    # 1.15 / 1.91 / 2.56 cm: smooth (a first-order process of that std and 1 s correlation
+    # moves 2.22 / 3.76 / 5.03 cm); its velocity is off by the rate of that error: std
+    # sigma w = 0.060 / 0.100 / 0.133 m/s, and nearly what the position's central difference
+    # says (the noise kicks the rate at each sample); on the ground it is the truth
+    offsets = (0.0, 0.0, -10.0)
+    for axis in range(3):
+        sigma = cfg.position_wander_m[axis]
+        w = cfg.position_wander_omega_rad_s[axis]
+        e = [p[axis] - offsets[axis] for p in hover]
+        assert statistics.pstdev(e) == pytest.approx(sigma, rel=0.15)
+        assert statistics.correlation(e[:-25], e[25:]) == pytest.approx(
+            (1.0 + w) * math.exp(-w), abs=0.04)
+        moved = math.sqrt(statistics.fmean(
+            (b - a) ** 2 for a, b in zip(e[:-5], e[5:], strict=True)))
+        want = sigma * math.sqrt(2.0 * (1.0 - (1.0 + 0.2 * w) * math.exp(-0.2 * w)))
+        assert moved == pytest.approx(want, rel=0.15)
+        v = [row[axis] for row in hover_v]
+        assert statistics.pstdev(v) == pytest.approx(sigma * w, rel=0.15)
+        rate = [(b - a) / 0.08 for a, b in zip(e[:-2], e[2:], strict=True)]
+        assert statistics.correlation(v[1:-1], rate) > 0.95
+    assert ground == [offsets] * len(ground)
+
+
+def test_a_wandering_position_settles_on_the_ground_and_leaves_the_other_draws_alone():
+    # GIVEN a noisy estimate (the default sensor noise) with and without the position wander
+    noisy = SensorConfig()
+    wandering = SensorConfig(**PX4_WANDER)
+    # WHEN each flies (hovers) 200 s and then sits on the ground for 60 s
+
+    def run(cfg):
+        truth = _held_truth(False)
+        sensors = Sensors(cfg, seed=8, plant_dt_s=0.04)
+        out = []
+        for i in range(6500):
+            truth.t_s = i * 0.04
+            truth.on_ground = i >= 5000
+            sensors.record(truth)
+            out.append(sensors.measure())
+        return out
+
+    plain, wander = run(noisy), run(wandering)
+    # THEN attitude, gyro and accelerometer are the same draws in both, and position and
+    # velocity differ by the wander and its rate alone: centimetres in the air; on the
+    # ground it settles as the undriven pair does, within exp(-w t) (1 + w t), so after 60
+    # s (w t >= 36) less than 1e-9 of it is left
+    for a, b in zip(plain, wander, strict=True):
+        assert (a.attitude_q, a.gyro_rad_s, a.accel_body_m_s2) == (
+            b.attitude_q, b.gyro_rad_s, b.accel_body_m_s2)
+    diff = [[q - p for p, q in zip((*a.position_m, *a.velocity_m_s),
+                                   (*b.position_m, *b.velocity_m_s), strict=True)]
+            for a, b in zip(plain, wander, strict=True)]
+    assert max(abs(d[1]) for d in diff[:5000]) > 0.05
+    assert max(abs(d[4]) for d in diff[:5000]) > 0.02
+    assert max(abs(d) for d in diff[-1]) < 1e-9
 
 
 def test_telemetry_delay_ages_what_is_reported_not_what_the_autopilot_flies_on():

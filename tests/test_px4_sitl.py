@@ -635,11 +635,16 @@ rate loop at the same tune as the real one, landing as quickly (the TEST_PARAMS 
 models)."""
 
 
-PLANT_AGREEMENT = {"circle_05g": (0.5, 1.5), "circle_1g": (1 / 1.5, 1.5)}
-"""Plant / real horizontal RMSE allowed, per profile. With EKF2's velocity bias in the
-plant's hovers too (Dec 22) the 0.5 g circle flies at 0.014-0.015 m on the plant (seeds
-0-2, horizontal) and 0.018-0.020 m on PX4 SITL (three flights): 0.70-0.83 x, per axis x
-0.59-0.80 and y 0.76-0.97 (README, what the plant does differently); 1 g 0.84-1.12 x."""
+PLANT_AGREEMENT = {"circle_05g": (1 / 1.5, 1.5, 1 / 1.5, 1.5),
+                   "circle_1g": (1 / 1.5, 1.5, 0.5, 2.0)}
+"""Plant / real RMSE allowed, per profile: (low, high) of the horizontal ratio, then of
+each axis's. Dec 25, the plant with EKF2's position wander (seeds 0-4) against PX4 SITL's
+flights of Dec 20-25: 0.5 g x 0.013-0.016 against 0.015-0.021 m, y 0.021-0.023 against
+0.017-0.022 m (per axis 0.62-1.07 and 0.95-1.35 over those ranges; horizontal 0.94-1.09
+against Dec 25's three flights). 1 g x 0.030-0.040 against 0.027-0.044 m, y 0.037-0.043
+against 0.024-0.043 m: there PX4 disagrees with itself by 1.6-1.8 x per axis from flight
+to flight, more than 1.5 x, so each axis is held to 2 x and the horizontal (both axes,
+the same circle a quarter lap apart) to 1.5 x (README, what the plant does differently)."""
 
 
 @pytest.mark.parametrize("profile", ["circle_05g", "circle_1g"])
@@ -667,16 +672,18 @@ def test_bundled_plant_agrees_with_real_px4(px4, tmp_path, profile):
         plant.wait(10)
     assert_done(s)
     ratios = {a: s["rmse_m"][a] / real[a] for a in "xy"}
-    # one flight on each side: the horizontal RMSE (both axes, the same circle a quarter
-    # lap apart) carries less of each flight's own spread than either axis alone
+    # one flight on each side: the horizontal RMSE carries less of each flight's own
+    # spread than either axis alone
     ratio = horizontal_rmse_m(s["rmse_m"]) / horizontal_rmse_m(real)
-    print(f"\n{profile}: real PX4 SITL rmse x/y {real['x']:.3f}/{real['y']:.3f}, plant "
-          f"{s['rmse_m']['x']:.3f}/{s['rmse_m']['y']:.3f}, ratio x/y "
-          f"{ratios['x']:.2f}/{ratios['y']:.2f}, horizontal {ratio:.2f}")
-    # THEN the plant's horizontal tracking error is within PLANT_AGREEMENT of the real
-    # autopilot's
-    low, high = PLANT_AGREEMENT[profile]
+    print(f"\n{profile}: real PX4 SITL rmse x/y/z {real['x']:.3f}/{real['y']:.3f}/"
+          f"{real['z']:.3f}, plant {s['rmse_m']['x']:.3f}/{s['rmse_m']['y']:.3f}/"
+          f"{s['rmse_m']['z']:.3f}, ratio x/y {ratios['x']:.2f}/{ratios['y']:.2f}, "
+          f"horizontal {ratio:.2f}")
+    # THEN the plant's horizontal tracking error, and each axis's, is within
+    # PLANT_AGREEMENT of the real autopilot's
+    low, high, axis_low, axis_high = PLANT_AGREEMENT[profile]
     assert low <= ratio <= high, (ratio, ratios)
+    assert all(axis_low <= r <= axis_high for r in ratios.values()), (ratio, ratios)
 
 
 def test_mavsdk_backend_flies_real_px4(px4, tmp_path):

@@ -378,6 +378,13 @@ SENSOR_FIELDS = (*(
     Field("velocity_bias_full_speed_m_s", float, 0.0, 0.0, 50.0, "m/s",
           doc="... driven in the air by horizontal speed / this up to 1 (0: full at any "
               "speed; never on the ground), decaying over tau when slow"),
+    Field("position_wander_m", VEC3, (0.0, 0.0, 0.0), 0.0, 10.0, "m",
+          doc="the estimate's position wanders off the truth per axis, its velocity by "
+              "the rate of that (critically damped second-order Gauss-Markov, driven off "
+              "the ground only), these stds (NED)"),
+    Field("position_wander_omega_rad_s", VEC3, (1.0, 1.0, 1.0), 0.01, 100.0, "rad/s",
+          doc="... with these natural frequencies (NED; correlation (1 + w t) exp(-w t) "
+              "at lag t)"),
 )
 LIMIT_FIELDS = (
     Field("max_speed_m_s", float, 15.0, 0.1, 50.0, "m/s", doc="peak speed"),

@@ -47,14 +47,25 @@ class SensorConfig:
     velocity_bias_walk_m_s: Vec3 = ZERO3  # per axis, NED
     velocity_bias_tau_s: Vec3 = (2.5, 2.5, 2.5)  # per axis, NED
     velocity_bias_full_speed_m_s: float = 0.0
+    # The estimate's position wanders off the truth, and its velocity by that error's rate
+    # (the whole estimated trajectory is off; the bias above is what velocity and position
+    # disagree by): per axis a critically damped second-order Gauss-Markov error, these
+    # stationary stds and natural frequencies (NED), driven while off the ground and left
+    # to settle on it. PX4 SITL's EKF2 position minus SIH's truth in flight: 4-20 cm north
+    # and east, 16-50 cm down, smooth over seconds (mission_profiles/px4_sitl).
+    position_wander_m: Vec3 = ZERO3  # per axis, NED
+    position_wander_omega_rad_s: Vec3 = (1.0, 1.0, 1.0)  # per axis, NED
 
+    VEC3_LOW = {"velocity_bias_walk_m_s": 0.0, "velocity_bias_tau_s": 1e-3,
+                "position_wander_m": 0.0, "position_wander_omega_rad_s": 1e-3}
+    """The 3-vectors and the least each of their values may be."""
     SIGNED = ("velocity_scale_error", "velocity_rotation_rad", "velocity_bias_m_s")
 
     def __post_init__(self) -> None:
         for spec in fields(self):
             value = getattr(self, spec.name)
-            if spec.name in ("velocity_bias_walk_m_s", "velocity_bias_tau_s"):
-                low = 0.0 if spec.name == "velocity_bias_walk_m_s" else 1e-3
+            if spec.name in self.VEC3_LOW:
+                low = self.VEC3_LOW[spec.name]
                 if not (len(value) == 3 and all(v >= low for v in value)):
                     raise ValueError(f"SensorConfig.{spec.name} = {value} must be 3 values "
                                      f">= {low:g}")

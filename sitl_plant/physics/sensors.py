@@ -13,6 +13,12 @@ driven only while the plant is off the ground, in proportion to the horizontal s
 to ``velocity_bias_full_speed_m_s`` (full strength from there; 0: at any speed), and
 decaying over ``tau`` when not driven, advanced at each new sample time, from its own
 random stream ``[seed, 2]``, so the other draws are the same with or without it).
+The reported position may wander off the truth (``position_wander_m``: per axis a
+critically damped second-order Gauss-Markov error with those stationary stds and natural
+frequencies ``position_wander_omega_rad_s``, driven only off the ground and left to
+settle on it, from its own stream ``[seed, 3]``); the velocity carries that error's
+rate, so that the estimated trajectory as a whole is off the truth (what the velocity
+bias adds is what the estimate's velocity and position disagree by).
 """
 
 from __future__ import annotations
@@ -119,6 +125,10 @@ class Sensors:
         self._walk_t: float | None = None
         self._walk_rng = (np.random.default_rng([seed, 2])
                           if any(config.velocity_bias_walk_m_s) else None)
+        self._drift = [[0.0, 0.0] for _ in range(3)]  # position error (m), its rate (m/s)
+        self._drift_t: float | None = None
+        self._drift_rng = (np.random.default_rng([seed, 3])
+                           if any(config.position_wander_m) else None)
 
     def record(self, plant: _Truth) -> None:
         """Store the plant's current truth (call once per plant step)."""
@@ -160,6 +170,10 @@ class Sensors:
                  else min(1.0, math.hypot(vx, vy) / full))
             w = self._wander(t_s, k)
             bx, by, bz = bx + w[0], by + w[1], bz + w[2]
+        if self._drift_rng is not None:
+            (ex, rx), (ey, ry), (ez, rz) = self._position_wander(t_s, 0.0 if grounded else 1.0)
+            px, py, pz = px + ex, py + ey, pz + ez
+            bx, by, bz = bx + rx, by + ry, bz + rz
         return Measurement(
             t_s=t_s,
             position_m=(px + e[0], py + e[1], pz + e[2]),
@@ -199,6 +213,45 @@ class Sensors:
                 w[i] = phi * w[i] + drive * sigma * math.sqrt(1.0 - phi * phi) * n[i]
             self._walk_t = t_s
         return w
+
+    def _position_wander(self, t_s: float, drive: float) -> list[list[float]]:
+        """The position error [m] and its rate [m/s] per axis at sample time ``t_s``:
+        ``x'' = -2 w x' - w^2 x + drive q n`` (``n`` white, ``q^2 = 4 sigma^2 w^3``, so that
+        driven steadily its std is ``sigma`` and its correlation at lag ``t`` is ``(1 + w
+        t) exp(-w t)``), from 0. Over the time since the last new sample time the free
+        motion is exact (``exp(A dt)`` of the critically damped pair) and the noise enters
+        the rate as an impulse of std ``drive q sqrt(dt)``; spans longer than 20 ms (a
+        stall) are taken in 20 ms steps, so that a long gap cannot give one large kick.
+
+        PX4 SITL's EKF2 position minus SIH's truth (PX4's ulog, vehicle_local_position
+        against vehicle_local_position_groundtruth, Dec 25, five circles with --configure,
+        35-39 s airborne each): std 4.3-11.3 / 7.9-19.5 / 16-50 cm north / east / down,
+        correlation 0.92 / 0.80 / 0.58 / 0.39 north at 0.5 / 1 / 2 / 3 s (their mean), a
+        structure function of 1.0-1.3 cm at 200 ms north: smooth, as a second-order
+        process is and a first-order one is not (mission_profiles/px4_sitl). EKF2's
+        velocity error is tied to that error's rate (correlation 0.24-0.30 / 0.34-0.43 /
+        0.41-0.62), as it is when the velocity carries the rate and the bias walk adds
+        its own (0.33 / 0.31 / 0.62 with the profiles' values), not when it does not (0)."""
+        dr = self._drift
+        if self._drift_t is None:
+            self._drift_t = t_s
+            return dr
+        span_s = t_s - self._drift_t
+        if span_s <= 0.0:
+            return dr
+        self._drift_t = t_s
+        steps = max(1, math.ceil(span_s / 0.02))
+        dt_s = span_s / steps
+        cfg = self.config
+        for _ in range(steps):
+            n = self._drift_rng.standard_normal(3)
+            for i in range(3):
+                sigma, w = cfg.position_wander_m[i], cfg.position_wander_omega_rad_s[i]
+                x, v = dr[i]
+                v += drive * 2.0 * sigma * w * math.sqrt(w * dt_s) * n[i]
+                e, wt = math.exp(-w * dt_s), w * dt_s
+                dr[i] = [e * ((1.0 + wt) * x + dt_s * v), e * (-w * wt * x + (1.0 - wt) * v)]
+        return dr
 
     def _draw_block(self) -> None:
         """Draw the errors of the next ``_BLOCK`` samples at once (numpy, vectorised).
