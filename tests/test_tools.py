@@ -150,6 +150,42 @@ def test_parameters_written_before_a_failure_are_restored_last_first():
     assert failed == [] and server.values == defaults
 
 
+def test_parameters_are_restored_after_the_settle_time_and_not_before():
+    import asyncio
+    import time
+
+    from offboard.companion.inner_loop import PX4_SAVE_SETTLE_S, ParamChange, restore_params
+
+    # GIVEN two parameters to write back and a settle time (PX4's after its disarm: it must
+    #       outlast the 300 ms after which PX4 saves the change its commander makes then)
+    assert PX4_SAVE_SETTLE_S >= 4 * 0.3
+    server = _FakeParams({"A": 2.0, "B": 3.0})
+    changes = (ParamChange("A", 1.0, 2.0, False), ParamChange("B", 0.0, 3.0, True))
+    stamps: list[float] = []
+    write = server.write_param
+
+    async def stamped_write(name, value, integer):
+        stamps.append(time.monotonic())
+        return await write(name, value, integer)
+
+    server.write_param = stamped_write
+
+    # WHEN they are restored with a 0.2 s settle time, and again with none
+    async def scenario(settle_s):
+        stamps.clear()
+        start = time.monotonic()
+        failed = await restore_params(server, changes, lambda _: None, settle_s)
+        return failed, [t - start for t in stamps]
+
+    failed, after = asyncio.run(scenario(0.2))
+    _, at_once = asyncio.run(scenario(0.0))
+    # THEN no write comes before the settle time is over, then both in reverse order; with
+    #      none they come at once
+    assert failed == [] and min(after) >= 0.2
+    assert server.writes[:2] == [("B", 0.0, True), ("A", 1.0, False)]
+    assert max(at_once) < 0.2
+
+
 def test_px4_limits_are_the_documented_maxima():
     from tools.px4_anchor import LIMITS
 

@@ -31,6 +31,7 @@ and for ``--restore-params``.
 
 from __future__ import annotations
 
+import asyncio
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -169,9 +170,29 @@ async def prepare_inner_loop(session: ParamAccess, flavor: Flavor, configure: bo
     return InnerLoop(hover, bool(boost), tuple(rates), tuple(accel), tuple(changes))
 
 
+PX4_SAVE_SETTLE_S = 1.5
+"""How long after its disarm PX4 is left alone before parameters are written back [s].
+
+At every disarm PX4's commander changes a parameter itself (COM_FLIGHT_UUID + 1,
+``Commander.cpp``, with no PARAM_VALUE for it), and 300 ms after any change PX4 saves all
+parameters to its file and reads the file back to verify it (``autosave.cpp``,
+``param_save_default``). A PARAM_SET landing between that write and that check fails the
+check, and PX4 SITL then freezes in the retry's 10 ms sleep: no HEARTBEAT on any link,
+"attempt 2" never printed, the process alive (measured: PX4 SITL of ../shared/px4-sitl,
+Dec 25; writes at 270-280 ms after a change froze it on the 4th try; stop 24's CI and a
+make test-px4 run failed so after tools/px4_anchor.py restored its limits at the
+landing). 1.5 s after the disarm that save is over even with PX4's clock at a quarter of
+real time; the writes that follow are done within the 300 ms their own save waits."""
+
+
 async def restore_params(session: ParamAccess, changes: tuple[ParamChange, ...],
-                         log: Callable[[str], None] = print) -> list[str]:
-    """Write back the old values of ``changes`` (last first); returns the failures."""
+                         log: Callable[[str], None] = print,
+                         settle_s: float = 0.0) -> list[str]:
+    """Write back the old values of ``changes`` (last first), after ``settle_s`` seconds
+    (PX4 after a disarm: :data:`PX4_SAVE_SETTLE_S`); returns the failures."""
+    if changes and settle_s > 0.0:
+        log(f"restoring parameters in {settle_s:g} s (the autopilot's own save first)")
+        await asyncio.sleep(settle_s)
     failed = []
     for c in reversed(changes):
         try:
