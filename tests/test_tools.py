@@ -150,14 +150,15 @@ def test_parameters_written_before_a_failure_are_restored_last_first():
     assert failed == [] and server.values == defaults
 
 
-def test_parameters_are_restored_after_the_settle_time_and_not_before():
+def test_parameters_are_restored_on_px4_after_its_settle_time_and_not_before():
     import asyncio
     import time
 
     from offboard.companion.inner_loop import PX4_SAVE_SETTLE_S, ParamChange, restore_params
+    from offboard.mavlink.dialect import Flavor
 
-    # GIVEN two parameters to write back and a settle time (PX4's after its disarm: it must
-    #       outlast the 300 ms after which PX4 saves the change its commander makes then)
+    # GIVEN two parameters to write back; PX4's settle time after its disarm must outlast
+    #       the 300 ms after which PX4 saves the change its commander makes then
     assert PX4_SAVE_SETTLE_S >= 4 * 0.3
     server = _FakeParams({"A": 2.0, "B": 3.0})
     changes = (ParamChange("A", 1.0, 2.0, False), ParamChange("B", 0.0, 3.0, True))
@@ -170,20 +171,20 @@ def test_parameters_are_restored_after_the_settle_time_and_not_before():
 
     server.write_param = stamped_write
 
-    # WHEN they are restored with a 0.2 s settle time, and again with none
-    async def scenario(settle_s):
+    # WHEN they are restored on PX4, and on ArduPilot
+    async def scenario(**how):
         stamps.clear()
         start = time.monotonic()
-        failed = await restore_params(server, changes, lambda _: None, settle_s)
+        failed = await restore_params(server, changes, lambda _: None, **how)
         return failed, [t - start for t in stamps]
 
-    failed, after = asyncio.run(scenario(0.2))
-    _, at_once = asyncio.run(scenario(0.0))
-    # THEN no write comes before the settle time is over, then both in reverse order; with
-    #      none they come at once
-    assert failed == [] and min(after) >= 0.2
+    failed, px4 = asyncio.run(scenario(flavor=Flavor.PX4))
+    _, ardupilot = asyncio.run(scenario(flavor=Flavor.ARDUPILOT))
+    # THEN on PX4 no write comes before its settle time is over, then both in reverse
+    #      order; on ArduPilot they come at once
+    assert failed == [] and min(px4) >= PX4_SAVE_SETTLE_S
     assert server.writes[:2] == [("B", 0.0, True), ("A", 1.0, False)]
-    assert max(at_once) < 0.2
+    assert max(ardupilot) < 0.2
 
 
 def test_px4_limits_are_the_documented_maxima():

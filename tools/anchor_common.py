@@ -49,7 +49,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from offboard import metrics
 from offboard.companion.flight import FlightOptions
-from offboard.companion.inner_loop import PX4_SAVE_SETTLE_S, ParamChange, restore_params
+from offboard.companion.inner_loop import ParamChange, restore_params
 from offboard.companion.readiness import PX4_READY_STATES, estimator_waits
 from offboard.companion.vehicle import CommandError, ParamError, VehicleSession, texts_since
 from offboard.config.profile import Profile, load_profile
@@ -614,9 +614,7 @@ async def fly(url: str, profile: Profile, anchors: Mapping[Flavor, AutopilotAnch
                 except (CommandError, TimeoutError, OSError) as exc:
                     log(f"could not switch to {anchor.rest_mode.value}: {exc}")
             if changes:
-                failed = await restore_params(
-                    s, tuple(changes), log,
-                    PX4_SAVE_SETTLE_S if s.status.flavor is Flavor.PX4 else 0.0)
+                failed = await restore_params(s, tuple(changes), log, s.status.flavor)
                 summary["params_restored"] = not failed
                 if failed:
                     summary["params_restore_errors"] = failed

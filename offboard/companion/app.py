@@ -33,7 +33,7 @@ from offboard.companion.flight import (
 )
 from offboard.companion.gcwatch import GcWatch
 from offboard.companion.ground import GroundCommands, GroundConfig
-from offboard.companion.inner_loop import PX4_SAVE_SETTLE_S, InnerLoop, restore_params
+from offboard.companion.inner_loop import InnerLoop, restore_params
 from offboard.companion.trace import TraceWriter
 from offboard.companion.vehicle import VehicleSession, vehicle_frame
 from offboard.config.airframe import Airframe, load_airframe
@@ -314,9 +314,8 @@ async def fly(args: FlyArgs, log=print) -> dict[str, Any]:
                     log("parameters not restored: the operator exited at once")
                     summary["params_restored"] = False
                 else:
-                    failed = await restore_params(
-                        session, changes, log, PX4_SAVE_SETTLE_S
-                        if session.status.flavor is Flavor.PX4 else 0.0)
+                    failed = await restore_params(session, changes, log,
+                                                  session.status.flavor)
                     summary["params_restored"] = not failed
                     if failed:
                         summary["params_restore_errors"] = failed

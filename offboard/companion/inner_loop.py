@@ -187,9 +187,10 @@ real time; the writes that follow are done within the 300 ms their own save wait
 
 async def restore_params(session: ParamAccess, changes: tuple[ParamChange, ...],
                          log: Callable[[str], None] = print,
-                         settle_s: float = 0.0) -> list[str]:
-    """Write back the old values of ``changes`` (last first), after ``settle_s`` seconds
-    (PX4 after a disarm: :data:`PX4_SAVE_SETTLE_S`); returns the failures."""
+                         flavor: Flavor | None = None) -> list[str]:
+    """Write back the old values of ``changes`` (last first), after the disarm: on PX4
+    (``flavor``) :data:`PX4_SAVE_SETTLE_S` later, elsewhere at once; returns the failures."""
+    settle_s = PX4_SAVE_SETTLE_S if flavor is Flavor.PX4 else 0.0
     if changes and settle_s > 0.0:
         log(f"restoring parameters in {settle_s:g} s (the autopilot's own save first)")
         await asyncio.sleep(settle_s)
